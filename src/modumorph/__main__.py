@@ -1,0 +1,7 @@
+"""``python -m modumorph`` is the ``modumorph`` command (torchrun launches it this way)."""
+
+import sys
+
+from modumorph.cli import main
+
+sys.exit(main())

@@ -1,0 +1,154 @@
+"""The ``modumorph`` command: one CLI with subcommands, ``--help`` on every level.
+
+Input errors (``ModumorphError``) are printed as one line and exit with status 2; nothing the
+user can cause ends in a traceback. Heavy modules are imported inside the handlers so that
+``--help`` stays instant.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+from modumorph.errors import ModumorphError
+
+
+def _robots_generate(args) -> int:
+    from modumorph.robots.generate import generate_suite
+
+    paths = generate_suite(Path(args.out), count=args.count, seed=args.seed, prefix=args.prefix)
+    print(f"wrote {len(paths)} robots to {args.out}")
+    return 0
+
+
+def _robots_vary(args) -> int:
+    from modumorph.robots.variations import vary_suite
+
+    written = vary_suite(Path(args.dir), Path(args.out), seed=args.seed, variants=args.variants)
+    for group, paths in written.items():
+        print(f"{group}: {len(paths)} robots in {Path(args.out) / group}")
+    return 0
+
+
+def _robots_inspect(args) -> int:
+    from modumorph.robots.design_space import check
+    from modumorph.robots.morphology import load_morphology
+    from modumorph.robots.suites import resolve_suite, robot_files
+
+    paths: list[Path] = []
+    for spec in args.paths:
+        if spec == "default" or spec.startswith("default:"):
+            paths.extend(resolve_suite(spec).paths)
+        else:
+            paths.extend(robot_files([spec]))
+    records = []
+    for path in paths:
+        morph = load_morphology(path)
+        records.append(
+            {
+                "name": morph.name,
+                "path": str(path),
+                "num_limbs": morph.num_limbs,
+                "dof": morph.dof,
+                "tokens": morph.num_tokens,
+                "fits_tokens": morph.num_tokens <= args.tokens,
+                "outside_design_space": check(morph),
+            }
+        )
+    if args.json:
+        for rec in records:
+            print(json.dumps(rec))
+        return 0
+    print(f"{'robot':<36} {'limbs':>5} {'dof':>4} {'tokens':>6}  design space")
+    for rec in records:
+        issues = "; ".join(rec["outside_design_space"]) or "inside"
+        fits = "" if rec["fits_tokens"] else f" (exceeds S={args.tokens})"
+        print(
+            f"{rec['name']:<36} {rec['num_limbs']:>5} {rec['dof']:>4} {rec['tokens']:>6}{fits}"
+            f"  {issues}"
+        )
+    return 0
+
+
+def _rollout(args) -> int:
+    from modumorph.envs.rollout import random_rollout
+
+    return random_rollout(args)
+
+
+def _bench(args) -> int:
+    if args.what == "env":
+        from modumorph.bench.env import main
+    else:
+        from modumorph.bench.model import main
+    return int(main(args.rest) or 0)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="modumorph", description="Universal morphology control on UNIMAL robots."
+    )
+    parser.add_argument("--version", action="version", version=_version())
+    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+
+    robots = sub.add_parser("robots", help="generate, vary and inspect UNIMAL robots")
+    rsub = robots.add_subparsers(dest="robots_command", required=True, metavar="ACTION")
+    gen = rsub.add_parser("generate", help="generate new robots from the UNIMAL design space")
+    gen.add_argument("--count", type=int, required=True, help="number of robots")
+    gen.add_argument("--seed", type=int, default=0, help="random seed (same seed, same files)")
+    gen.add_argument("--out", required=True, help="output suite directory (xml/, metadata/)")
+    gen.add_argument("--prefix", default="gen", help="robot name prefix")
+    gen.set_defaults(handler=_robots_generate)
+
+    vary = rsub.add_parser("vary", help="write kinematics and dynamics variants of a suite")
+    vary.add_argument("dir", help="suite directory to vary")
+    vary.add_argument("--out", required=True, help="writes OUT/kinematics and OUT/dynamics")
+    vary.add_argument("--seed", type=int, default=0)
+    vary.add_argument("--variants", type=int, default=4, help="variants per parameter")
+    vary.set_defaults(handler=_robots_vary)
+
+    insp = rsub.add_parser("inspect", help="one record per robot: limbs, dof, tokens, checks")
+    insp.add_argument("paths", nargs="+", help="robot files, suite dirs, or 'default[:test]'")
+    insp.add_argument("--json", action="store_true", help="one JSON object per line")
+    insp.add_argument("--tokens", type=int, default=12, help="token count S to check against")
+    insp.set_defaults(handler=_robots_inspect)
+
+    roll = sub.add_parser("rollout", help="run random-action episodes on a suite (smoke job)")
+    roll.add_argument("--robots", default=None, help="suite dir (default: embedded suite)")
+    roll.add_argument("--task", default="ft", help="ft, incline, exploration, vt, obstacles")
+    roll.add_argument("--num-envs", type=int, default=8)
+    roll.add_argument("--workers", type=int, default=2)
+    roll.add_argument("--steps", type=int, default=2000, help="vector steps to run")
+    roll.add_argument("--seed", type=int, default=0)
+    roll.set_defaults(handler=_rollout)
+
+    bench = sub.add_parser("bench", help="throughput benchmarks (pass --help after the name)")
+    bench.add_argument("what", choices=["env", "model"], help="which benchmark")
+    bench.add_argument("rest", nargs=argparse.REMAINDER, help="arguments of the benchmark")
+    bench.set_defaults(handler=_bench)
+    return parser
+
+
+def _version() -> str:
+    from modumorph import __version__
+
+    return f"modumorph {__version__}"
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        return int(args.handler(args) or 0)
+    except ModumorphError as exc:
+        print(f"modumorph: error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("modumorph: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,193 @@
+"""``modumorph/Unimal-v0``: one UNIMAL robot in one task arena, as a ``gymnasium.Env``.
+
+The MuJoCo model is compiled once per (robot, task) and reused across resets; tasks whose arena
+is random per episode (vt, obstacles) rewrite their terrain in place on reset. The published
+code instead recompiled the XML at every reset.
+
+Semantics (reference facts 10): timestep 0.005 s, frame skip 4, 1000-step episodes reported as
+``truncated``, falls and the terrain edge as ``terminated``, uniform reset noise of 0.005 on
+every qpos and qvel entry. A step whose physics goes unstable (non-finite state, or a MuJoCo
+bad-qacc warning) ends the episode with ``info["unstable"] = True`` and zero reward instead of
+raising or returning NaNs.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import gymnasium as gym
+import mujoco
+import numpy as np
+from gymnasium import spaces
+
+from modumorph.envs.observations import LimbObservation
+from modumorph.envs.tasks import Task, TaskConfig, make_task
+from modumorph.robots import features as F
+from modumorph.robots.morphology import Morphology, load_morphology
+
+_UNSTABLE_WARNINGS = (
+    mujoco.mjtWarning.mjWARN_BADQACC,
+    mujoco.mjtWarning.mjWARN_BADQPOS,
+    mujoco.mjtWarning.mjWARN_BADQVEL,
+)
+
+
+@dataclass(frozen=True)
+class EnvConfig:
+    """Options of one env; defaults are the reference's."""
+
+    num_tokens: int = F.DEFAULT_NUM_TOKENS
+    timestep: float = 0.005
+    frame_skip: int = 4
+    max_episode_steps: int = 1000
+    reset_noise: float = 0.005
+    terminate_on_fall: bool = True
+    render_width: int = 320
+    render_height: int = 240
+
+
+def build_model(morph: Morphology, task: Task, timestep: float) -> mujoco.MjModel:
+    """Compile ``morph`` inside ``task``'s arena (once per robot and task)."""
+    spec = mujoco.MjSpec.from_string(morph.xml)
+    spec.option.timestep = timestep
+    # Parent-child capsules overlap by design; the reference trains with filterparent enabled.
+    spec.option.disableflags &= ~int(mujoco.mjtDisableBit.mjDSBL_FILTERPARENT)
+    task.build(spec, np.random.default_rng(0))
+    model = spec.compile()
+    task.on_compile(model)
+    return model
+
+
+class UnimalEnv(gym.Env):
+    """A UNIMAL robot in a task arena with the padded per-limb observation of the contract."""
+
+    metadata = {"render_modes": ["rgb_array"], "render_fps": 50}
+
+    def __init__(
+        self,
+        robot: str | Path | Morphology,
+        task: str | TaskConfig = "ft",
+        *,
+        robot_id: int = 0,
+        render_mode: str | None = None,
+        config: EnvConfig | None = None,
+        **overrides: Any,
+    ):
+        cfg = config or EnvConfig()
+        if overrides:
+            from dataclasses import replace
+
+            from modumorph.errors import ConfigError
+
+            unknown = sorted(set(overrides) - set(EnvConfig.__dataclass_fields__))
+            if unknown:
+                raise ConfigError(f"unknown env option '{unknown[0]}'")
+            cfg = replace(cfg, **overrides)
+        if render_mode not in (None, "rgb_array"):
+            from modumorph.errors import ConfigError
+
+            raise ConfigError(f"render_mode must be None or 'rgb_array', got {render_mode!r}")
+        self.config = cfg
+        self.render_mode = render_mode
+        self.morphology = robot if isinstance(robot, Morphology) else load_morphology(robot)
+        self.robot_id = int(robot_id)
+        self.task = make_task(task)
+        self.model = build_model(self.morphology, self.task, cfg.timestep)
+        self.data = mujoco.MjData(self.model)
+        self.obs_builder = LimbObservation(self.morphology, self.model, cfg.num_tokens)
+        self.torso_id = int(self.obs_builder.body_ids[0])
+        self.dt = cfg.timestep * cfg.frame_skip
+
+        S = cfg.num_tokens
+        obs_spaces = {
+            "proprioceptive": spaces.Box(-np.inf, np.inf, (S, F.PROPRIO_DIM), np.float32),
+            "context": spaces.Box(-np.inf, np.inf, (S, F.CONTEXT_DIM), np.float32),
+            "limb_mask": spaces.MultiBinary(S),
+            "action_mask": spaces.MultiBinary((S, F.JOINT_SLOTS)),
+        }
+        if self.task.uses_height_map:
+            obs_spaces["height_map"] = spaces.Box(-np.inf, np.inf, (1410,), np.float32)
+        self.observation_space = spaces.Dict(obs_spaces)
+        self.action_space = spaces.Box(-1.0, 1.0, (S, F.JOINT_SLOTS), np.float32)
+        self._steps = 0
+        self._renderer: mujoco.Renderer | None = None
+        self._camera: mujoco.MjvCamera | None = None
+
+    # -- gymnasium API -------------------------------------------------------------------------
+    def reset(self, *, seed: int | None = None, options: dict | None = None):
+        super().reset(seed=seed)
+        m, d = self.model, self.data
+        mujoco.mj_resetData(m, d)
+        self.task.reset(m, d, self.np_random, self.morphology.stand_height)
+        noise = self.config.reset_noise
+        d.qpos[:] = d.qpos + self.np_random.uniform(-noise, noise, m.nq)
+        d.qvel[:] = d.qvel + self.np_random.uniform(-noise, noise, m.nv)
+        mujoco.mj_forward(m, d)
+        self._steps = 0
+        return self._observation(), self._info({})
+
+    def step(self, action):
+        m, d = self.model, self.data
+        act = np.asarray(action, dtype=np.float64).reshape(self.action_space.shape)
+        d.ctrl[self.obs_builder.ctrl_ids] = np.nan_to_num(self.obs_builder.ctrl(act))
+        before = d.xpos[self.torso_id].copy()
+        warned = [d.warning[w].number for w in _UNSTABLE_WARNINGS]
+        mujoco.mj_step(m, d, nstep=self.config.frame_skip)
+        self._steps += 1
+        unstable = any(
+            d.warning[w].number > n for w, n in zip(_UNSTABLE_WARNINGS, warned, strict=True)
+        ) or not (np.isfinite(d.qpos).all() and np.isfinite(d.qvel).all())
+        truncated = self._steps >= self.config.max_episode_steps
+        if unstable:
+            obs = self._observation(safe=True)
+            info = self._info({"unstable": True, "termination": "unstable"})
+            return obs, 0.0, True, truncated, info
+        reward, terminated, task_info = self.task.step(m, d, before, self.dt)
+        if terminated and task_info.get("termination") == "fall":
+            terminated = self.config.terminate_on_fall
+        return self._observation(), float(reward), bool(terminated), truncated, self._info(task_info)
+
+    def render(self):
+        if self.render_mode != "rgb_array":
+            return None
+        if self._renderer is None:
+            self._renderer = mujoco.Renderer(
+                self.model, self.config.render_height, self.config.render_width
+            )
+            cam = mujoco.MjvCamera()
+            cam.type = mujoco.mjtCamera.mjCAMERA_TRACKING
+            cam.trackbodyid = self.torso_id
+            cam.distance, cam.elevation, cam.azimuth = 4.0, -20.0, 120.0
+            self._camera = cam
+        self._renderer.update_scene(self.data, camera=self._camera)
+        return self._renderer.render()
+
+    def close(self):
+        if self._renderer is not None:
+            self._renderer.close()
+            self._renderer = None
+
+    # -- helpers -------------------------------------------------------------------------------
+    def _observation(self, safe: bool = False) -> dict[str, np.ndarray]:
+        b = self.obs_builder
+        proprio = b.proprioceptive(self.data)
+        obs = {
+            "proprioceptive": proprio,
+            "context": b.context.copy(),
+            "limb_mask": b.limb_mask.copy(),
+            "action_mask": b.action_mask.copy(),
+        }
+        if self.task.uses_height_map:
+            obs["height_map"] = self.task.height_map(self.data).astype(np.float32, copy=False)
+        if safe:
+            for key in ("proprioceptive", "height_map"):
+                if key in obs:
+                    obs[key] = np.nan_to_num(obs[key], nan=0.0, posinf=0.0, neginf=0.0)
+        return obs
+
+    def _info(self, extra: dict) -> dict:
+        info = {"robot_id": self.robot_id, "robot": self.morphology.name}
+        info.update(extra)
+        return info

@@ -1,0 +1,118 @@
+"""Pre-LN transformer encoder over limb tokens, with optional fixed (morphology-only) attention.
+
+Written out by hand rather than with ``nn.MultiheadAttention`` so that a layer can take an
+attention matrix computed elsewhere (fixed attention, possibly cached per robot) and so that the
+attention weights can be recorded for tests. Parameter names, shapes and initialisation follow
+``nn.MultiheadAttention``/``TransformerEncoderLayer`` (reference facts 2.5): in-projection
+xavier-uniform with zero bias, out-projection bias 0, Linear defaults elsewhere, LayerNorm 1/0.
+"""
+
+from __future__ import annotations
+
+import copy
+import math
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+
+class EncoderLayer(nn.Module):
+    """``x <- x + Attn(LN1(x)); x <- x + FF(LN2(x))`` (pre-LN, no dropout).
+
+    With fixed attention (paper Sec. 3.2, facts 2.6) the layer also owns ``norm_context``; query
+    and key come from ``LN_ctx(context embedding)``, the value from ``LN1(x)``, so the attention
+    matrix depends on the morphology alone and :meth:`fixed_attention_weights` can be computed
+    once per robot.
+    """
+
+    def __init__(self, d_model: int, num_heads: int, ff_dim: int, fixed_attention: bool = False):
+        super().__init__()
+        self.d_model = d_model
+        self.num_heads = num_heads
+        self.in_proj_weight = nn.Parameter(torch.empty(3 * d_model, d_model))
+        self.in_proj_bias = nn.Parameter(torch.zeros(3 * d_model))
+        self.out_proj = nn.Linear(d_model, d_model)
+        self.linear1 = nn.Linear(d_model, ff_dim)
+        self.linear2 = nn.Linear(ff_dim, d_model)
+        self.norm1 = nn.LayerNorm(d_model)
+        self.norm2 = nn.LayerNorm(d_model)
+        self.norm_context = nn.LayerNorm(d_model) if fixed_attention else None
+        nn.init.xavier_uniform_(self.in_proj_weight)
+        nn.init.zeros_(self.out_proj.bias)
+
+    def _split_heads(self, t: Tensor) -> Tensor:
+        b, s, _ = t.shape
+        return t.view(b, s, self.num_heads, -1).transpose(1, 2)
+
+    def _proj(self, x: Tensor, part: int) -> Tensor:
+        d = self.d_model
+        w = self.in_proj_weight[part * d:(part + 1) * d]
+        b = self.in_proj_bias[part * d:(part + 1) * d]
+        return self._split_heads(F.linear(x, w, b))
+
+    def fixed_attention_weights(self, context_embedding: Tensor, limb_mask: Tensor) -> Tensor:
+        """Softmax attention (U, H, S, S) from a context embedding (U, S, d); padded keys get 0."""
+        if self.norm_context is None:
+            raise RuntimeError("this layer was built without fixed attention")
+        c = self.norm_context(context_embedding)
+        q, k = self._proj(c, 0), self._proj(c, 1)
+        scores = torch.matmul(q, k.transpose(-1, -2)) / math.sqrt(q.shape[-1])
+        scores = scores.masked_fill(~limb_mask[:, None, None, :], float("-inf"))
+        return torch.softmax(scores.float(), dim=-1)
+
+    def forward(self, x: Tensor, limb_mask: Tensor, attention: Tensor | None = None,
+                record: list[Tensor] | None = None) -> Tensor:
+        """``x`` (B, S, d); ``limb_mask`` (B, S) bool, True = real; ``attention`` (B, H, S, S)."""
+        b, s, d = x.shape
+        h = self.norm1(x)
+        if attention is None:
+            q, k, v = (self._proj(h, i) for i in range(3))
+            if record is None:
+                o = F.scaled_dot_product_attention(q, k, v, attn_mask=limb_mask[:, None, None, :])
+            else:
+                scores = torch.matmul(q, k.transpose(-1, -2)) / math.sqrt(q.shape[-1])
+                scores = scores.masked_fill(~limb_mask[:, None, None, :], float("-inf"))
+                probs = torch.softmax(scores, dim=-1)
+                record.append(probs)
+                o = torch.matmul(probs, v)
+        else:
+            v = self._proj(h, 2)
+            if record is not None:
+                record.append(attention)
+            o = torch.matmul(attention.to(v.dtype), v)
+        x = x + self.out_proj(o.transpose(1, 2).reshape(b, s, d))
+        return x + self.linear2(F.relu(self.linear1(self.norm2(x))))
+
+
+class Encoder(nn.Module):
+    """``num_layers`` pre-LN layers that all start from the *same* weights (reference deep-copies
+    one initialised layer, like ``nn.TransformerEncoder``); no final LayerNorm."""
+
+    def __init__(self, d_model: int, num_layers: int, num_heads: int, ff_dim: int,
+                 fixed_attention: bool = False):
+        super().__init__()
+        layer = EncoderLayer(d_model, num_heads, ff_dim, fixed_attention)
+        self.layers = nn.ModuleList(copy.deepcopy(layer) for _ in range(num_layers))
+
+    def forward(self, x: Tensor, limb_mask: Tensor, attention: list[Tensor] | None = None,
+                record: list[Tensor] | None = None) -> Tensor:
+        for i, layer in enumerate(self.layers):
+            x = layer(x, limb_mask, None if attention is None else attention[i], record)
+        return x
+
+
+def make_mlp(dims: list[int] | tuple[int, ...], final_relu: bool) -> nn.Sequential:
+    """Linear layers over ``dims`` with ReLU between them (and after the last if asked)."""
+    mods: list[nn.Module] = []
+    for i in range(len(dims) - 1):
+        mods.append(nn.Linear(dims[i], dims[i + 1]))
+        if final_relu or i < len(dims) - 2:
+            mods.append(nn.ReLU())
+    return nn.Sequential(*mods)
+
+
+def init_output_layer(layer: nn.Linear, scale: float) -> None:
+    """Reference DECODER_INIT: weight U(-scale, scale), bias 0 (small initial actions/values)."""
+    nn.init.uniform_(layer.weight, -scale, scale)
+    nn.init.zeros_(layer.bias)
