@@ -2,6 +2,12 @@
 
 from __future__ import annotations
 
+import os
+
+# Headless rendering on CPU machines: Mesa EGL (Debian: libegl1 libegl-mesa0 libgl1). Must be
+# set before mujoco is imported anywhere.
+os.environ.setdefault("MUJOCO_GL", "egl")
+
 from pathlib import Path
 
 import pytest

@@ -96,8 +96,17 @@ class UnimalEnv(gym.Env):
         self.task = make_task(task)
         self.model = build_model(self.morphology, self.task, cfg.timestep)
         self.data = mujoco.MjData(self.model)
+        self._warnings = [self.data.warning[w] for w in _UNSTABLE_WARNINGS]  # live views
         self.obs_builder = LimbObservation(self.morphology, self.model, cfg.num_tokens)
         self.torso_id = int(self.obs_builder.body_ids[0])
+        # Static parts of the observation, built once (read-only) and copied per step.
+        self._static_obs = {
+            "context": self.obs_builder.context,
+            "limb_mask": self.obs_builder.limb_mask,
+            "action_mask": self.obs_builder.action_mask,
+        }
+        for arr in self._static_obs.values():
+            arr.flags.writeable = False
         self.dt = cfg.timestep * cfg.frame_skip
 
         S = cfg.num_tokens
@@ -131,14 +140,19 @@ class UnimalEnv(gym.Env):
     def step(self, action):
         m, d = self.model, self.data
         act = np.asarray(action, dtype=np.float64).reshape(self.action_space.shape)
-        d.ctrl[self.obs_builder.ctrl_ids] = np.nan_to_num(self.obs_builder.ctrl(act))
+        ctrl = self.obs_builder.ctrl(act)
+        if not np.isfinite(ctrl).all():  # a NaN control would poison the state
+            ctrl = np.nan_to_num(ctrl, nan=0.0, posinf=1.0, neginf=-1.0)
+        d.ctrl[self.obs_builder.ctrl_ids] = ctrl
         before = d.xpos[self.torso_id].copy()
-        warned = [d.warning[w].number for w in _UNSTABLE_WARNINGS]
+        warned = [w.number for w in self._warnings]
         mujoco.mj_step(m, d, nstep=self.config.frame_skip)
         self._steps += 1
+        # MuJoCo resets the state itself when it detects bad values and only counts a
+        # warning, so the counters (not just the state) tell that the physics blew up.
         unstable = any(
-            d.warning[w].number > n for w, n in zip(_UNSTABLE_WARNINGS, warned, strict=True)
-        ) or not (np.isfinite(d.qpos).all() and np.isfinite(d.qvel).all())
+            w.number > n for w, n in zip(self._warnings, warned, strict=True)
+        ) or not np.isfinite(d.qpos).all()
         truncated = self._steps >= self.config.max_episode_steps
         if unstable:
             obs = self._observation(safe=True)
@@ -173,12 +187,10 @@ class UnimalEnv(gym.Env):
     def _observation(self, safe: bool = False) -> dict[str, np.ndarray]:
         b = self.obs_builder
         proprio = b.proprioceptive(self.data)
-        obs = {
-            "proprioceptive": proprio,
-            "context": b.context.copy(),
-            "limb_mask": b.limb_mask.copy(),
-            "action_mask": b.action_mask.copy(),
-        }
+        # gymnasium requires fresh arrays per call (users may keep or modify them).
+        obs = {"proprioceptive": proprio}
+        for key, arr in self._static_obs.items():
+            obs[key] = arr.copy()
         if self.task.uses_height_map:
             obs["height_map"] = self.task.height_map(self.data).astype(np.float32, copy=False)
         if safe:

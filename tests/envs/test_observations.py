@@ -1,0 +1,79 @@
+"""Per-limb observation features against MuJoCo's own quantities."""
+
+from __future__ import annotations
+
+import mujoco
+import numpy as np
+import pytest
+
+from modumorph.envs.observations import LimbObservation
+from modumorph.errors import RobotFileError
+from modumorph.robots import features as F
+from modumorph.robots.morphology import load_morphology
+
+
+def _scene(path):
+    morph = load_morphology(path)
+    spec = mujoco.MjSpec.from_string(morph.xml)
+    spec.option.disableflags &= ~int(mujoco.mjtDisableBit.mjDSBL_FILTERPARENT)
+    spec.worldbody.add_geom(type=mujoco.mjtGeom.mjGEOM_PLANE, size=[20, 20, 1])
+    model = spec.compile()
+    return morph, model, mujoco.MjData(model)
+
+
+def _shake(model, data, steps=100, seed=0):
+    rng = np.random.default_rng(seed)
+    for _ in range(steps):
+        data.ctrl[:] = rng.uniform(-1, 1, model.nu)
+        mujoco.mj_step(model, data, nstep=4)
+    mujoco.mj_forward(model, data)
+
+
+def test_dynamic_features_match_mujoco(f3_path):
+    morph, model, data = _scene(f3_path)
+    obs = LimbObservation(morph, model, 12)
+    _shake(model, data)
+    o = obs.proprioceptive(data)
+    assert o.shape == (12, F.PROPRIO_DIM) and o.dtype == np.float32
+    jacp, jacr = np.zeros((3, model.nv)), np.zeros((3, model.nv))
+    torso_x = data.xpos[obs.body_ids[0], 0]
+    for i, b in enumerate(obs.body_ids):
+        # body_xvelp = Jacobian of the body-frame origin times qvel (mujoco_py's get_body_xvelp)
+        mujoco.mj_jacBody(model, data, jacp, jacr, b)
+        np.testing.assert_allclose(o[i, F.XVELP], jacp @ data.qvel, atol=1e-4)
+        np.testing.assert_allclose(o[i, F.XVELR], jacr @ data.qvel, atol=1e-4)
+        expected_pos = data.xpos[b] - [torso_x, 0, 0]
+        np.testing.assert_allclose(o[i, F.XPOS], expected_pos, atol=1e-5)
+        np.testing.assert_allclose(o[i, F.XQUAT], data.xquat[b], atol=1e-6)
+    # joint values: qpos normalised by range, qvel raw, in the slot of the axis letter
+    for joint in morph.joints:
+        tok = next(t for t, limb in enumerate(morph.limbs) if joint in limb.joints)
+        jid = model.joint(joint.name).id
+        col = F.joint_offset(joint.slot)
+        lo, hi = joint.range
+        q = data.qpos[model.jnt_qposadr[jid]]
+        assert o[tok, col] == pytest.approx((q - lo) / (hi - lo), abs=1e-5)
+        assert o[tok, col + 1] == pytest.approx(data.qvel[model.jnt_dofadr[jid]], abs=1e-4)
+    # static columns equal the (unnormalised) context; padded tokens are all zero
+    n = morph.num_tokens
+    np.testing.assert_allclose(o[:n, F.proprio_static_columns()], morph.context_raw(), atol=1e-5)
+    assert not o[n:].any() and not obs.context[n:].any()
+    assert obs.limb_mask.tolist() == [1] * n + [0] * (12 - n)
+
+
+def test_action_goes_to_the_right_motor(f1_path):
+    morph, model, _ = _scene(f1_path)
+    obs = LimbObservation(morph, model, 12)
+    action = np.zeros((12, 2))
+    action[2, 1] = 0.7  # limb/1 has only a y joint: limby/1
+    action[11, 0] = 5.0  # padded slot: ignored
+    ctrl = obs.ctrl(action)
+    assert ctrl.shape == (model.nu,)
+    assert ctrl[model.actuator("limby/1").id] == pytest.approx(0.7)
+    assert np.count_nonzero(ctrl) == 1
+
+
+def test_robot_with_more_limbs_than_tokens(f3_path):
+    morph, model, _ = _scene(f3_path)
+    with pytest.raises(RobotFileError, match="token count S is 8"):
+        LimbObservation(morph, model, 8)

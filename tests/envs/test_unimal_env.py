@@ -1,0 +1,110 @@
+"""The single-robot gymnasium env: spaces, episode semantics, rendering and bad input."""
+
+from __future__ import annotations
+
+import gymnasium as gym
+import mujoco
+import numpy as np
+import pytest
+from gymnasium.utils.env_checker import check_env
+
+import modumorph
+from modumorph.envs.unimal_env import UnimalEnv
+from modumorph.errors import ConfigError, RobotFileError
+from modumorph.robots.morphology import load_morphology
+
+
+@pytest.mark.parametrize("task", ["ft", "vt"])
+def test_passes_gymnasium_env_checker(f1_path, task):
+    env = gym.make(modumorph.ENV_ID, robot=str(f1_path), task=task)
+    check_env(env.unwrapped, skip_render_check=True)
+    obs, info = env.reset(seed=0)
+    assert set(obs) == {"proprioceptive", "context", "limb_mask", "action_mask"} | (
+        {"height_map"} if task == "vt" else set()
+    )
+    assert info["robot"] == f1_path.stem and info["robot_id"] == 0
+    assert obs["limb_mask"].tolist() == [1] * 8 + [0] * 4
+    assert obs["action_mask"].sum() == 10
+    env.close()
+
+
+def test_accepts_a_morphology_and_custom_token_count(f3_path):
+    morph = load_morphology(f3_path)
+    env = gym.make(modumorph.ENV_ID, robot=morph, task="ft", num_tokens=11)
+    obs, _ = env.reset(seed=1)
+    assert obs["proprioceptive"].shape == (11, 52)
+    assert env.action_space.shape == (11, 2)
+
+
+def test_reset_is_seeded_and_noisy(f1_path):
+    env = UnimalEnv(f1_path, "ft")
+    a, _ = env.reset(seed=3)
+    b, _ = env.reset(seed=3)
+    c, _ = env.reset(seed=4)
+    np.testing.assert_array_equal(a["proprioceptive"], b["proprioceptive"])
+    assert not np.array_equal(a["proprioceptive"], c["proprioceptive"])
+    # reset noise is U(+-0.005) on every qpos entry around qpos0
+    env.reset(seed=5)
+    assert np.abs(env.data.qpos - env.model.qpos0).max() <= 0.005 + 1e-12
+
+
+def test_episode_is_truncated_at_the_step_limit(f1_path):
+    env = UnimalEnv(f1_path, "ft", max_episode_steps=25, terminate_on_fall=False)
+    env.reset(seed=0)
+    zero = np.zeros(env.action_space.shape, np.float32)
+    for t in range(25):
+        _, reward, terminated, truncated, info = env.step(zero)
+        assert np.isfinite(reward)
+        assert not terminated
+        assert truncated == (t == 24)
+
+
+def test_fall_terminates_and_can_be_disabled(f1_path):
+    for flag in (True, False):
+        env = UnimalEnv(f1_path, "ft", terminate_on_fall=flag)
+        env.reset(seed=0)
+        env.data.qpos[2] -= 0.6  # sink the torso to the ground: a fall
+        mujoco.mj_forward(env.model, env.data)
+        _, _, terminated, _, info = env.step(np.zeros(env.action_space.shape))
+        assert info["termination"] == "fall"
+        assert terminated is flag
+
+
+def test_unstable_physics_ends_the_episode_cleanly(f1_path):
+    env = UnimalEnv(f1_path, "ft")
+    env.reset(seed=0)
+    env.data.qvel[:] = 1e12  # MuJoCo flags this as a bad state and resets it
+    obs, reward, terminated, _, info = env.step(np.zeros(env.action_space.shape))
+    assert terminated and info["unstable"] and reward == 0.0
+    assert all(np.isfinite(v).all() for v in obs.values())
+    obs, _ = env.reset(seed=1)  # the env is usable again
+    assert np.isfinite(obs["proprioceptive"]).all()
+    # NaN actions do not poison the state either
+    _, reward, *_ = env.step(np.full(env.action_space.shape, np.nan))
+    assert np.isfinite(reward) and np.isfinite(env.data.qpos).all()
+
+
+def test_model_is_compiled_once_and_reused(f1_path):
+    env = UnimalEnv(f1_path, "obstacles")
+    model = env.model
+    env.reset(seed=0)
+    env.reset(seed=1)
+    assert env.model is model
+
+
+def test_renders_headless(f1_path):
+    env = UnimalEnv(f1_path, "ft", render_mode="rgb_array")
+    env.reset(seed=0)
+    frame = env.render()
+    assert frame.shape == (240, 320, 3) and frame.dtype == np.uint8
+    assert frame.std() > 5  # not a blank image: floor and robot are drawn
+    env.close()
+
+
+def test_bad_input(f1_path, f3_path):
+    with pytest.raises(ConfigError, match="unknown task 'fx'"):
+        UnimalEnv(f1_path, "fx")
+    with pytest.raises(RobotFileError, match="token count S is 8"):
+        UnimalEnv(f3_path, "ft", num_tokens=8)
+    with pytest.raises(ConfigError, match="unknown env option"):
+        UnimalEnv(f1_path, "ft", framskip=2)
