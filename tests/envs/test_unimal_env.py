@@ -108,3 +108,13 @@ def test_bad_input(f1_path, f3_path):
         UnimalEnv(f3_path, "ft", num_tokens=8)
     with pytest.raises(ConfigError, match="unknown env option"):
         UnimalEnv(f1_path, "ft", framskip=2)
+
+
+def test_renders_variable_terrain_after_reset(f1_path):
+    env = UnimalEnv(f1_path, "vt", render_mode="rgb_array")
+    env.reset(seed=0)
+    first = env.render()
+    env.reset(seed=1)  # new course written in place, uploaded before drawing
+    second = env.render()
+    assert first.shape == second.shape == (240, 320, 3)
+    env.close()

@@ -121,6 +121,7 @@ class UnimalEnv(gym.Env):
         self.observation_space = spaces.Dict(obs_spaces)
         self.action_space = spaces.Box(-1.0, 1.0, (S, F.JOINT_SLOTS), np.float32)
         self._steps = 0
+        self._terrain_dirty = True
         self._renderer: mujoco.Renderer | None = None
         self._camera: mujoco.MjvCamera | None = None
 
@@ -135,6 +136,7 @@ class UnimalEnv(gym.Env):
         d.qvel[:] = d.qvel + self.np_random.uniform(-noise, noise, m.nv)
         mujoco.mj_forward(m, d)
         self._steps = 0
+        self._terrain_dirty = True
         return self._observation(), self._info({})
 
     def step(self, action):
@@ -175,6 +177,16 @@ class UnimalEnv(gym.Env):
             cam.trackbodyid = self.torso_id
             cam.distance, cam.elevation, cam.azimuth = 4.0, -20.0, 120.0
             self._camera = cam
+        hfield = getattr(self.task, "hfield_id", -1)
+        if self._terrain_dirty and hfield >= 0:
+            # vt rewrites its height field in place on reset; the GPU copy must follow.
+            ctx = getattr(self._renderer, "_mjr_context", None)
+            gl = getattr(self._renderer, "_gl_context", None)
+            if ctx is not None:
+                if gl is not None:
+                    gl.make_current()
+                mujoco.mjr_uploadHField(self.model, ctx, hfield)
+        self._terrain_dirty = False
         self._renderer.update_scene(self.data, camera=self._camera)
         return self._renderer.render()
 

@@ -1,0 +1,64 @@
+"""GAE with truncation bootstrap, and the masked normalisers, on hand-computed cases."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from modumorph.training.gae import compute_gae
+from modumorph.training.normalize import ObsNormalizer, RewardScaler
+
+
+def test_gae_matches_hand_computation_with_termination_and_truncation():
+    g, lam = 0.9, 0.5
+    r = np.array([[1.0], [2.0], [3.0], [4.0]])
+    v = np.array([[0.5], [1.0], [1.5], [2.0]])
+    term = np.array([[0], [1], [0], [0]])  # episode A ends (fall) at t=1
+    trunc = np.array([[0], [0], [1], [0]])  # episode B is cut at t=2, its final obs has V=10
+    final_v = np.array([[0.0], [0.0], [10.0], [0.0]])
+    last_v = np.array([3.0])
+    adv, ret = compute_gae(r, v, term, trunc, final_v, last_v, g, lam)
+    d3 = 4 + g * 3.0 - 2.0
+    d2 = 3 + g * 10.0 - 1.5  # bootstrapped from the true final observation
+    d1 = 2 - 1.0  # terminal: no bootstrap
+    d0 = 1 + g * 1.0 - 0.5
+    expected = [d0 + g * lam * d1, d1, d2, d3]
+    np.testing.assert_allclose(adv[:, 0], expected, rtol=1e-6)
+    np.testing.assert_allclose(ret, adv + v, rtol=1e-6)
+    # the reference's behaviour: a time-out step gets zero advantage, target V(s_t)
+    adv_ref, ret_ref = compute_gae(r, v, term, trunc, final_v, last_v, g, lam, False)
+    assert adv_ref[2, 0] == 0.0 and ret_ref[2, 0] == pytest.approx(1.5)
+
+
+def test_obs_normalizer_ignores_padded_tokens():
+    rng = np.random.default_rng(0)
+    norm = ObsNormalizer(num_tokens=3, num_features=2)
+    x = rng.normal(5.0, 2.0, size=(4000, 3, 2))
+    mask = np.ones((4000, 3), dtype=np.int8)
+    mask[:, 2] = 0
+    x[:, 2] = 0.0  # padding
+    mask[:2000, 1] = 0  # slot 1 is padding for half of the samples
+    x[:2000, 1] = 0.0
+    for chunk in range(0, 4000, 32):
+        norm.update(x[chunk : chunk + 32], mask[chunk : chunk + 32])
+    mean, var = norm.rms.mean, norm.rms.var
+    np.testing.assert_allclose(mean[:2], 5.0, atol=0.15)  # padded zeros did not pull it to 2.5
+    np.testing.assert_allclose(var[:2], 4.0, rtol=0.1)
+    np.testing.assert_allclose(mean[2], 0.0)  # never seen: stays at the initial state
+    np.testing.assert_allclose(var[2], 1.0)
+    out = norm.normalize(x[:10], mask[:10])
+    assert out.dtype == np.float32 and not out[:, 2].any()
+    assert abs(out[:, 0].mean()) < 1.0
+
+
+def test_reward_scaler_divides_by_return_std_and_resets_on_done():
+    scaler = RewardScaler(num_envs=2, gamma=0.5)
+    out = scaler(np.array([1.0, 1.0]), np.array([False, True]))
+    assert scaler.returns.tolist() == [1.0, 0.0]
+    assert out.shape == (2,) and out[0] == out[1]
+    state = scaler.state_dict()
+    other = RewardScaler(num_envs=2, gamma=0.5)
+    other.load_state_dict(state)
+    a = scaler(np.array([2.0, 3.0]), np.array([False, False]))
+    b = other(np.array([2.0, 3.0]), np.array([False, False]))
+    np.testing.assert_array_equal(a, b)
