@@ -38,10 +38,26 @@ def test_f1_tree_order_and_joint_slots(f1_path):
     morph = load_morphology(f1_path)
     names = [limb.name for limb in morph.limbs]
     # MuJoCo body order = depth-first pre-order, torso first (facts 3.1).
-    assert names == ["torso/0", "limb/0", "limb/1", "limb/4", "limb/5", "limb/7", "limb/6", "limb/8"]
+    assert names == [
+        "torso/0",
+        "limb/0",
+        "limb/1",
+        "limb/4",
+        "limb/5",
+        "limb/7",
+        "limb/6",
+        "limb/8",
+    ]
     assert morph.parents.tolist() == [-1, 0, 1, 0, 3, 4, 3, 6]
     assert morph.joint_mask.astype(int).tolist() == [
-        [0, 0], [1, 1], [0, 1], [0, 1], [1, 0], [1, 1], [1, 0], [1, 1]
+        [0, 0],
+        [1, 1],
+        [0, 1],
+        [0, 1],
+        [1, 0],
+        [1, 1],
+        [1, 0],
+        [1, 1],
     ]
     limb0 = morph.limbs[1]
     assert limb0.joints[0].name == "limbx/0" and limb0.joints[1].name == "limby/0"
@@ -83,8 +99,10 @@ def test_bad_inputs_give_one_line_errors(f1_path, tmp_path):
     bad.write_text("<mujoco><worldbody><body name='x'>")
     cases["malformed MJCF"] = bad
     other = tmp_path / "other.xml"
-    other.write_text("<mujoco><worldbody><body name='box'><freejoint/><geom size='1'/></body>"
-                     "</worldbody></mujoco>")
+    other.write_text(
+        "<mujoco><worldbody><body name='box'><freejoint/><geom size='1'/></body>"
+        "</worldbody></mujoco>"
+    )
     cases["not a UNIMAL robot"] = other
     cases["no such robot file"] = tmp_path / "missing.xml"
     for expected, path in cases.items():

@@ -152,9 +152,10 @@ class UnimalEnv(gym.Env):
         self._steps += 1
         # MuJoCo resets the state itself when it detects bad values and only counts a
         # warning, so the counters (not just the state) tell that the physics blew up.
-        unstable = any(
-            w.number > n for w, n in zip(self._warnings, warned, strict=True)
-        ) or not np.isfinite(d.qpos).all()
+        unstable = (
+            any(w.number > n for w, n in zip(self._warnings, warned, strict=True))
+            or not np.isfinite(d.qpos).all()
+        )
         truncated = self._steps >= self.config.max_episode_steps
         if unstable:
             obs = self._observation(safe=True)
@@ -163,7 +164,13 @@ class UnimalEnv(gym.Env):
         reward, terminated, task_info = self.task.step(m, d, before, self.dt)
         if terminated and task_info.get("termination") == "fall":
             terminated = self.config.terminate_on_fall
-        return self._observation(), float(reward), bool(terminated), truncated, self._info(task_info)
+        return (
+            self._observation(),
+            float(reward),
+            bool(terminated),
+            truncated,
+            self._info(task_info),
+        )
 
     def render(self):
         if self.render_mode != "rgb_array":
