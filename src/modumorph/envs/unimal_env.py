@@ -27,12 +27,6 @@ from modumorph.envs.tasks import Task, TaskConfig, make_task
 from modumorph.robots import features as F
 from modumorph.robots.morphology import Morphology, load_morphology
 
-_UNSTABLE_WARNINGS = (
-    mujoco.mjtWarning.mjWARN_BADQACC,
-    mujoco.mjtWarning.mjWARN_BADQPOS,
-    mujoco.mjtWarning.mjWARN_BADQVEL,
-)
-
 
 @dataclass(frozen=True)
 class EnvConfig:
@@ -48,9 +42,21 @@ class EnvConfig:
     render_height: int = 240
 
 
-def build_model(morph: Morphology, task: Task, timestep: float) -> mujoco.MjModel:
-    """Compile ``morph`` inside ``task``'s arena (once per robot and task)."""
+def build_model(
+    morph: Morphology, task: Task, timestep: float, textures: bool = True
+) -> mujoco.MjModel:
+    """Compile ``morph`` inside ``task``'s arena (once per robot and task).
+
+    ``textures=False`` drops the template's builtin textures, which are 13.5 MB of the ~14 MB
+    of a compiled model and most of its build time; an env that never renders does not need
+    them (a worker caching 100 robots saves over a gigabyte).
+    """
     spec = mujoco.MjSpec.from_string(morph.xml)
+    if not textures:
+        for material in spec.materials:
+            material.textures = [""] * len(material.textures)
+        for texture in list(spec.textures):
+            spec.delete(texture)
     spec.option.timestep = timestep
     # Parent-child capsules overlap by design; the reference trains with filterparent enabled.
     spec.option.disableflags &= ~int(mujoco.mjtDisableBit.mjDSBL_FILTERPARENT)
@@ -94,9 +100,10 @@ class UnimalEnv(gym.Env):
         self.morphology = robot if isinstance(robot, Morphology) else load_morphology(robot)
         self.robot_id = int(robot_id)
         self.task = make_task(task)
-        self.model = build_model(self.morphology, self.task, cfg.timestep)
+        self.model = build_model(
+            self.morphology, self.task, cfg.timestep, textures=render_mode is not None
+        )
         self.data = mujoco.MjData(self.model)
-        self._warnings = [self.data.warning[w] for w in _UNSTABLE_WARNINGS]  # live views
         self.obs_builder = LimbObservation(self.morphology, self.model, cfg.num_tokens)
         self.torso_id = int(self.obs_builder.body_ids[0])
         # Static parts of the observation, built once (read-only) and copied per step.
@@ -108,6 +115,11 @@ class UnimalEnv(gym.Env):
         for arr in self._static_obs.values():
             arr.flags.writeable = False
         self.dt = cfg.timestep * cfg.frame_skip
+        # Live views of MuJoCo's bad-state warning counters (read after every step).
+        self._warn_qpos = self.data.warning[mujoco.mjtWarning.mjWARN_BADQPOS]
+        self._warn_qvel = self.data.warning[mujoco.mjtWarning.mjWARN_BADQVEL]
+        self._warn_qacc = self.data.warning[mujoco.mjtWarning.mjWARN_BADQACC]
+        self._warnings_seen = 0
 
         S = cfg.num_tokens
         obs_spaces = {
@@ -135,42 +147,38 @@ class UnimalEnv(gym.Env):
         d.qpos[:] = d.qpos + self.np_random.uniform(-noise, noise, m.nq)
         d.qvel[:] = d.qvel + self.np_random.uniform(-noise, noise, m.nv)
         mujoco.mj_forward(m, d)
+        self._warnings_seen = (
+            self._warn_qpos.number + self._warn_qvel.number + self._warn_qacc.number
+        )
         self._steps = 0
         self._terrain_dirty = True
         return self._observation(), self._info({})
 
     def step(self, action):
         m, d = self.model, self.data
-        act = np.asarray(action, dtype=np.float64).reshape(self.action_space.shape)
-        ctrl = self.obs_builder.ctrl(act)
-        if not np.isfinite(ctrl).all():  # a NaN control would poison the state
+        b = self.obs_builder
+        ctrl = np.asarray(action, dtype=np.float64).reshape(self.action_space.shape)[
+            b.ctrl_token, b.ctrl_slot
+        ]
+        if not np.isfinite(ctrl.sum()):  # a NaN control would poison the state
             ctrl = np.nan_to_num(ctrl, nan=0.0, posinf=1.0, neginf=-1.0)
-        d.ctrl[self.obs_builder.ctrl_ids] = ctrl
+        d.ctrl[b.ctrl_ids] = ctrl
         before = d.xpos[self.torso_id].copy()
-        warned = [w.number for w in self._warnings]
         mujoco.mj_step(m, d, nstep=self.config.frame_skip)
         self._steps += 1
-        # MuJoCo resets the state itself when it detects bad values and only counts a
-        # warning, so the counters (not just the state) tell that the physics blew up.
-        unstable = (
-            any(w.number > n for w, n in zip(self._warnings, warned, strict=True))
-            or not np.isfinite(d.qpos).all()
-        )
         truncated = self._steps >= self.config.max_episode_steps
-        if unstable:
+        # MuJoCo resets the state itself when it detects a bad qpos, qvel or qacc and only
+        # counts a warning, so the warning counters tell that the physics blew up.
+        warnings = self._warn_qpos.number + self._warn_qvel.number + self._warn_qacc.number
+        if warnings != self._warnings_seen or not np.isfinite(d.qpos.sum()):
+            self._warnings_seen = warnings
             obs = self._observation(safe=True)
             info = self._info({"unstable": True, "termination": "unstable"})
             return obs, 0.0, True, truncated, info
         reward, terminated, task_info = self.task.step(m, d, before, self.dt)
-        if terminated and task_info.get("termination") == "fall":
+        if terminated and task_info["termination"] == "fall":
             terminated = self.config.terminate_on_fall
-        return (
-            self._observation(),
-            float(reward),
-            bool(terminated),
-            truncated,
-            self._info(task_info),
-        )
+        return self._observation(), reward, terminated, truncated, self._info(task_info)
 
     def render(self):
         if self.render_mode != "rgb_array":
@@ -219,6 +227,6 @@ class UnimalEnv(gym.Env):
         return obs
 
     def _info(self, extra: dict) -> dict:
-        info = {"robot_id": self.robot_id, "robot": self.morphology.name}
-        info.update(extra)
-        return info
+        extra["robot_id"] = self.robot_id
+        extra["robot"] = self.morphology.name
+        return extra
