@@ -16,7 +16,6 @@ from __future__ import annotations
 
 import argparse
 import cProfile
-import functools
 import io
 import json
 import multiprocessing as mp
@@ -56,13 +55,6 @@ class BenchOptions:
 # -- the real env factory ----------------------------------------------------------------------
 
 
-def make_unimal_env(robot_id: int, paths: tuple[str, ...], task: str):
-    """One ``UnimalEnv`` for robot ``robot_id`` of ``paths`` (picklable via ``partial``)."""
-    from modumorph.envs.unimal_env import UnimalEnv
-
-    return UnimalEnv(paths[robot_id], task, robot_id=robot_id)
-
-
 def default_robots() -> str:
     """The shared Unimal-100 train split when present, else the embedded generated suite."""
     return str(SHARED_SUITE) if (SHARED_SUITE / "xml").is_dir() else "default"
@@ -72,11 +64,11 @@ def real_env_factory(
     robots: str | Path | None = None, task: str = "ft", limit: int | None = None
 ) -> tuple[EnvFactory, int]:
     """``(make_env, num_robots)`` for a suite directory (sorted robot order)."""
+    from modumorph.envs.factory import suite_env_factory
     from modumorph.robots.suites import resolve_suite
 
     suite = resolve_suite(robots if robots is not None else default_robots())
-    paths = tuple(str(p) for p in suite.paths[:limit])
-    return functools.partial(make_unimal_env, paths=paths, task=task), len(paths)
+    return suite_env_factory(suite, task, limit=limit)
 
 
 # -- the two measurements ----------------------------------------------------------------------
@@ -87,8 +79,13 @@ class EnvRunner:
 
     def __init__(self, factory: EnvFactory, num_robots: int, opts: BenchOptions):
         self.envs = MultiRobotVectorEnv(
-            factory, num_robots, opts.num_envs, "uniform", num_workers=opts.workers,
-            seed=opts.seed, context=opts.context,
+            factory,
+            num_robots,
+            opts.num_envs,
+            "uniform",
+            num_workers=opts.workers,
+            seed=opts.seed,
+            context=opts.context,
         )
         t0 = time.perf_counter()
         self.envs_built = self.envs.preload(copies=opts.copies)
@@ -173,8 +170,9 @@ def _models_of(envs: list[Any]) -> tuple[list[Any], int]:
     return [env.unwrapped.model for env in envs], frame_skip
 
 
-def _physics_worker(index: int, conn: Any, factory: EnvFactory, num_robots: int,
-                    num_slots: int, seed: int) -> None:
+def _physics_worker(
+    index: int, conn: Any, factory: EnvFactory, num_robots: int, num_slots: int, seed: int
+) -> None:
     """A :class:`PhysicsLoop` over every robot, run on ``(seconds, episode_steps)`` commands."""
     try:
         envs = [factory(robot) for robot in range(num_robots)]
@@ -200,8 +198,11 @@ class PhysicsRunner:
         self.conns, self.procs = [], []
         for index, share in enumerate(shares):
             parent, child = ctx.Pipe()
-            proc = ctx.Process(target=_physics_worker, daemon=True,
-                               args=(index, child, factory, num_robots, share, opts.seed))
+            proc = ctx.Process(
+                target=_physics_worker,
+                daemon=True,
+                args=(index, child, factory, num_robots, share, opts.seed),
+            )
             proc.start()
             child.close()
             self.conns.append(parent)
@@ -264,8 +265,7 @@ def measure_single_process(
         made.append(env)
         return env
 
-    envs = MultiRobotVectorEnv(recording, robots, share, "uniform", in_process=True,
-                               seed=opts.seed)
+    envs = MultiRobotVectorEnv(recording, robots, share, "uniform", in_process=True, seed=opts.seed)
     try:
         envs.preload()
         models, frame_skip = _models_of(made)  # the probe of robot 0 + one per other robot
@@ -304,8 +304,9 @@ def measure_single_process(
 def profile_envs(factory: EnvFactory, num_robots: int, opts: BenchOptions) -> str:
     """cProfile one worker's share of envs in-process; the top functions by own time."""
     share = max(1, opts.num_envs // max(1, opts.workers))
-    envs = MultiRobotVectorEnv(factory, num_robots, share, "uniform", in_process=True,
-                               seed=opts.seed)
+    envs = MultiRobotVectorEnv(
+        factory, num_robots, share, "uniform", in_process=True, seed=opts.seed
+    )
     envs.preload(copies=opts.copies)
     envs.reset(seed=opts.seed)
     built = envs.envs_built
@@ -323,9 +324,11 @@ def profile_envs(factory: EnvFactory, num_robots: int, opts: BenchOptions) -> st
     text = io.StringIO()
     stats = pstats.Stats(profiler, stream=text)
     total = stats.total_tt  # type: ignore[attr-defined]
-    text.write(f"{steps * share} env steps in-process ({share} envs), "
-               f"{1e6 * total / max(1, steps * share):.1f} us per env step under the profiler, "
-               f"{built} envs built while profiling (see make_env below)\n")
+    text.write(
+        f"{steps * share} env steps in-process ({share} envs), "
+        f"{1e6 * total / max(1, steps * share):.1f} us per env step under the profiler, "
+        f"{built} envs built while profiling (see make_env below)\n"
+    )
     stats.sort_stats("tottime").print_stats(20)
     stats.sort_stats("cumulative").print_stats(25)
     return text.getvalue()
@@ -340,23 +343,33 @@ def build_parser() -> argparse.ArgumentParser:
         description="Env steps per second of the multi-robot vector env (random actions), "
         "beside the physics-only rate (mj_step x frame_skip) on the same models and workers.",
     )
-    p.add_argument("--robots", default=None,
-                   help=f"suite directory (default: {SHARED_SUITE} if present, else the "
-                   "embedded suite)")
+    p.add_argument(
+        "--robots",
+        default=None,
+        help=f"suite directory (default: {SHARED_SUITE} if present, else the embedded suite)",
+    )
     p.add_argument("--task", default="ft", help="task arena (default ft)")
     p.add_argument("--num-envs", type=int, default=32, help="envs stepped together (32)")
     p.add_argument("--workers", type=int, default=2, help="worker processes (2)")
     p.add_argument("--seconds", type=float, default=20.0, help="measured seconds per phase")
-    p.add_argument("--rounds", type=int, default=4,
-                   help="alternate env and physics phases this many times (4)")
-    p.add_argument("--copies", type=int, default=2,
-                   help="env objects per robot and worker to build before measuring (2), so "
-                   "that a robot drawn by two envs of one worker needs no compile mid-run")
+    p.add_argument(
+        "--rounds", type=int, default=4, help="alternate env and physics phases this many times (4)"
+    )
+    p.add_argument(
+        "--copies",
+        type=int,
+        default=2,
+        help="env objects per robot and worker to build before measuring (2), so "
+        "that a robot drawn by two envs of one worker needs no compile mid-run",
+    )
     p.add_argument("--max-robots", type=int, default=None, help="use the first N robots only")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--context", default="forkserver", choices=["forkserver", "spawn"])
-    p.add_argument("--profile", action="store_true",
-                   help="profile one worker's envs in-process instead of benchmarking")
+    p.add_argument(
+        "--profile",
+        action="store_true",
+        help="profile one worker's envs in-process instead of benchmarking",
+    )
     p.add_argument("--json", action="store_true", help="print one JSON object")
     return p
 
@@ -427,21 +440,31 @@ def main(argv: list[str] | None = None) -> int:
     if opts.json:
         print(json.dumps(result))
         return 0
-    print(f"robots: {result['robots']} ({result['num_robots']}), task {opts.task}, "
-          f"{opts.num_envs} envs in {opts.workers} workers, {opts.seconds:g} s per phase, "
-          f"load avg {result['load_avg_1m']:.2f} on {result['cpu_count']} CPUs")
-    print(f"vector env    {result['env_steps_per_s']:10.0f} env steps/s "
-          f"({result['episodes']} episodes, a reset every {result['steps_per_reset']} steps)")
-    print(f"physics only  {result['physics_steps_per_s']:10.0f} env steps/s "
-          f"(mj_step x frame_skip on the same models, same robot-switch rate)")
-    print(f"compiles      {result['envs_built_by_preload']} env objects preloaded in "
-          f"{result['preload_s']:.1f} s, {result['envs_built_while_measuring']} more built "
-          "while measuring (a robot running in two envs of one worker needs a second one)")
+    print(
+        f"robots: {result['robots']} ({result['num_robots']}), task {opts.task}, "
+        f"{opts.num_envs} envs in {opts.workers} workers, {opts.seconds:g} s per phase, "
+        f"load avg {result['load_avg_1m']:.2f} on {result['cpu_count']} CPUs"
+    )
+    print(
+        f"vector env    {result['env_steps_per_s']:10.0f} env steps/s "
+        f"({result['episodes']} episodes, a reset every {result['steps_per_reset']} steps)"
+    )
+    print(
+        f"physics only  {result['physics_steps_per_s']:10.0f} env steps/s "
+        f"(mj_step x frame_skip on the same models, same robot-switch rate)"
+    )
+    print(
+        f"compiles      {result['envs_built_by_preload']} env objects preloaded in "
+        f"{result['preload_s']:.1f} s, {result['envs_built_while_measuring']} more built "
+        "while measuring (a robot running in two envs of one worker needs a second one)"
+    )
     rounds = ", ".join(f"{r:.0%}" for r in result["round_ratios"])
     print(f"ratio         {result['ratio']:10.1%} of the physics-only rate (rounds: {rounds})")
-    print(f"one process   {result['single_process_ratio']:10.1%} "
-          f"({result['single_process_env_steps_per_s']:.0f} vs "
-          f"{result['single_process_physics_steps_per_s']:.0f} env steps/s: "
-          f"{result['single_process_envs']} envs in-process on "
-          f"{result['single_process_robots']} robots, no IPC, same models)")
+    print(
+        f"one process   {result['single_process_ratio']:10.1%} "
+        f"({result['single_process_env_steps_per_s']:.0f} vs "
+        f"{result['single_process_physics_steps_per_s']:.0f} env steps/s: "
+        f"{result['single_process_envs']} envs in-process on "
+        f"{result['single_process_robots']} robots, no IPC, same models)"
+    )
     return 0

@@ -1,0 +1,53 @@
+"""``modumorph rollout``: random-action episodes over a suite in the vector env.
+
+A smoke job that exercises everything below the policy (suites, the generator behind the
+embedded default, arenas, observations, worker processes, robot sampling) and prints what a
+random controller scores per robot: the baseline any learnt policy must beat.
+"""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+
+from modumorph.envs.factory import suite_env_factory
+from modumorph.envs.tasks import task_config
+from modumorph.envs.vector import MultiRobotVectorEnv
+from modumorph.robots.suites import resolve_suite
+
+
+def random_rollout(args) -> int:
+    task_config(args.task)  # unknown task names fail here, before any worker starts
+    suite = resolve_suite(args.robots)
+    make_env, num_robots = suite_env_factory(suite, args.task)
+    rng = np.random.default_rng(args.seed)
+    returns: dict[int, list[float]] = {}
+    envs = MultiRobotVectorEnv(
+        make_env, num_robots, args.num_envs, "uniform", num_workers=args.workers, seed=args.seed
+    )
+    try:
+        envs.reset(seed=args.seed)
+        shape = envs.action_space.shape
+        start = time.perf_counter()
+        for _ in range(args.steps):
+            _, _, _, _, infos = envs.step(rng.uniform(-1, 1, shape).astype(np.float32))
+            if "_episode" in infos:
+                ep = infos["episode"]
+                for i in np.flatnonzero(infos["_episode"]):
+                    returns.setdefault(int(ep["robot_id"][i]), []).append(float(ep["r"][i]))
+        elapsed = time.perf_counter() - start
+    finally:
+        envs.close()
+    steps = args.steps * args.num_envs
+    print(f"suite {suite.root} ({num_robots} robots), task {args.task}, random actions")
+    print(f"{steps} env steps in {elapsed:.1f} s: {steps / elapsed:.0f} env steps/s")
+    if not returns:
+        print("no episode finished; run more --steps")
+        return 0
+    print(f"{'robot':<36} {'episodes':>8} {'mean return':>12}")
+    for rid in sorted(returns):
+        print(f"{suite.names[rid]:<36} {len(returns[rid]):>8} {np.mean(returns[rid]):>12.2f}")
+    all_returns = [r for rs in returns.values() for r in rs]
+    print(f"mean return over {len(all_returns)} episodes: {np.mean(all_returns):.2f}")
+    return 0
