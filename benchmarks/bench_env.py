@@ -1,7 +1,7 @@
 """Vector-env throughput beside the physics-only limit; see ``modumorph.bench.env``.
 
-    PYTHONPATH=src python benchmarks/bench_env.py [--robots DIR] [--task ft] [--num-envs 32]
-        [--workers 2] [--seconds 20] [--json]
+PYTHONPATH=src python benchmarks/bench_env.py [--robots DIR] [--task ft] [--num-envs 32]
+    [--workers 2] [--seconds 20] [--json]
 """
 
 import sys

@@ -58,7 +58,8 @@ def test_generate_inspect_vary_round_trip(tmp_path, capsys):
     [
         (["robots", "inspect", "/nonexistent/robot.xml"], "no such robot file"),
         (["robots", "vary", "/nonexistent", "--out", "/tmp/x"], "not a robot suite"),
-        (["rollout", "--task", "fx", "--robots", "/nonexistent"], "does not exist"),
+        (["rollout", "--task", "fx", "--robots", "/nonexistent"], "unknown task 'fx'"),
+        (["rollout", "--robots", "/nonexistent"], "robot directory does not exist"),
     ],
 )
 def test_bad_input_is_one_line_without_traceback(args, expected):

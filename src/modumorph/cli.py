@@ -78,6 +78,12 @@ def _rollout(args) -> int:
     return random_rollout(args)
 
 
+def _train(args) -> int:
+    from modumorph.training.command import run_train
+
+    return run_train(args)
+
+
 def _bench(args) -> int:
     if args.what == "env":
         from modumorph.bench.env import main
@@ -123,6 +129,29 @@ def build_parser() -> argparse.ArgumentParser:
     roll.add_argument("--steps", type=int, default=2000, help="vector steps to run")
     roll.add_argument("--seed", type=int, default=0)
     roll.set_defaults(handler=_rollout)
+
+    tr = sub.add_parser(
+        "train",
+        help="train a controller with multi-robot PPO",
+        description="Train a controller. Settings resolve as: --preset, then --config FILE, "
+        "then the flags below, then dotted KEY=VALUE overrides (e.g. ppo.kl_threshold=0.03).",
+    )
+    tr.add_argument("overrides", nargs="*", metavar="KEY=VALUE", help="dotted config overrides")
+    tr.add_argument("--task", help="ft, incline, exploration, vt or obstacles")
+    tr.add_argument("--method", help="metamorph, metamorph-star, fa, hn, modumorph or mlp")
+    tr.add_argument("--robots", help="training suite dir (default: the embedded suite)")
+    tr.add_argument("--steps", type=int, help="total environment steps")
+    tr.add_argument("--out", help="run directory")
+    tr.add_argument("--seed", type=int)
+    tr.add_argument("--config", help="YAML config file")
+    tr.add_argument("--preset", default="cpu", help="paper, cpu (default) or smoke")
+    tr.add_argument("--single-robot", choices=["sr-fair", "sr-10m"], help="single-robot budget")
+    tr.add_argument("--resume", metavar="RUN_DIR", help="continue the run in RUN_DIR")
+    tr.add_argument("--force", action="store_true", help="overwrite a run in --out")
+    tr.add_argument("--deterministic", action="store_true", help="one worker, exact resume")
+    tr.add_argument("--no-eval", action="store_true", help="skip the zero-shot evaluation")
+    tr.add_argument("--no-progress", action="store_true", help="no progress bar")
+    tr.set_defaults(handler=_train)
 
     bench = sub.add_parser("bench", help="throughput benchmarks (pass --help after the name)")
     bench.add_argument("what", choices=["env", "model"], help="which benchmark")

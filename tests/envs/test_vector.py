@@ -62,8 +62,12 @@ class DummyEnv(gym.Env):
         action_mask = np.zeros((S, 2), np.int8)
         action_mask[1:limbs] = 1
         context = np.full((S, 35), self.robot_id / 10, np.float32) * limb_mask[:, None]
-        return {"proprioceptive": proprio, "context": context, "limb_mask": limb_mask,
-                "action_mask": action_mask}
+        return {
+            "proprioceptive": proprio,
+            "context": context,
+            "limb_mask": limb_mask,
+            "action_mask": action_mask,
+        }
 
     def reset(self, *, seed=None, options=None):
         super().reset(seed=seed)
@@ -83,16 +87,17 @@ class DummyEnv(gym.Env):
         end = self.t >= episode_length(self.robot_id)
         terminated = end and self.robot_id % 2 == 0
         truncated = end and self.robot_id % 2 == 1
-        info = {"robot_id": self.robot_id, "robot": f"dummy-{self.robot_id}",
-                "x_pos": 0.25 * self.t}
+        info = {
+            "robot_id": self.robot_id,
+            "robot": f"dummy-{self.robot_id}",
+            "x_pos": 0.25 * self.t,
+        }
         if end:
             info["unstable"] = self.robot_id == 2
         return self._obs(), reward, terminated, truncated, info
 
 
-def make_dummy(
-    robot_id: int, crash_robot: int | None = None, hard: bool | str = False
-) -> DummyEnv:
+def make_dummy(robot_id: int, crash_robot: int | None = None, hard: bool | str = False) -> DummyEnv:
     return DummyEnv(robot_id, crash_robot, hard)
 
 
@@ -122,11 +127,16 @@ def alarm():
 
 
 def test_shapes_and_dtypes_of_everything_returned():
-    envs = MultiRobotVectorEnv(make_dummy, num_robots=4, num_envs=3, sampler="uniform",
-                               in_process=True)
+    envs = MultiRobotVectorEnv(
+        make_dummy, num_robots=4, num_envs=3, sampler="uniform", in_process=True
+    )
     obs, info = envs.reset(seed=0)
-    want = {"proprioceptive": ((3, S, 52), np.float32), "context": ((3, S, 35), np.float32),
-            "limb_mask": ((3, S), np.int8), "action_mask": ((3, S, 2), np.int8)}
+    want = {
+        "proprioceptive": ((3, S, 52), np.float32),
+        "context": ((3, S, 35), np.float32),
+        "limb_mask": ((3, S), np.int8),
+        "action_mask": ((3, S, 2), np.int8),
+    }
     assert {k: (v.shape, v.dtype) for k, v in obs.items()} == want
     assert info["robot_id"].dtype == np.int64 and info["robot_id"].shape == (3,)
     assert envs.observation_space["proprioceptive"].shape == (3, S, 52)
@@ -162,8 +172,9 @@ def test_shapes_and_dtypes_of_everything_returned():
 
 def test_same_step_autoreset_final_obs_episode_stats_and_sampled_robots():
     num_envs, num_robots = 3, 4
-    envs = MultiRobotVectorEnv(make_dummy, num_robots, num_envs,
-                               sampler=UniformSampler(num_robots, rng=5), in_process=True)
+    envs = MultiRobotVectorEnv(
+        make_dummy, num_robots, num_envs, sampler=UniformSampler(num_robots, rng=5), in_process=True
+    )
     replica = UniformSampler(num_robots, rng=5)  # draws the same robots in the same order
     obs, info = envs.reset()
     robots = replica.sample(num_envs)
@@ -249,9 +260,18 @@ def _trace(envs: MultiRobotVectorEnv, steps: int) -> list[np.ndarray]:
     out = [*obs.values(), info["robot_id"]]
     for _ in range(steps):
         obs, reward, terminated, truncated, info = envs.step(
-            rng.uniform(-1, 1, (envs.num_envs, S, 2)))
-        out += [*obs.values(), reward, terminated, truncated, info["robot_id"],
-                *info["final_obs"].values(), info["episode"]["r"], info["episode"]["l"]]
+            rng.uniform(-1, 1, (envs.num_envs, S, 2))
+        )
+        out += [
+            *obs.values(),
+            reward,
+            terminated,
+            truncated,
+            info["robot_id"],
+            *info["final_obs"].values(),
+            info["episode"]["r"],
+            info["episode"]["l"],
+        ]
     return out
 
 
@@ -301,8 +321,9 @@ def test_garbage_collection_stops_the_workers(alarm):
 )
 def test_a_crashing_env_raises_a_one_line_error_and_stops_the_workers(alarm, hard, timeout):
     factory = functools.partial(make_dummy, crash_robot=2, hard=hard)
-    envs = MultiRobotVectorEnv(factory, 3, 4, sampler="uniform", num_workers=2,
-                               step_timeout_s=timeout)
+    envs = MultiRobotVectorEnv(
+        factory, 3, 4, sampler="uniform", num_workers=2, step_timeout_s=timeout
+    )
     procs = list(envs._procs)
     envs.reset(seed=0, options={"robot_ids": [0, 1, 2, 0]})
     start = time.monotonic()
@@ -324,15 +345,17 @@ def test_a_crashing_env_raises_a_one_line_error_and_stops_the_workers(alarm, har
 
 
 def test_in_process_failure_and_unpicklable_factory():
-    envs = MultiRobotVectorEnv(functools.partial(make_dummy, crash_robot=1), 2, 2,
-                               in_process=True)
+    envs = MultiRobotVectorEnv(functools.partial(make_dummy, crash_robot=1), 2, 2, in_process=True)
     envs.reset(options={"robot_ids": [0, 1]})
     envs.step(np.zeros((2, S, 2)))
     with pytest.raises(ModumorphError, match=r"env 1 \(robot 1\) failed in step"):
         envs.step(np.zeros((2, S, 2)))
     envs = MultiRobotVectorEnv(make_broken, 2, 2, in_process=True)
-    with pytest.raises(ModumorphError, match=r"env 1 \(robot 1\) failed in make_env: "
-                       r"FileNotFoundError: robot-1.xml: no such file"):
+    with pytest.raises(
+        ModumorphError,
+        match=r"env 1 \(robot 1\) failed in make_env: "
+        r"FileNotFoundError: robot-1.xml: no such file",
+    ):
         envs.reset(options={"robot_ids": [0, 1]})
     with pytest.raises(ConfigError, match="unknown option"):
         MultiRobotVectorEnv(make_dummy, 2, 2, in_process=True, copy_obz=False)
@@ -368,7 +391,8 @@ def test_real_unimal_env_in_workers(alarm):
     rng = np.random.default_rng(0)
     for _ in range(20):
         obs, reward, terminated, truncated, info = envs.step(
-            rng.uniform(-1, 1, envs.action_space.shape))
+            rng.uniform(-1, 1, envs.action_space.shape)
+        )
         assert np.isfinite(reward).all()
         assert np.isfinite(obs["proprioceptive"]).all()
         # rows of a robot's padded tokens stay zero

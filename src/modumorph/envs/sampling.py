@@ -151,9 +151,7 @@ class BalancedSamplerOptions:
         if self.warmup_iters < 0:
             raise ConfigError(f"warmup_iters: expected an integer >= 0, got {self.warmup_iters}")
         if self.init_episodes < 1:
-            raise ConfigError(
-                f"init_episodes: expected an integer >= 1, got {self.init_episodes}"
-            )
+            raise ConfigError(f"init_episodes: expected an integer >= 1, got {self.init_episodes}")
 
 
 class BalancedSampler:

@@ -220,7 +220,9 @@ class _EnvPool:
         spec = _obs_spec(env.observation_space)
         if spec != self.obs_spec:
             raise _EnvFailure(
-                slot, robot, "make_env",
+                slot,
+                robot,
+                "make_env",
                 f"observation space {spec} differs from robot 0's {self.obs_spec}",
             )
         self._evict()
@@ -288,7 +290,9 @@ class _EnvSlots:
                 obs, info = env.reset(seed=seed)
                 reported = info.get("robot_id", robot)
                 if int(reported) != robot:
-                    raise ValueError(f"make_env({robot}) built an env reporting robot_id {reported}")
+                    raise ValueError(
+                        f"make_env({robot}) built an env reporting robot_id {reported}"
+                    )
                 for key, buf in self.obs.items():
                     buf[slot] = obs[key]
             except Exception as exc:
@@ -450,7 +454,10 @@ class MultiRobotVectorEnv(VectorEnv):
         if unknown:
             raise ConfigError(f"vector env: unknown option(s) {', '.join(sorted(unknown))}")
         self.options = VectorEnvOptions(
-            num_workers=num_workers, seed=seed, context=context, in_process=in_process,
+            num_workers=num_workers,
+            seed=seed,
+            context=context,
+            in_process=in_process,
             **options,
         )
         if num_envs < 1:
@@ -497,7 +504,11 @@ class MultiRobotVectorEnv(VectorEnv):
             specs.append((f"obs/{key}", (n, *shape), dtype))
             specs.append((f"final/{key}", (n, *shape), dtype))
         specs += [
-            ("action", (n, *self.single_action_space.shape), np.dtype(self.single_action_space.dtype)),
+            (
+                "action",
+                (n, *self.single_action_space.shape),
+                np.dtype(self.single_action_space.dtype),
+            ),
             ("reward", (n,), np.dtype(np.float32)),
             ("terminated", (n,), np.dtype(np.bool_)),
             ("truncated", (n,), np.dtype(np.bool_)),
@@ -506,8 +517,12 @@ class MultiRobotVectorEnv(VectorEnv):
 
         workers = self.options.num_workers
         if workers is None:
-            workers = min(n, len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity")
-                          else (os.cpu_count() or 1))
+            workers = min(
+                n,
+                len(os.sched_getaffinity(0))
+                if hasattr(os, "sched_getaffinity")
+                else (os.cpu_count() or 1),
+            )
         workers = 0 if self.options.in_process else min(int(workers), n)
         self.num_workers = workers
         self._robot_ids = np.zeros(n, dtype=np.int64)
@@ -549,8 +564,16 @@ class MultiRobotVectorEnv(VectorEnv):
             proc = ctx.Process(
                 target=_worker_main,
                 name=f"modumorph-vecenv-{index}",
-                args=(index, child_conn, self._make_env, slots.tolist(), self._layout, shared,
-                      self._obs_spec, self.options.max_cached_envs),
+                args=(
+                    index,
+                    child_conn,
+                    self._make_env,
+                    slots.tolist(),
+                    self._layout,
+                    shared,
+                    self._obs_spec,
+                    self.options.max_cached_envs,
+                ),
                 daemon=True,
             )
             proc.start()
@@ -602,8 +625,9 @@ class MultiRobotVectorEnv(VectorEnv):
             deadline = time.monotonic() + timeout
             while pending:
                 left = max(0.0, deadline - time.monotonic())
-                ready = wait([*pending, *(s for s, i in sentinels.items() if i not in results)],
-                             left)
+                ready = wait(
+                    [*pending, *(s for s, i in sentinels.items() if i not in results)], left
+                )
                 if not ready:
                     names = ", ".join(self._describe_worker(i) for i in pending.values())
                     self._fail(f"{names} did not answer {phase} within {timeout} s")
@@ -620,15 +644,15 @@ class MultiRobotVectorEnv(VectorEnv):
             self._fail(errors[0])
         return results
 
-    def _receive(
-        self, index: int, phase: str, results: dict[int, Any], errors: list[str]
-    ) -> None:
+    def _receive(self, index: int, phase: str, results: dict[int, Any], errors: list[str]) -> None:
         try:
             status, payload = self._conns[index].recv()
         except (EOFError, OSError):
             self._procs[index].join(timeout=1.0)
-            errors.append(f"{self._describe_worker(index)} died during {phase} "
-                          f"(exit code {self._procs[index].exitcode})")
+            errors.append(
+                f"{self._describe_worker(index)} died during {phase} "
+                f"(exit code {self._procs[index].exitcode})"
+            )
             return
         if status == "error":
             errors.append(payload)
@@ -646,8 +670,10 @@ class MultiRobotVectorEnv(VectorEnv):
     def _draw(self, n: int) -> np.ndarray:
         robots = np.asarray(self.sampler.sample(n), dtype=np.int64)
         if robots.shape != (n,) or (n and (robots.min() < 0 or robots.max() >= self.num_robots)):
-            self._fail(f"sampler.sample({n}) returned {robots.tolist()}, expected {n} ids in "
-                       f"[0, {self.num_robots})")
+            self._fail(
+                f"sampler.sample({n}) returned {robots.tolist()}, expected {n} ids in "
+                f"[0, {self.num_robots})"
+            )
         return robots
 
     def _episode_seed(self, env_index: int) -> int:
@@ -657,8 +683,10 @@ class MultiRobotVectorEnv(VectorEnv):
 
     def _reset_envs(self, env_indices: np.ndarray, robots: np.ndarray) -> None:
         """Start new episodes of ``robots`` in ``env_indices`` (in the workers) and wait."""
-        items = [(int(i), int(r), self._episode_seed(int(i)))
-                 for i, r in zip(env_indices, robots, strict=True)]
+        items = [
+            (int(i), int(r), self._episode_seed(int(i)))
+            for i, r in zip(env_indices, robots, strict=True)
+        ]
         self._robot_ids[env_indices] = robots
         self._ep_return[env_indices] = 0.0
         self._ep_length[env_indices] = 0
@@ -703,7 +731,11 @@ class MultiRobotVectorEnv(VectorEnv):
             robots = self._draw(self.num_envs)
         else:
             robots = np.asarray(robots, dtype=np.int64).reshape(-1)
-            if robots.shape != (self.num_envs,) or robots.min() < 0 or robots.max() >= self.num_robots:
+            if (
+                robots.shape != (self.num_envs,)
+                or robots.min() < 0
+                or robots.max() >= self.num_robots
+            ):
                 raise ConfigError(
                     f"reset options robot_ids: expected {self.num_envs} ids in "
                     f"[0, {self.num_robots}), got {robots.tolist()}"
@@ -814,8 +846,9 @@ class MultiRobotVectorEnv(VectorEnv):
             return self.envs_built
         for index in range(self.num_workers):
             self._send(index, ("preload", (robots, copies)))
-        self._note_built(self._gather(range(self.num_workers), "preload",
-                                      self.options.start_timeout_s))
+        self._note_built(
+            self._gather(range(self.num_workers), "preload", self.options.start_timeout_s)
+        )
         return self.envs_built
 
     def _note_built(self, built: dict[int, int]) -> None:

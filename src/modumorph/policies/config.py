@@ -97,8 +97,16 @@ class PolicyConfig:
 
         if self.architecture not in ("transformer", "mlp"):
             fail(f"architecture must be 'transformer' or 'mlp', got {self.architecture!r}")
-        for name in ("num_tokens", "obs_dim", "context_dim", "slots_per_token", "d_model",
-                     "num_layers", "num_heads", "ff_dim"):
+        for name in (
+            "num_tokens",
+            "obs_dim",
+            "context_dim",
+            "slots_per_token",
+            "d_model",
+            "num_layers",
+            "num_heads",
+            "ff_dim",
+        ):
             if getattr(self, name) < 1:
                 fail(f"{name} must be >= 1, got {getattr(self, name)}")
         if self.d_model % self.num_heads:
@@ -111,11 +119,14 @@ class PolicyConfig:
             dims = getattr(self, name)
             if not isinstance(dims, tuple) or any(int(v) < 1 for v in dims):
                 fail(f"{name} must be a tuple of positive ints, got {dims!r}")
-        if self.fixed_attention and (not self.fa_context_dims
-                                     or self.fa_context_dims[-1] != self.d_model):
-            fail(f"fixed attention needs fa_context_dims ending in d_model={self.d_model} "
-                 f"(the context embedding is projected to query and key), got "
-                 f"{self.fa_context_dims}")
+        if self.fixed_attention and (
+            not self.fa_context_dims or self.fa_context_dims[-1] != self.d_model
+        ):
+            fail(
+                f"fixed attention needs fa_context_dims ending in d_model={self.d_model} "
+                f"(the context embedding is projected to query and key), got "
+                f"{self.fa_context_dims}"
+            )
         if self.hypernet and not self.hn_context_dims:
             fail("hypernetwork needs at least one hn_context_dims entry")
         if self.hypernet_embed and self.node_wise_embed:
@@ -124,8 +135,9 @@ class PolicyConfig:
             fail("hypernet_decoder and node_wise_decoder both replace the decoder; pick one")
         if self.node_wise and self.num_robots < 1:
             fail("node-wise parameters need num_robots >= 1 (one parameter set per robot index)")
-        if self.architecture == "mlp" and (self.fixed_attention or self.hypernet
-                                           or self.node_wise or self.pos_embedding):
+        if self.architecture == "mlp" and (
+            self.fixed_attention or self.hypernet or self.node_wise or self.pos_embedding
+        ):
             fail("the MLP baseline takes no fixed attention, hypernetwork, node-wise or PE option")
         if self.architecture == "mlp" and not self.mlp_hidden_dims:
             fail("the MLP baseline needs at least one hidden layer")

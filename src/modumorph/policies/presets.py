@@ -19,8 +19,13 @@ METHODS = ("metamorph", "metamorph-star", "fa", "hn", "modumorph", "mlp")
 TASKS = ("ft", "incline", "exploration", "vt", "obstacles")
 SIZES = ("paper", "small")
 
-_METHOD_ALIASES = {"metamorph*": "metamorph-star", "metamorph_star": "metamorph-star",
-                   "metamorphstar": "metamorph-star", "fa+hn": "modumorph", "fa-hn": "modumorph"}
+_METHOD_ALIASES = {
+    "metamorph*": "metamorph-star",
+    "metamorph_star": "metamorph-star",
+    "metamorphstar": "metamorph-star",
+    "fa+hn": "modumorph",
+    "fa-hn": "modumorph",
+}
 _TASK_ALIASES = {"csr": "vt", "obstacle": "obstacles", "flat": "ft"}
 
 _METHOD_FLAGS: dict[str, dict[str, Any]] = {
@@ -36,7 +41,9 @@ _METHOD_FLAGS: dict[str, dict[str, Any]] = {
 
 # Task-dependent sizes (reference facts 1.6): height-map MLP 1410-64-64 and decoder hidden dims.
 _TASK_FIELDS: dict[str, dict[str, Any]] = {
-    "ft": {}, "incline": {}, "exploration": {},
+    "ft": {},
+    "incline": {},
+    "exploration": {},
     "vt": {"height_map": HeightMapConfig(), "decoder_dims": (64,)},
     "obstacles": {"height_map": HeightMapConfig(), "decoder_dims": (64, 64)},
 }
@@ -44,28 +51,38 @@ _TASK_FIELDS: dict[str, dict[str, Any]] = {
 _SIZE_FIELDS: dict[str, dict[str, Any]] = {
     "paper": {},
     # Small enough for CPU smoke runs and tests; keeps the task-dependent decoder/height-map dims.
-    "small": {"d_model": 64, "num_layers": 3, "num_heads": 2, "ff_dim": 256,
-              "fa_context_dims": (64, 64, 64), "hn_context_dims": (64, 64),
-              "mlp_hidden_dims": (64, 64, 64)},
+    "small": {
+        "d_model": 64,
+        "num_layers": 3,
+        "num_heads": 2,
+        "ff_dim": 256,
+        "fa_context_dims": (64, 64, 64),
+        "hn_context_dims": (64, 64),
+        "mlp_hidden_dims": (64, 64, 64),
+    },
 }
 
 # Paper table "ES" (Appendix B): optimal KL early-stopping thresholds per method and task.
 # MetaMorph keeps the reference default KL_TARGET_COEF 20 -> 0.2 everywhere; the MLP baseline
 # is not in the table and gets the same reference default.
 _KL_TABLE: dict[str, dict[str, float]] = {
-    "metamorph-star": {"ft": 0.05, "incline": 0.03, "exploration": 0.03, "vt": 0.03,
-                       "obstacles": 0.03},
+    "metamorph-star": {
+        "ft": 0.05,
+        "incline": 0.03,
+        "exploration": 0.03,
+        "vt": 0.03,
+        "obstacles": 0.03,
+    },
     "fa": {"ft": 0.05, "incline": 0.05, "exploration": 0.03, "vt": 0.03, "obstacles": 0.03},
     "hn": {"ft": 0.05, "incline": 0.05, "exploration": 0.03, "vt": 0.03, "obstacles": 0.03},
-    "modumorph": {"ft": 0.05, "incline": 0.05, "exploration": 0.03, "vt": 0.03,
-                  "obstacles": 0.03},
+    "modumorph": {"ft": 0.05, "incline": 0.05, "exploration": 0.03, "vt": 0.03, "obstacles": 0.03},
     "metamorph": dict.fromkeys(TASKS, 0.2),
     "mlp": dict.fromkeys(TASKS, 0.2),
 }
 
 
 def _closest(name: str, valid: tuple[str, ...] | list[str], what: str) -> ConfigError:
-    match = difflib.get_close_matches(name, list(valid), n=1, cutoff=0.0)
+    match = difflib.get_close_matches(name.strip().lower(), list(valid), n=1, cutoff=0.0)
     hint = f"; did you mean {match[0]!r}?" if match else ""
     return ConfigError(f"unknown {what} {name!r}{hint} (valid: {', '.join(valid)})")
 
@@ -95,8 +112,14 @@ def kl_threshold(method: str, task: str | None = None) -> float:
     return _KL_TABLE[resolve_method(method)][resolve_task(task)]
 
 
-def make_config(method: str, task: str | None = None, *, size: str = "paper",
-                num_tokens: int = 12, **overrides: Any) -> PolicyConfig:
+def make_config(
+    method: str,
+    task: str | None = None,
+    *,
+    size: str = "paper",
+    num_tokens: int = 12,
+    **overrides: Any,
+) -> PolicyConfig:
     """Configuration of ``method`` on ``task`` at ``size``, then ``overrides`` field by field.
 
     ``height_map`` may be overridden with ``True`` (default 1410-64-64 branch), ``False``/``None``
@@ -110,8 +133,11 @@ def make_config(method: str, task: str | None = None, *, size: str = "paper",
     for key in overrides:
         if key not in valid:
             raise _closest(key, valid, "policy config field")
-    values: dict[str, Any] = {"method": name, "num_tokens": num_tokens,
-                              "kl_threshold": kl_threshold(name, task_name)}
+    values: dict[str, Any] = {
+        "method": name,
+        "num_tokens": num_tokens,
+        "kl_threshold": kl_threshold(name, task_name),
+    }
     for part in (_SIZE_FIELDS[size], _TASK_FIELDS[task_name], _METHOD_FLAGS[name], overrides):
         values.update(part)
     hm = values.get("height_map")
@@ -125,8 +151,14 @@ def make_config(method: str, task: str | None = None, *, size: str = "paper",
     return PolicyConfig(**values)
 
 
-def make_policy(method: str, task: str | None = None, *, size: str = "paper",
-                num_tokens: int = 12, **overrides: Any):
+def make_policy(
+    method: str,
+    task: str | None = None,
+    *,
+    size: str = "paper",
+    num_tokens: int = 12,
+    **overrides: Any,
+):
     """Build the :class:`~modumorph.policies.actor_critic.ActorCritic` of a preset."""
     from .actor_critic import ActorCritic
 

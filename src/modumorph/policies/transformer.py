@@ -47,8 +47,8 @@ class EncoderLayer(nn.Module):
 
     def _proj(self, x: Tensor, part: int) -> Tensor:
         d = self.d_model
-        w = self.in_proj_weight[part * d:(part + 1) * d]
-        b = self.in_proj_bias[part * d:(part + 1) * d]
+        w = self.in_proj_weight[part * d : (part + 1) * d]
+        b = self.in_proj_bias[part * d : (part + 1) * d]
         return self._split_heads(F.linear(x, w, b))
 
     def fixed_attention_weights(self, context_embedding: Tensor, limb_mask: Tensor) -> Tensor:
@@ -61,21 +61,29 @@ class EncoderLayer(nn.Module):
         scores = scores.masked_fill(~limb_mask[:, None, None, :], float("-inf"))
         return torch.softmax(scores.float(), dim=-1)
 
-    def forward(self, x: Tensor, limb_mask: Tensor, attention: Tensor | None = None,
-                record: list[Tensor] | None = None) -> Tensor:
+    def forward(
+        self,
+        x: Tensor,
+        limb_mask: Tensor,
+        attention: Tensor | None = None,
+        record: list[Tensor] | None = None,
+    ) -> Tensor:
         """``x`` (B, S, d); ``limb_mask`` (B, S) bool, True = real; ``attention`` (B, H, S, S)."""
         b, s, d = x.shape
         h = self.norm1(x)
         if attention is None:
             q, k, v = (self._proj(h, i) for i in range(3))
-            if record is None:
+            # PyTorch's fused CPU attention is good in fp32 but several times slower than the
+            # explicit form under bf16 autocast (12 tokens are too few for its tiling).
+            if record is None and not torch.is_autocast_enabled(x.device.type):
                 o = F.scaled_dot_product_attention(q, k, v, attn_mask=limb_mask[:, None, None, :])
             else:
                 scores = torch.matmul(q, k.transpose(-1, -2)) / math.sqrt(q.shape[-1])
                 scores = scores.masked_fill(~limb_mask[:, None, None, :], float("-inf"))
-                probs = torch.softmax(scores, dim=-1)
-                record.append(probs)
-                o = torch.matmul(probs, v)
+                probs = torch.softmax(scores.float(), dim=-1)
+                if record is not None:
+                    record.append(probs)
+                o = torch.matmul(probs.to(v.dtype), v)
         else:
             v = self._proj(h, 2)
             if record is not None:
@@ -89,14 +97,25 @@ class Encoder(nn.Module):
     """``num_layers`` pre-LN layers that all start from the *same* weights (reference deep-copies
     one initialised layer, like ``nn.TransformerEncoder``); no final LayerNorm."""
 
-    def __init__(self, d_model: int, num_layers: int, num_heads: int, ff_dim: int,
-                 fixed_attention: bool = False):
+    def __init__(
+        self,
+        d_model: int,
+        num_layers: int,
+        num_heads: int,
+        ff_dim: int,
+        fixed_attention: bool = False,
+    ):
         super().__init__()
         layer = EncoderLayer(d_model, num_heads, ff_dim, fixed_attention)
         self.layers = nn.ModuleList(copy.deepcopy(layer) for _ in range(num_layers))
 
-    def forward(self, x: Tensor, limb_mask: Tensor, attention: list[Tensor] | None = None,
-                record: list[Tensor] | None = None) -> Tensor:
+    def forward(
+        self,
+        x: Tensor,
+        limb_mask: Tensor,
+        attention: list[Tensor] | None = None,
+        record: list[Tensor] | None = None,
+    ) -> Tensor:
         for i, layer in enumerate(self.layers):
             x = layer(x, limb_mask, None if attention is None else attention[i], record)
         return x

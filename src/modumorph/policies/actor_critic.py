@@ -1,0 +1,191 @@
+"""Actor-critic: two separate networks (no shared weights) and a fixed-std Gaussian.
+
+Observations are the dict of ``docs/contracts.md`` with a leading batch axis, as torch tensors:
+``proprioceptive`` (B, S, 52), ``context`` (B, S, 35), ``limb_mask`` (B, S) and ``action_mask``
+(B, S, 2) as *presence* masks (1 = real; int8, bool or float), ``height_map`` (B, 1410) for vt
+and obstacles. ``robot_ids`` (B,) (the env's ``info['robot_id']``) lets per-robot work be shared
+by every sample of a robot and reused across rollout steps; without it robots are told apart by
+their context rows.
+
+Log-probabilities and entropies are summed over the real action slots only; the value is the
+mean of the critic's per-limb outputs over real limbs (facts 2.4).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import torch
+from torch import Tensor, nn
+
+from modumorph.errors import ModumorphError
+
+from .config import PolicyConfig
+from .controller import TokenController
+from .grouping import RobotGroups
+from .mlp import MLPController
+
+Obs = dict[str, Tensor]
+_LOG_SQRT_2PI = 0.5 * math.log(2 * math.pi)
+
+
+@dataclass
+class PolicyInput:
+    """An observation batch checked, converted and grouped by robot once for both networks."""
+
+    proprio: Tensor  # (B, S, 52) float
+    limb_mask: Tensor  # (B, S) bool, True = real
+    action_mask: Tensor  # (B, S, 2) bool, True = real slot
+    height_map: Tensor | None
+    groups: RobotGroups | None
+
+
+class ActorCritic(nn.Module):
+    """``act``/``forward`` for rollouts, ``evaluate_actions`` for the PPO update."""
+
+    def __init__(self, cfg: PolicyConfig):
+        super().__init__()
+        self.cfg = cfg
+        net = TokenController if cfg.architecture == "transformer" else MLPController
+        self.actor = net(cfg, cfg.slots_per_token)
+        self.critic = net(cfg, 1)
+        log_std = torch.full((cfg.num_tokens, cfg.slots_per_token), math.log(cfg.action_std))
+        self.log_std = nn.Parameter(log_std, requires_grad=cfg.learn_std)
+
+    # -- inputs ---------------------------------------------------------------------------------
+    def prepare(
+        self, obs: Obs, robot_ids: Tensor | None = None, cache: bool | None = None
+    ) -> PolicyInput:
+        """Check shapes, convert masks to bool and group the batch by robot.
+
+        ``cache`` overrides ``cfg.per_robot_cache`` (False gives the plain per-sample path).
+        """
+        cfg = self.cfg
+        for key in ("proprioceptive", "limb_mask", "action_mask"):
+            if key not in obs:
+                raise ModumorphError(f"observation: missing key {key!r}")
+        proprio = obs["proprioceptive"]
+        if proprio.dim() != 3 or proprio.shape[1:] != (cfg.num_tokens, cfg.obs_dim):
+            raise ModumorphError(
+                f"observation 'proprioceptive': expected (B, {cfg.num_tokens}, "
+                f"{cfg.obs_dim}), got {tuple(proprio.shape)}"
+            )
+        b = proprio.shape[0]
+        limb_mask = obs["limb_mask"] != 0
+        action_mask = obs["action_mask"] != 0
+        if limb_mask.shape != (b, cfg.num_tokens):
+            raise ModumorphError(
+                f"observation 'limb_mask': expected ({b}, {cfg.num_tokens}), "
+                f"got {tuple(limb_mask.shape)}"
+            )
+        if action_mask.shape != (b, cfg.num_tokens, cfg.slots_per_token):
+            raise ModumorphError(
+                f"observation 'action_mask': expected ({b}, {cfg.num_tokens}, "
+                f"{cfg.slots_per_token}), got {tuple(action_mask.shape)}"
+            )
+        if not bool(limb_mask.any(1).all()):
+            raise ModumorphError("observation 'limb_mask': every sample needs a real limb")
+        height_map = None
+        if cfg.height_map is not None:
+            if "height_map" not in obs:
+                raise ModumorphError(
+                    f"observation: {cfg.method} with a height-map encoder "
+                    "needs obs['height_map'] (B, 1410)"
+                )
+            height_map = obs["height_map"].float()
+        groups = None
+        if cfg.architecture == "transformer" and cfg.per_robot:
+            context = None
+            if cfg.needs_context:
+                if "context" not in obs:
+                    raise ModumorphError(f"observation: {cfg.method} needs obs['context']")
+                context = obs["context"].float()
+                if context.shape != (b, cfg.num_tokens, cfg.context_dim):
+                    raise ModumorphError(
+                        f"observation 'context': expected ({b}, "
+                        f"{cfg.num_tokens}, {cfg.context_dim}), got "
+                        f"{tuple(context.shape)}"
+                    )
+            if robot_ids is not None:
+                robot_ids = torch.as_tensor(robot_ids, device=proprio.device).long().reshape(b)
+            use_cache = cfg.per_robot_cache if cache is None else cache
+            if robot_ids is None and context is None:
+                raise ModumorphError(f"{cfg.method}: node-wise parameters need robot_ids")
+            groups = RobotGroups.build(limb_mask, context, robot_ids, use_cache)
+        return PolicyInput(proprio.float(), limb_mask, action_mask, height_map, groups)
+
+    # -- network outputs ------------------------------------------------------------------------
+    def action_mean(self, inp: PolicyInput, record: list[Tensor] | None = None) -> Tensor:
+        """Actor means (B, S, 2), fp32."""
+        return self.actor(inp.proprio, inp.limb_mask, inp.groups, inp.height_map, record).float()
+
+    def value_of(self, inp: PolicyInput) -> Tensor:
+        """Mean over real limbs of the critic's per-limb values, (B,)."""
+        v = self.critic(inp.proprio, inp.limb_mask, inp.groups, inp.height_map)[..., 0].float()
+        m = inp.limb_mask.float()
+        return (v * m).sum(1) / m.sum(1)
+
+    def log_prob(self, mean: Tensor, actions: Tensor, action_mask: Tensor) -> Tensor:
+        """Gaussian log-density summed over real action slots, (B,)."""
+        log_std = self.log_std.float()
+        z = (actions.float() - mean) * torch.exp(-log_std)
+        lp = -0.5 * z * z - log_std - _LOG_SQRT_2PI
+        return torch.where(action_mask, lp, torch.zeros_like(lp)).sum((1, 2))
+
+    def entropy(self, action_mask: Tensor) -> Tensor:
+        """Entropy summed over real action slots, (B,)."""
+        ent = (0.5 + _LOG_SQRT_2PI + self.log_std.float()).expand(action_mask.shape)
+        return torch.where(action_mask, ent, torch.zeros_like(ent)).sum((1, 2))
+
+    # -- public API -----------------------------------------------------------------------------
+    def act(
+        self,
+        obs: Obs,
+        robot_ids: Tensor | None = None,
+        deterministic: bool = False,
+        cache: bool | None = None,
+    ) -> tuple[Tensor, Tensor, Tensor]:
+        """Sample (or take the mean of) the policy: action (B, S, 2) with masked slots zeroed,
+        its log-probability (B,) and the value (B,)."""
+        inp = self.prepare(obs, robot_ids, cache)
+        mean = self.action_mean(inp)
+        if deterministic:
+            action = mean
+        else:
+            action = mean + torch.exp(self.log_std.float()) * torch.randn_like(mean)
+        action = torch.where(inp.action_mask, action, torch.zeros_like(action))
+        return action, self.log_prob(mean, action, inp.action_mask), self.value_of(inp)
+
+    def forward(
+        self,
+        obs: Obs,
+        robot_ids: Tensor | None = None,
+        deterministic: bool = False,
+        cache: bool | None = None,
+    ) -> tuple[Tensor, Tensor, Tensor]:
+        return self.act(obs, robot_ids, deterministic, cache)
+
+    def evaluate_actions(
+        self, obs: Obs, actions: Tensor, robot_ids: Tensor | None = None, cache: bool | None = None
+    ) -> tuple[Tensor, Tensor, Tensor]:
+        """log-probability (B,), entropy (B,) and value (B,) of stored ``actions`` (B, S, 2)."""
+        inp = self.prepare(obs, robot_ids, cache)
+        mean = self.action_mean(inp)
+        return (
+            self.log_prob(mean, actions, inp.action_mask),
+            self.entropy(inp.action_mask),
+            self.value_of(inp),
+        )
+
+    def value(self, obs: Obs, robot_ids: Tensor | None = None, cache: bool | None = None) -> Tensor:
+        """The critic alone (e.g. to bootstrap a truncated episode), (B,)."""
+        return self.value_of(self.prepare(obs, robot_ids, cache))
+
+    def clear_cache(self) -> None:
+        """Drop stored per-robot results (they are also dropped on any parameter change)."""
+        for net in (self.actor, self.critic):
+            memo = getattr(net, "memo", None)
+            if memo is not None:
+                memo.clear()
+                net._params = None

@@ -1,0 +1,165 @@
+"""The per-limb transformer controller (MetaMorph base) with optional FA / HN / node-wise parts.
+
+One instance is one network of the actor-critic (the actor with 2 outputs per token, the critic
+with 1). Data flow per token (facts 2.3): embedding (shared Linear, HN-generated or node-wise)
+x sqrt(d) -> [+ learnt PE] -> [dropout] -> pre-LN encoder (standard or fixed attention) ->
+[concat tiled height-map features] -> decoder (shared MLP, HN-generated or node-wise).
+
+Under HN the shared embedding and decoder are *not* created (the reference creates them and
+leaves them unused), so parameter counts are lower by exactly their size.
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+from torch import Tensor, nn
+
+from modumorph.errors import ModumorphError
+
+from .config import PolicyConfig
+from .grouping import RobotGroups, gather_robots, grouped_linear
+from .modulation import ContextEncoder, HyperNetwork, Modulation, NodeWiseParams, RobotMemo
+from .transformer import Encoder, init_output_layer, make_mlp
+
+
+class TokenController(nn.Module):
+    """Transformer over limb tokens mapping (B, S, 52) to (B, S, out_dim)."""
+
+    def __init__(self, cfg: PolicyConfig, out_dim: int):
+        super().__init__()
+        self.cfg = cfg
+        d = cfg.d_model
+        hm_dim = cfg.height_map.out_dim if cfg.height_map is not None else 0
+        self.decoder_dims = [d + hm_dim, *cfg.decoder_dims, out_dim]
+        self.embed: nn.Linear | None = None
+        if not (cfg.hypernet_embed or cfg.node_wise_embed):
+            self.embed = nn.Linear(cfg.obs_dim, d)
+            nn.init.uniform_(self.embed.weight, -cfg.embed_init, cfg.embed_init)
+        self.pos = nn.Parameter(torch.randn(cfg.num_tokens, d)) if cfg.pos_embedding else None
+        self.dropout = nn.Dropout(cfg.embed_dropout) if cfg.embed_dropout > 0 else None
+        self.encoder = Encoder(d, cfg.num_layers, cfg.num_heads, cfg.ff_dim, cfg.fixed_attention)
+        self.height_map = None
+        if cfg.height_map is not None:
+            self.height_map = make_mlp(
+                [cfg.height_map.input_dim, *cfg.height_map.hidden_dims], final_relu=True
+            )
+        self.decoder: nn.Sequential | None = None
+        if not (cfg.hypernet_decoder or cfg.node_wise_decoder):
+            self.decoder = make_mlp(self.decoder_dims, final_relu=False)
+            init_output_layer(self.decoder[-1], cfg.decoder_init)
+        self.fa_context = (
+            ContextEncoder(cfg.context_dim, cfg.fa_context_dims, cfg.embed_init)
+            if cfg.fixed_attention
+            else None
+        )
+        self.hypernet = HyperNetwork(cfg, self.decoder_dims) if cfg.hypernet else None
+        self.node_wise = NodeWiseParams(cfg, self.decoder_dims) if cfg.node_wise else None
+        self.memo = RobotMemo()
+        self._params: tuple[nn.Parameter, ...] | None = None
+
+    # -- per-robot part -------------------------------------------------------------------------
+    def compute_modulation(self, groups: RobotGroups) -> Modulation:
+        """FA attention, HN- or node-wise parameters for the U robots of ``groups``."""
+        mod = Modulation()
+        if self.fa_context is not None:
+            emb = self.fa_context(groups.context)
+            mod.attention = [
+                layer.fixed_attention_weights(emb, groups.limb_mask)
+                for layer in self.encoder.layers
+            ]
+        if self.hypernet is not None:
+            mod.embed, mod.decoder = self.hypernet(groups.context)
+        if self.node_wise is not None:
+            ids = groups.robot_ids
+            if ids is None:
+                raise ModumorphError(
+                    "node-wise parameters need robot_ids (the env info 'robot_id' of every sample)"
+                )
+            if int(ids.min()) < 0 or int(ids.max()) >= self.cfg.num_robots:
+                raise ModumorphError(
+                    f"robot_ids must be in [0, {self.cfg.num_robots}) for "
+                    f"node-wise parameters, got {ids.min()}..{ids.max()}"
+                )
+            embed, decoder = self.node_wise(ids)
+            mod.embed = embed if embed is not None else mod.embed
+            mod.decoder = decoder if decoder is not None else mod.decoder
+        return mod
+
+    def _signature(self, device: torch.device) -> object:
+        """Changes whenever any parameter is updated in place (optimizer step, load_state_dict)
+        or moved; ``_version`` is PyTorch's in-place counter."""
+        if self._params is None:
+            self._params = tuple(self.parameters())
+        params = tuple((p.data_ptr(), p._version) for p in self._params)
+        dt = (
+            torch.get_autocast_dtype(device.type)
+            if torch.is_autocast_enabled(device.type)
+            else None
+        )
+        return params, dt
+
+    def modulation(self, groups: RobotGroups) -> tuple[Modulation, RobotGroups]:
+        """Per-robot modulation and the grouping that indexes it: from the cross-call memo when
+        that is safe (no grad, ids known, cache on), else computed for the batch's robots."""
+        if (
+            self.cfg.per_robot_cache
+            and not groups.identity
+            and groups.robot_ids is not None
+            and not torch.is_grad_enabled()
+        ):
+            sig = self._signature(groups.limb_mask.device)
+            return self.memo.fetch(sig, groups, self.compute_modulation)
+        return self.compute_modulation(groups), groups
+
+    # -- forward --------------------------------------------------------------------------------
+    def forward(
+        self,
+        proprio: Tensor,
+        limb_mask: Tensor,
+        groups: RobotGroups | None = None,
+        height_map: Tensor | None = None,
+        record: list[Tensor] | None = None,
+    ) -> Tensor:
+        """``proprio`` (B, S, 52), ``limb_mask`` (B, S) bool -> (B, S, out_dim)."""
+        cfg = self.cfg
+        mod = None
+        if cfg.per_robot:
+            if groups is None:
+                raise ModumorphError(
+                    f"{cfg.method}: this controller needs robot groups (context and/or robot_ids)"
+                )
+            mod, groups = self.modulation(groups)
+        if self.embed is not None:
+            x = self.embed(proprio)
+        else:
+            assert mod is not None and mod.embed is not None
+            x = grouped_linear(proprio, mod.embed[0], mod.embed[1], groups)
+        if cfg.embed_scale:
+            x = x * math.sqrt(cfg.d_model)
+        if self.pos is not None:
+            x = x + self.pos
+        if self.dropout is not None:
+            x = self.dropout(x)
+        attention = None
+        if mod is not None and mod.attention is not None:
+            attention = [gather_robots(a, groups) for a in mod.attention]
+        x = self.encoder(x, limb_mask, attention, record)
+        if self.height_map is not None:
+            if height_map is None:
+                raise ModumorphError(
+                    f"{cfg.method}: obs['height_map'] (B, "
+                    f"{cfg.height_map.input_dim}) is required for this task"
+                )
+            hm = self.height_map(height_map)
+            x = torch.cat([x, hm.unsqueeze(1).expand(-1, x.shape[1], -1).to(x.dtype)], dim=-1)
+        if self.decoder is not None:
+            return self.decoder(x)
+        assert mod is not None and mod.decoder is not None
+        n = len(mod.decoder)
+        for j, (w, b) in enumerate(mod.decoder):
+            x = grouped_linear(x, w, b, groups)
+            if j < n - 1:
+                x = torch.relu(x)
+        return x

@@ -1,0 +1,134 @@
+"""``modumorph train``: resolve the config, open the run directory, train, then evaluate."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+
+from modumorph.config import load_yaml, parse_overrides
+from modumorph.errors import ModumorphError
+from modumorph.robots.morphology import load_morphology
+from modumorph.robots.suites import Suite, open_suite, resolve_suite
+from modumorph.training.config import TrainConfig, resolve_train_config
+from modumorph.training.run_dir import RunDir
+
+# Single-robot budgets of the paper: SR-fair = the per-robot share of the multi-robot budget
+# (100M steps over 100 robots), SR-10M = 10M steps, trained until convergence.
+SINGLE_ROBOT_STEPS = {"sr-fair": 1_000_000, "sr-10m": 10_000_000}
+
+
+def _flag_layer(args) -> dict:
+    layer = {}
+    for flag, key in (("task", "task"), ("method", "method"), ("robots", "robots"),
+                      ("steps", "total_steps"), ("seed", "seed")):  # fmt: skip
+        value = getattr(args, flag)
+        if value is not None:
+            layer[key] = value
+    if args.deterministic:
+        layer["deterministic"] = True
+    if args.single_robot:
+        layer["total_steps"] = SINGLE_ROBOT_STEPS[args.single_robot]
+    return layer
+
+
+def training_suite(spec: str, num_tokens: int) -> Suite:
+    """The suite to train on (a suite dir, ``default``, or one robot file), checked up front."""
+    path = Path(spec)
+    if path.suffix == ".xml":
+        if not path.is_file():
+            raise ModumorphError(f"{path}: no such robot file")
+        if path.parent.name != "xml":
+            raise ModumorphError(f"{path}: a single robot must sit in a suite's xml/ folder")
+        suite = Suite(root=path.parent.parent, names=(path.stem,))
+    else:
+        suite = resolve_suite(spec)
+    for robot in suite.paths:
+        morph = load_morphology(robot, require_metadata=False)
+        if morph.num_tokens > num_tokens:
+            raise ModumorphError(
+                f"{robot}: {morph.num_tokens} limb tokens but the model takes {num_tokens} "
+                "(set num_tokens=...)"
+            )
+    return suite
+
+
+def run_train(args) -> int:
+    if args.resume:
+        run, cfg = RunDir.open(args.resume)
+        if args.overrides or args.config:
+            raise ModumorphError("--resume continues a run with its saved config; no overrides")
+        resume = True
+    else:
+        layers = []
+        if args.config:
+            layers.append(load_yaml(args.config))
+        layers.append(_flag_layer(args))
+        layers.append(parse_overrides(args.overrides))
+        cfg = resolve_train_config(args.preset, *layers)
+        if args.single_robot and cfg.method == "modumorph" and not args.method:
+            cfg = resolve_train_config(args.preset, *layers, {"method": "mlp"})
+        if not args.out:
+            raise ModumorphError("--out RUN_DIR is required (where the run is written)")
+        resume = False
+    suite = training_suite(cfg.robots, cfg.num_tokens)
+    if args.single_robot and len(suite) != 1:
+        raise ModumorphError(f"--single-robot needs one robot, the suite has {len(suite)}")
+    if not resume:
+        run = RunDir.create(args.out, cfg, force=args.force)
+    from modumorph.training.trainer import Trainer
+
+    print(f"run {run.path}: {cfg.method} on {cfg.task}, {len(suite)} robots from {suite.root}, "
+          f"{cfg.total_steps} steps ({cfg.iterations} iterations of {cfg.ppo.batch_size})")  # fmt: skip
+    trainer = Trainer(cfg, suite, run, progress=not args.no_progress)
+    if resume:
+        state = run.latest_checkpoint()
+        if state is None:
+            raise ModumorphError(f"{run.path}: no checkpoint to resume from")
+        trainer.load_state_dict(state)
+    result = trainer.train()
+    if result.interrupted:
+        print(f"interrupted at iteration {result.iterations}; checkpoint saved in {run.path} "
+              f"(continue with: modumorph train --resume {run.path})")  # fmt: skip
+        return 130
+    curve = [r for r in result.mean_returns if np.isfinite(r)]
+    if curve:
+        k = max(1, len(curve) // 5)
+        print(f"mean return: first iterations {np.mean(curve[:k]):.1f}, "
+              f"last iterations {np.mean(curve[-k:]):.1f}")  # fmt: skip
+    if cfg.eval_robots and not args.no_eval:
+        _evaluate(trainer, cfg, run)
+    return 0
+
+
+def _evaluate(trainer, cfg: TrainConfig, run: RunDir) -> None:
+    from modumorph.evaluation.zero_shot import EvalProtocol, evaluate_suite
+
+    suite = (
+        open_suite(cfg.eval_robots)
+        if not str(cfg.eval_robots).startswith("default")
+        else resolve_suite(cfg.eval_robots)
+    )
+    protocol = EvalProtocol(episodes=cfg.eval_episodes, seed=cfg.seed)
+    returns = evaluate_suite(
+        trainer.policy, trainer.obs_norm, suite, cfg.task, protocol,
+        num_tokens=cfg.num_tokens, workers=0 if cfg.deterministic else cfg.workers,
+    )  # fmt: skip
+    per_robot = {name: float(np.mean(rs)) for name, rs in returns.items()}
+    mean = float(np.mean(list(per_robot.values())))
+    out = run.path / "evaluation"
+    out.mkdir(exist_ok=True)
+    (out / "zero_shot.json").write_text(
+        json.dumps(
+            {
+                "protocol": protocol.describe(),
+                "suite": str(suite.root),
+                "mean": mean,
+                "returns": returns,
+            },
+            indent=1,
+        )  # fmt: skip
+    )
+    print(f"zero-shot on {len(suite)} held-out robots ({protocol.describe()}): "
+          f"mean return {mean:.1f}")  # fmt: skip

@@ -1,0 +1,194 @@
+"""Training configuration: PPO hyperparameters, run options and the named size presets.
+
+Resolution order (later wins): the size preset (``paper``, ``cpu``, ``smoke``), a YAML file,
+then dotted command-line overrides. The policy section is built by the policies package from
+``method``/``task``/``policy_size`` and then overridden field by field; the KL threshold
+defaults to the paper's value for that method and task (``table:ES``).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+from typing import Any
+
+from modumorph.config import from_dict, unknown_key_error
+from modumorph.envs.tasks import TASK_NAMES
+from modumorph.errors import ConfigError
+from modumorph.policies.config import PolicyConfig
+from modumorph.policies.presets import make_config, resolve_method, resolve_task
+
+
+@dataclass(frozen=True)
+class PPOConfig:
+    """PPO as the reference runs it (facts 1.1-1.3); fixes are switches, on by default."""
+
+    num_envs: int = 32
+    rollout_steps: int = 2560  # per env and iteration
+    epochs: int = 8
+    minibatch_size: int = 5120
+    lr: float = 3e-4
+    adam_eps: float = 1e-5
+    weight_decay: float = 0.0
+    lr_schedule: str = "cos"  # cos | lin | constant
+    min_lr: float = 0.0  # fraction of lr reached at the end
+    warmup_iters: int = 5
+    warmup_factor: float = 0.1
+    gamma: float = 0.99
+    gae_lambda: float = 0.95
+    clip_eps: float = 0.2
+    value_clip: float | None = 0.2  # the reference reuses clip_eps; None = unclipped
+    value_coef: float = 0.5
+    entropy_coef: float = 0.0
+    max_grad_norm: float = 0.5
+    kl_threshold: float | None = None  # None = the paper's value for method and task
+    kl_early_stop: bool = True
+    kl_estimator: str = "log_ratio"  # log_ratio (reference: mean(logp_old - logp)) | k3
+    bootstrap_truncated: bool = True  # False reproduces the reference's time-out targets
+    obs_clip: float = 10.0
+    reward_clip: float = 10.0
+
+    def __post_init__(self):
+        if self.lr_schedule not in ("cos", "lin", "constant"):
+            raise ConfigError(
+                f"ppo.lr_schedule: expected cos, lin or constant, got {self.lr_schedule!r}"
+            )
+        if self.kl_estimator not in ("log_ratio", "k3"):
+            raise ConfigError(
+                f"ppo.kl_estimator: expected log_ratio or k3, got {self.kl_estimator!r}"
+            )
+        for name in ("num_envs", "rollout_steps", "epochs", "minibatch_size"):
+            if getattr(self, name) < 1:
+                raise ConfigError(f"ppo.{name}: must be at least 1")
+        if self.minibatch_size > self.num_envs * self.rollout_steps:
+            raise ConfigError(
+                f"ppo.minibatch_size={self.minibatch_size} exceeds the batch of "
+                f"num_envs x rollout_steps = {self.num_envs * self.rollout_steps}"
+            )
+
+    @property
+    def batch_size(self) -> int:
+        return self.num_envs * self.rollout_steps
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """One training run. ``robots`` is a suite dir or ``default`` (the embedded suite)."""
+
+    task: str = "ft"
+    method: str = "modumorph"
+    robots: str = "default"
+    eval_robots: str | None = "default:test"  # zero-shot evaluation after training
+    eval_episodes: int = 4
+    total_steps: int = 100_000_000
+    seed: int = 1409
+    policy_size: str = "paper"
+    num_tokens: int = 12
+    workers: int = 2
+    sampler: str = "balanced"  # balanced (the reference) | uniform
+    checkpoint_every: int = 10  # iterations
+    deterministic: bool = False  # single worker, fresh episodes at each checkpoint: exact resume
+    bf16: bool = False  # bfloat16 autocast for the update on CPU (fp32 is the reference)
+    torch_threads: int = 0  # 0 = leave torch's default
+    ppo: PPOConfig = field(default_factory=PPOConfig)
+    policy: PolicyConfig = field(default_factory=PolicyConfig)
+
+    @property
+    def iterations(self) -> int:
+        return max(1, self.total_steps // self.ppo.batch_size)
+
+
+# Named size presets: partial dicts applied before the YAML file and the overrides.
+PRESETS: dict[str, dict[str, Any]] = {
+    "paper": {"policy_size": "paper", "total_steps": 100_000_000, "workers": 16},
+    "cpu": {
+        "policy_size": "small",
+        "total_steps": 1_200_000,
+        "workers": 2,
+        "checkpoint_every": 5,
+        "eval_episodes": 2,
+        "ppo": {"num_envs": 16, "rollout_steps": 512, "epochs": 4, "minibatch_size": 2048},
+    },
+    "smoke": {
+        "policy_size": "small",
+        "total_steps": 256,
+        "workers": 0,
+        "checkpoint_every": 1,
+        "eval_episodes": 1,
+        "ppo": {
+            "num_envs": 2,
+            "rollout_steps": 64,
+            "epochs": 2,
+            "minibatch_size": 64,
+            "warmup_iters": 0,
+        },
+        "policy": {"num_layers": 1, "ff_dim": 64},
+    },
+}
+# The paper trains vt and obstacles for 200M steps.
+PAPER_STEPS = {
+    "ft": 100_000_000,
+    "incline": 100_000_000,
+    "exploration": 100_000_000,
+    "vt": 200_000_000,
+    "obstacles": 200_000_000,
+}
+
+
+def merge(base: dict, extra: dict) -> dict:
+    """Deep merge of nested dicts (extra wins)."""
+    out = dict(base)
+    for key, value in extra.items():
+        if isinstance(value, dict) and isinstance(out.get(key), dict):
+            out[key] = merge(out[key], value)
+        else:
+            out[key] = value
+    return out
+
+
+def resolve_train_config(preset: str = "paper", *layers: dict) -> TrainConfig:
+    """Build a ``TrainConfig`` from a preset name and nested override dicts (in order)."""
+    if preset not in PRESETS:
+        raise ConfigError(f"unknown preset '{preset}'; expected one of {', '.join(PRESETS)}")
+    raw: dict = dict(PRESETS[preset])
+    for layer in layers:
+        raw = merge(raw, layer)
+    names = [f.name for f in dataclasses.fields(TrainConfig)]
+    for key in raw:
+        if key not in names:
+            raise unknown_key_error(key, names)
+    policy_overrides = dict(raw.pop("policy", {}) or {})
+    ppo_raw = dict(raw.pop("ppo", {}) or {})
+    top = from_dict(TrainConfig, raw)
+    method = resolve_method(top.method)
+    task = resolve_task(top.task)
+    if task not in TASK_NAMES:
+        raise ConfigError(f"unknown task '{top.task}'")
+    if preset == "paper" and "total_steps" not in {k for layer in layers for k in layer}:
+        top = dataclasses.replace(top, total_steps=PAPER_STEPS[task])
+    policy = make_config(
+        method, task, size=top.policy_size, num_tokens=top.num_tokens, **policy_overrides
+    )
+    ppo = from_dict(PPOConfig, ppo_raw, where="ppo")
+    if ppo.kl_threshold is None:
+        ppo = dataclasses.replace(ppo, kl_threshold=policy.kl_threshold)
+    if top.sampler not in ("balanced", "uniform"):
+        raise ConfigError(f"sampler: expected balanced or uniform, got {top.sampler!r}")
+    return dataclasses.replace(top, method=method, task=task, ppo=ppo, policy=policy)
+
+
+def config_from_saved(data: dict) -> TrainConfig:
+    """Rebuild the exact config saved in a run directory's ``config.yaml``."""
+    data = dict(data)
+    policy = data.pop("policy", {}) or {}
+    ppo = data.pop("ppo", {}) or {}
+    top = from_dict(TrainConfig, data)
+    hm = policy.get("height_map")
+    pol = from_dict(PolicyConfig, {k: v for k, v in policy.items() if k != "height_map"})
+    if hm is not None:
+        from modumorph.policies.config import HeightMapConfig
+
+        pol = dataclasses.replace(pol, height_map=from_dict(HeightMapConfig, hm))
+    else:
+        pol = dataclasses.replace(pol, height_map=None)
+    return dataclasses.replace(top, ppo=from_dict(PPOConfig, ppo, where="ppo"), policy=pol)

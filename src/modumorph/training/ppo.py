@@ -1,0 +1,157 @@
+"""The PPO update with KL early stopping (reference facts 1.3; paper Appendix B).
+
+Read top to bottom: for each epoch a fresh permutation, for each minibatch a forward pass, the
+KL check *before* any backward pass (a minibatch over the threshold is not applied and the rest
+of the update is abandoned), then the clipped policy loss, the clipped value loss and one Adam
+step after gradient-norm clipping. Statistics of every epoch are kept, including the
+distribution of the probability ratio, for the paper's dropout analysis (``fig:dropout``).
+"""
+
+from __future__ import annotations
+
+import contextlib
+from dataclasses import dataclass, field
+
+import numpy as np
+import torch
+
+from modumorph.training.config import PPOConfig
+
+RATIO_BINS = np.linspace(0.0, 2.0, 41)  # histogram bins of the probability ratio per epoch
+
+
+@dataclass
+class UpdateStats:
+    """What one update did, for the logs."""
+
+    policy_loss: float = 0.0
+    value_loss: float = 0.0
+    entropy: float = 0.0
+    approx_kl: float = 0.0
+    clip_fraction: float = 0.0
+    minibatches: int = 0
+    early_stop_epoch: int | None = None  # epoch (0-based) whose minibatch crossed the KL limit
+    early_stop_minibatch: int | None = None
+    ratio_hist: list[np.ndarray] = field(default_factory=list)  # one histogram per epoch
+    grad_norm: float = 0.0
+
+    def as_row(self) -> dict:
+        return {
+            "policy_loss": self.policy_loss,
+            "value_loss": self.value_loss,
+            "entropy": self.entropy,
+            "approx_kl": self.approx_kl,
+            "clip_fraction": self.clip_fraction,
+            "minibatches": self.minibatches,
+            "early_stop_epoch": -1 if self.early_stop_epoch is None else self.early_stop_epoch,
+            "grad_norm": self.grad_norm,
+        }
+
+
+def approx_kl(log_ratio: torch.Tensor, estimator: str) -> torch.Tensor:
+    """``mean(logp_old - logp)`` as the reference, or the unbiased ``(r - 1) - log r``."""
+    if estimator == "k3":
+        return (torch.expm1(log_ratio) - log_ratio).mean()
+    return (-log_ratio).mean()
+
+
+def ppo_update(
+    policy,
+    optimizer: torch.optim.Optimizer,
+    batch: dict[str, torch.Tensor],
+    cfg: PPOConfig,
+    generator: torch.Generator,
+    bf16: bool = False,
+    all_reduce=None,
+) -> UpdateStats:
+    """One PPO update over ``batch`` (flattened T*N samples).
+
+    ``batch`` holds ``obs`` (dict), ``actions``, ``log_probs``, ``values``, ``advantages``
+    (already normalised), ``returns`` and ``robot_ids``. ``all_reduce`` (optional) averages
+    gradients and the KL decision across ranks (distributed training).
+    """
+    n = batch["actions"].shape[0]
+    mb = cfg.minibatch_size
+    stats = UpdateStats()
+    params = [p for p in policy.parameters() if p.requires_grad]
+    sums = {"policy_loss": 0.0, "value_loss": 0.0, "entropy": 0.0, "kl": 0.0, "clip": 0.0}
+    autocast = torch.autocast("cpu", dtype=torch.bfloat16) if bf16 else contextlib.nullcontext()
+    policy.train()
+    for epoch in range(cfg.epochs):
+        perm = torch.randperm(n, generator=generator)
+        hist = np.zeros(len(RATIO_BINS) - 1, dtype=np.int64)
+        for k in range(n // mb):  # drop_last, as the reference
+            idx = perm[k * mb : (k + 1) * mb]
+            obs = {key: value[idx] for key, value in batch["obs"].items()}
+            with autocast:
+                log_prob, entropy, value = policy.evaluate_actions(
+                    obs, batch["actions"][idx], batch["robot_ids"][idx]
+                )
+            log_ratio = log_prob.float() - batch["log_probs"][idx]
+            kl = approx_kl(log_ratio.detach(), cfg.kl_estimator)
+            if all_reduce is not None:
+                kl = all_reduce(kl)
+            if cfg.kl_early_stop and cfg.kl_threshold is not None and kl > cfg.kl_threshold:
+                stats.early_stop_epoch, stats.early_stop_minibatch = epoch, k
+                stats.approx_kl = float(kl)
+                break
+            ratio = torch.exp(log_ratio)
+            adv = batch["advantages"][idx]
+            surrogate = torch.min(
+                ratio * adv, torch.clamp(ratio, 1 - cfg.clip_eps, 1 + cfg.clip_eps) * adv
+            )
+            policy_loss = -surrogate.mean()
+            value = value.float()
+            ret = batch["returns"][idx]
+            if cfg.value_clip is not None:
+                old = batch["values"][idx]
+                clipped = old + torch.clamp(value - old, -cfg.value_clip, cfg.value_clip)
+                value_loss = 0.5 * torch.max((value - ret) ** 2, (clipped - ret) ** 2).mean()
+            else:
+                value_loss = 0.5 * ((value - ret) ** 2).mean()
+            ent = entropy.float().mean()
+            loss = cfg.value_coef * value_loss + policy_loss - cfg.entropy_coef * ent
+            optimizer.zero_grad(set_to_none=True)
+            loss.backward()
+            if all_reduce is not None:
+                for p in params:
+                    if p.grad is not None:
+                        p.grad = all_reduce(p.grad)
+            grad_norm = torch.nn.utils.clip_grad_norm_(params, cfg.max_grad_norm)
+            optimizer.step()
+            with torch.no_grad():
+                r = ratio.detach().float()
+                hist += np.histogram(r.clamp(0, 2).numpy(), bins=RATIO_BINS)[0]
+                sums["clip"] += float(((r - 1).abs() > cfg.clip_eps).float().mean())
+            sums["policy_loss"] += policy_loss.item()
+            sums["value_loss"] += value_loss.item()
+            sums["entropy"] += ent.item()
+            sums["kl"] += float(kl)
+            stats.grad_norm = float(grad_norm)
+            stats.minibatches += 1
+        stats.ratio_hist.append(hist)
+        if stats.early_stop_epoch is not None:
+            break
+    m = max(stats.minibatches, 1)
+    stats.policy_loss = sums["policy_loss"] / m
+    stats.value_loss = sums["value_loss"] / m
+    stats.entropy = sums["entropy"] / m
+    stats.clip_fraction = sums["clip"] / m
+    if stats.early_stop_epoch is None:
+        stats.approx_kl = sums["kl"] / m
+    return stats
+
+
+def learning_rate(cfg: PPOConfig, iteration: int, total_iterations: int) -> float:
+    """Cosine (or linear) decay with a linear warm-up, set once per iteration (facts 1.2)."""
+    frac = iteration / max(total_iterations, 1)
+    if cfg.lr_schedule == "cos":
+        scale = cfg.min_lr + (1 - cfg.min_lr) * 0.5 * (1 + np.cos(np.pi * frac))
+    elif cfg.lr_schedule == "lin":
+        scale = cfg.min_lr + (1 - cfg.min_lr) * (1 - frac)
+    else:
+        scale = 1.0
+    if iteration < cfg.warmup_iters:
+        alpha = iteration / cfg.warmup_iters
+        scale *= cfg.warmup_factor * (1 - alpha) + alpha
+    return float(cfg.lr * scale)
