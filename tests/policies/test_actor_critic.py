@@ -116,3 +116,30 @@ def test_bf16_autocast_runs_close_to_fp32(robots, obs_of):
     assert lp16.dtype == torch.float32
     assert torch.allclose(lp16, lp32, rtol=2e-2, atol=5e-2)
     (lp16.mean() + v16.mean()).backward()
+
+
+def test_seeded_dropout_gives_the_same_log_prob_in_rollout_and_update():
+    """With stored per-sample seeds the update sees the rollout's dropout masks (ratio = 1)."""
+    from modumorph.policies import make_policy, random_robots
+
+    g = torch.Generator().manual_seed(0)
+    policy = make_policy("metamorph", "ft", size="small")
+    policy.train()  # dropout active in both phases
+    robots = random_robots(4, generator=g)
+    ids = torch.randint(0, 4, (64,), generator=g)
+    obs = robots.observe(ids, g)
+    seeds = torch.randint(0, 2**31 - 1, (64,), generator=g)
+    action, log_prob, value = policy.act(obs, ids, dropout_seeds=seeds)
+    perm = torch.randperm(64, generator=g)  # the update sees samples in another order
+    sub = {k: v[perm] for k, v in obs.items()}
+    lp2, _, v2 = policy.evaluate_actions(sub, action[perm], ids[perm], dropout_seeds=seeds[perm])
+    torch.testing.assert_close(lp2, log_prob[perm], rtol=1e-5, atol=1e-5)
+    torch.testing.assert_close(v2, value[perm], rtol=1e-5, atol=1e-5)
+    # control: fresh dropout masks (the reference's behaviour) change the log-probabilities
+    lp3, _, _ = policy.evaluate_actions(sub, action[perm], ids[perm])
+    assert (lp3 - log_prob[perm]).abs().max() > 1e-3
+    # and the masks really drop about 10% of the units
+    from modumorph.policies.seeded_dropout import seeded_keep_mask
+
+    mask = seeded_keep_mask(seeds, (12, 64), 0.1, salt=2)
+    assert abs(float((mask == 0).float().mean()) - 0.1) < 0.01

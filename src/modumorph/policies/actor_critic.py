@@ -39,6 +39,7 @@ class PolicyInput:
     action_mask: Tensor  # (B, S, 2) bool, True = real slot
     height_map: Tensor | None
     groups: RobotGroups | None
+    dropout_seeds: Tensor | None = None  # (B,) per-sample dropout masks (seeded_dropout)
 
 
 class ActorCritic(nn.Module):
@@ -115,14 +116,23 @@ class ActorCritic(nn.Module):
             groups = RobotGroups.build(limb_mask, context, robot_ids, use_cache)
         return PolicyInput(proprio.float(), limb_mask, action_mask, height_map, groups)
 
+    def _extra(self, inp: PolicyInput) -> dict:
+        if inp.dropout_seeds is None or self.cfg.architecture != "transformer":
+            return {}
+        return {"dropout_seeds": inp.dropout_seeds}
+
     # -- network outputs ------------------------------------------------------------------------
     def action_mean(self, inp: PolicyInput, record: list[Tensor] | None = None) -> Tensor:
         """Actor means (B, S, 2), fp32."""
-        return self.actor(inp.proprio, inp.limb_mask, inp.groups, inp.height_map, record).float()
+        return self.actor(
+            inp.proprio, inp.limb_mask, inp.groups, inp.height_map, record, **self._extra(inp)
+        ).float()
 
     def value_of(self, inp: PolicyInput) -> Tensor:
         """Mean over real limbs of the critic's per-limb values, (B,)."""
-        v = self.critic(inp.proprio, inp.limb_mask, inp.groups, inp.height_map)[..., 0].float()
+        v = self.critic(inp.proprio, inp.limb_mask, inp.groups, inp.height_map, **self._extra(inp))[
+            ..., 0
+        ].float()
         m = inp.limb_mask.float()
         return (v * m).sum(1) / m.sum(1)
 
@@ -145,10 +155,13 @@ class ActorCritic(nn.Module):
         robot_ids: Tensor | None = None,
         deterministic: bool = False,
         cache: bool | None = None,
+        dropout_seeds: Tensor | None = None,
     ) -> tuple[Tensor, Tensor, Tensor]:
         """Sample (or take the mean of) the policy: action (B, S, 2) with masked slots zeroed,
-        its log-probability (B,) and the value (B,)."""
+        its log-probability (B,) and the value (B,). ``dropout_seeds`` (B,): see
+        :mod:`.seeded_dropout` (train mode with embedding dropout only)."""
         inp = self.prepare(obs, robot_ids, cache)
+        inp.dropout_seeds = dropout_seeds
         mean = self.action_mean(inp)
         if deterministic:
             action = mean
@@ -167,10 +180,16 @@ class ActorCritic(nn.Module):
         return self.act(obs, robot_ids, deterministic, cache)
 
     def evaluate_actions(
-        self, obs: Obs, actions: Tensor, robot_ids: Tensor | None = None, cache: bool | None = None
+        self,
+        obs: Obs,
+        actions: Tensor,
+        robot_ids: Tensor | None = None,
+        cache: bool | None = None,
+        dropout_seeds: Tensor | None = None,
     ) -> tuple[Tensor, Tensor, Tensor]:
         """log-probability (B,), entropy (B,) and value (B,) of stored ``actions`` (B, S, 2)."""
         inp = self.prepare(obs, robot_ids, cache)
+        inp.dropout_seeds = dropout_seeds
         mean = self.action_mean(inp)
         return (
             self.log_prob(mean, actions, inp.action_mask),
@@ -178,9 +197,17 @@ class ActorCritic(nn.Module):
             self.value_of(inp),
         )
 
-    def value(self, obs: Obs, robot_ids: Tensor | None = None, cache: bool | None = None) -> Tensor:
+    def value(
+        self,
+        obs: Obs,
+        robot_ids: Tensor | None = None,
+        cache: bool | None = None,
+        dropout_seeds: Tensor | None = None,
+    ) -> Tensor:
         """The critic alone (e.g. to bootstrap a truncated episode), (B,)."""
-        return self.value_of(self.prepare(obs, robot_ids, cache))
+        inp = self.prepare(obs, robot_ids, cache)
+        inp.dropout_seeds = dropout_seeds
+        return self.value_of(inp)
 
     def clear_cache(self) -> None:
         """Drop stored per-robot results (they are also dropped on any parameter change)."""

@@ -21,6 +21,7 @@ from modumorph.errors import ModumorphError
 from .config import PolicyConfig
 from .grouping import RobotGroups, gather_robots, grouped_linear
 from .modulation import ContextEncoder, HyperNetwork, Modulation, NodeWiseParams, RobotMemo
+from .seeded_dropout import seeded_keep_mask
 from .transformer import Encoder, init_output_layer, make_mlp
 
 
@@ -39,6 +40,7 @@ class TokenController(nn.Module):
             nn.init.uniform_(self.embed.weight, -cfg.embed_init, cfg.embed_init)
         self.pos = nn.Parameter(torch.randn(cfg.num_tokens, d)) if cfg.pos_embedding else None
         self.dropout = nn.Dropout(cfg.embed_dropout) if cfg.embed_dropout > 0 else None
+        self.dropout_salt = out_dim  # actor (2) and critic (1) draw different masks
         self.encoder = Encoder(d, cfg.num_layers, cfg.num_heads, cfg.ff_dim, cfg.fixed_attention)
         self.height_map = None
         if cfg.height_map is not None:
@@ -121,8 +123,13 @@ class TokenController(nn.Module):
         groups: RobotGroups | None = None,
         height_map: Tensor | None = None,
         record: list[Tensor] | None = None,
+        dropout_seeds: Tensor | None = None,
     ) -> Tensor:
-        """``proprio`` (B, S, 52), ``limb_mask`` (B, S) bool -> (B, S, out_dim)."""
+        """``proprio`` (B, S, 52), ``limb_mask`` (B, S) bool -> (B, S, out_dim).
+
+        ``dropout_seeds`` (B,) makes the embedding-dropout mask a function of the sample
+        (see :mod:`.seeded_dropout`); without it dropout draws fresh masks as usual.
+        """
         cfg = self.cfg
         mod = None
         if cfg.per_robot:
@@ -140,7 +147,11 @@ class TokenController(nn.Module):
             x = x * math.sqrt(cfg.d_model)
         if self.pos is not None:
             x = x + self.pos
-        if self.dropout is not None:
+        if self.dropout is not None and self.training and dropout_seeds is not None:
+            x = x * seeded_keep_mask(
+                dropout_seeds, tuple(x.shape[1:]), self.dropout.p, self.dropout_salt
+            ).to(x.dtype)
+        elif self.dropout is not None:
             x = self.dropout(x)
         attention = None
         if mod is not None and mod.attention is not None:

@@ -45,6 +45,9 @@ class PPOConfig:
     kl_early_stop: bool = True
     kl_estimator: str = "log_ratio"  # log_ratio (reference: mean(logp_old - logp)) | k3
     bootstrap_truncated: bool = True  # False reproduces the reference's time-out targets
+    # With embedding dropout (MetaMorph): True replays each sample's rollout mask in the
+    # update (ratio 1 before any step); False draws fresh masks, as the reference did.
+    consistent_dropout: bool = True
     obs_clip: float = 10.0
     reward_clip: float = 10.0
 
@@ -103,11 +106,12 @@ PRESETS: dict[str, dict[str, Any]] = {
     "paper": {"policy_size": "paper", "total_steps": 100_000_000, "workers": 16},
     "cpu": {
         "policy_size": "small",
-        "total_steps": 1_200_000,
+        "total_steps": 1_000_000,
         "workers": 2,
         "checkpoint_every": 5,
         "eval_episodes": 2,
-        "ppo": {"num_envs": 16, "rollout_steps": 512, "epochs": 4, "minibatch_size": 2048},
+        "ppo": {"num_envs": 16, "rollout_steps": 256, "epochs": 3, "minibatch_size": 1024},
+        "policy": {"num_layers": 2, "ff_dim": 128},
     },
     "smoke": {
         "policy_size": "small",

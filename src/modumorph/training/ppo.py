@@ -67,7 +67,8 @@ def ppo_update(
     """One PPO update over ``batch`` (flattened T*N samples).
 
     ``batch`` holds ``obs`` (dict), ``actions``, ``log_probs``, ``values``, ``advantages``
-    (already normalised), ``returns`` and ``robot_ids``. ``all_reduce`` (optional) averages
+    (already normalised), ``returns``, ``robot_ids`` and, with consistent dropout, the
+    rollout's ``dropout_seeds``. ``all_reduce`` (optional) averages
     gradients and the KL decision across ranks (distributed training).
     """
     n = batch["actions"].shape[0]
@@ -83,9 +84,10 @@ def ppo_update(
         for k in range(n // mb):  # drop_last, as the reference
             idx = perm[k * mb : (k + 1) * mb]
             obs = {key: value[idx] for key, value in batch["obs"].items()}
+            seeds = batch["dropout_seeds"][idx] if "dropout_seeds" in batch else None
             with autocast:
                 log_prob, entropy, value = policy.evaluate_actions(
-                    obs, batch["actions"][idx], batch["robot_ids"][idx]
+                    obs, batch["actions"][idx], batch["robot_ids"][idx], dropout_seeds=seeds
                 )
             log_ratio = log_prob.float() - batch["log_probs"][idx]
             kl = approx_kl(log_ratio.detach(), cfg.kl_estimator)

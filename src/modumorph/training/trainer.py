@@ -177,12 +177,24 @@ class Trainer:
         term, trunc = np.zeros((T, N), bool), np.zeros((T, N), bool)
         final_values = np.zeros((T, N), np.float32)
         rids = torch.zeros((T, N), dtype=torch.long)
+        seeds = torch.zeros((T, N), dtype=torch.long)
         t_sim = t_inf = 0.0
-        self.policy.eval()
+        # Act in the same mode as the update: with dropout, sample the rollout through it
+        # (and, by default, replay each sample's mask in the update via its seed).
+        dropout = cfg.policy.embed_dropout > 0
+        self.policy.train(dropout)
+        # While env workers simulate, one inference thread avoids fighting them for cores.
+        update_threads = torch.get_num_threads()
+        if self.envs.num_workers > 0:
+            torch.set_num_threads(1)
         for t in range(T):
             t0 = time.perf_counter()
-            with torch.no_grad():
-                action, log_prob, value = self.policy.act(obs, robot_ids)
+            step_seeds = None
+            if dropout and ppo.consistent_dropout:
+                step_seeds = torch.randint(0, 2**31 - 1, (N,), generator=self.generator)
+                seeds[t] = step_seeds
+            with torch.inference_mode():
+                action, log_prob, value = self.policy.act(obs, robot_ids, dropout_seeds=step_seeds)
             t1 = time.perf_counter()
             next_obs, reward, terminated, truncated, infos = self.envs.step(action.numpy())
             t2 = time.perf_counter()
@@ -198,8 +210,10 @@ class Trainer:
             robot_ids = torch.as_tensor(infos["robot_id"])
             t_sim += t2 - t1
             t_inf += t1 - t0 + (time.perf_counter() - t2)
-        with torch.no_grad():
+        self.policy.eval()  # bootstrap values without dropout noise
+        with torch.inference_mode():
             last_values = self.policy.value(obs, robot_ids).numpy()
+        torch.set_num_threads(update_threads)
         adv, ret = compute_gae(
             rewards, values.numpy(), term, trunc, final_values, last_values,
             ppo.gamma, ppo.gae_lambda, ppo.bootstrap_truncated,
@@ -214,6 +228,8 @@ class Trainer:
             "returns": torch.from_numpy(ret.reshape(-1)),
             "robot_ids": rids.reshape(-1),
         }
+        if dropout and ppo.consistent_dropout:
+            batch["dropout_seeds"] = seeds.reshape(-1)
         return obs, robot_ids, batch, t_sim, t_inf
 
     def _final_values(self, infos: dict, rows: np.ndarray) -> np.ndarray:
@@ -223,8 +239,11 @@ class Trainer:
         tobs = self._torch_obs(final, update=False)
         finished_robot = torch.as_tensor(infos["episode"]["robot_id"][idx])
         out = np.zeros(len(rows), np.float32)
-        with torch.no_grad():
+        training = self.policy.training
+        self.policy.eval()  # bootstrap values without dropout noise
+        with torch.inference_mode():
             out[idx] = self.policy.value(tobs, finished_robot).numpy()
+        self.policy.train(training)
         return out
 
     def _record_episodes(self, infos: dict) -> None:

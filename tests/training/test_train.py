@@ -1,0 +1,148 @@
+"""End-to-end training on tiny budgets: files, resume, interruption and bad input."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+import torch
+
+from modumorph.cli import main
+from modumorph.errors import ConfigError, ModumorphError
+from modumorph.robots.generate import generate_suite
+from modumorph.robots.suites import open_suite
+from modumorph.training import trainer as trainer_mod
+from modumorph.training.config import resolve_train_config
+from modumorph.training.run_dir import RunDir
+from modumorph.training.trainer import Trainer
+
+
+@pytest.fixture(scope="module")
+def tiny_suite(tmp_path_factory) -> Path:
+    root = tmp_path_factory.mktemp("suite")
+    generate_suite(root, count=3, seed=11)
+    return root
+
+
+def _cfg(suite: Path, **extra):
+    layer = {"robots": str(suite), "total_steps": 512, "eval_robots": None, **extra}
+    return resolve_train_config("smoke", layer)
+
+
+def _params(policy) -> dict[str, torch.Tensor]:
+    return {k: v.detach().clone() for k, v in policy.state_dict().items()}
+
+
+def test_train_command_writes_a_complete_run(tiny_suite, tmp_path, capsys):
+    out = tmp_path / "run"
+    args = ["train", "--preset", "smoke", "--robots", str(tiny_suite), "--out", str(out),
+            "--method", "metamorph-star", "--no-progress", "--no-eval", "ppo.epochs=1"]  # fmt: skip
+    assert main(args) == 0
+    assert (out / "config.yaml").is_file() and (out / "checkpoint.pt").is_file()
+    rows = (out / "metrics.csv").read_text().splitlines()
+    assert len(rows) == 1 + 2  # header + 2 iterations of 2 envs x 64 steps
+    header = rows[0].split(",")
+    for column in ("env_steps", "mean_return", "policy_loss", "value_loss", "approx_kl",
+                   "early_stop_epoch", "clip_fraction", "explained_variance", "lr",
+                   "time_sim", "time_inference", "time_update"):  # fmt: skip
+        assert column in header
+    record = json.loads((out / "metrics.jsonl").read_text().splitlines()[-1])
+    assert len(record["ratio_hist"]) >= 1  # ratio distribution per epoch
+    assert list((out / "tb").iterdir())  # TensorBoard event file
+    _, cfg = RunDir.open(out, with_logger=False)
+    assert cfg.method == "metamorph-star" and cfg.ppo.epochs == 1 and cfg.ppo.kl_threshold == 0.05
+
+
+def test_interrupted_and_resumed_run_equals_uninterrupted(tiny_suite, tmp_path, monkeypatch):
+    cfg = _cfg(tiny_suite, deterministic=True, checkpoint_every=2)
+    full = Trainer(cfg, open_suite(tiny_suite), RunDir.create(tmp_path / "a", cfg), False)
+    full.train()
+    expected = _params(full.policy)
+
+    calls = {"n": 0}
+    real_update = trainer_mod.ppo_update
+
+    def interrupting_update(*args, **kwargs):
+        calls["n"] += 1
+        if calls["n"] == 3:  # Ctrl-C during the third iteration's update
+            raise KeyboardInterrupt
+        return real_update(*args, **kwargs)
+
+    monkeypatch.setattr(trainer_mod, "ppo_update", interrupting_update)
+    run_b = RunDir.create(tmp_path / "b", cfg)
+    first = Trainer(cfg, open_suite(tiny_suite), run_b, False)
+    result = first.train()
+    assert result.interrupted and result.iterations == 2
+    monkeypatch.setattr(trainer_mod, "ppo_update", real_update)
+
+    run_b, cfg_b = RunDir.open(tmp_path / "b")
+    resumed = Trainer(cfg_b, open_suite(tiny_suite), run_b, False)
+    resumed.load_state_dict(run_b.latest_checkpoint())
+    assert resumed.iteration == 2
+    resumed.train()
+    assert resumed.iteration == 4
+    for key, value in _params(resumed.policy).items():
+        torch.testing.assert_close(value, expected[key], rtol=0, atol=0, msg=key)
+
+
+def test_bad_input(tiny_suite, tmp_path, capsys):
+    out = tmp_path / "run"
+    base = ["train", "--preset", "smoke", "--robots", str(tiny_suite), "--no-progress",
+            "--no-eval"]  # fmt: skip
+    assert main([*base, "--out", str(out), "ppo.epochs=1"]) == 0
+    capsys.readouterr()
+    # a run dir that already holds a run is not overwritten without --force
+    assert main([*base, "--out", str(out)]) == 2
+    assert "already holds a run" in capsys.readouterr().err
+    # unknown keys name the closest valid one
+    with pytest.raises(ConfigError, match="did you mean 'kl_threshold'"):
+        resolve_train_config("smoke", {"ppo": {"kl_treshold": 0.1}})
+    for args, message in [
+        (["--out", str(tmp_path / "x"), "--method", "modumorf"], "did you mean 'modumorph'"),
+        (["--out", str(tmp_path / "y"), "--task", "flatt"], "unknown task"),
+        (["--out", str(tmp_path / "z"), "--robots", str(tmp_path / "none")], "does not exist"),
+    ]:
+        assert main([*base, *args]) == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and message in err[0]
+    # a corrupt checkpoint and a checkpoint of another method
+    (out / "checkpoint.pt").write_bytes(b"not a checkpoint")
+    assert main(["train", "--resume", str(out), "--no-progress", "--no-eval"]) == 2
+    assert "corrupt or unreadable checkpoint" in capsys.readouterr().err
+    run, cfg = RunDir.open(out, with_logger=False)
+    other = _cfg(tiny_suite, method="metamorph")
+    trainer = Trainer(other, open_suite(tiny_suite), RunDir.create(tmp_path / "o", other), False)
+    state = trainer.state_dict()
+    trainer.envs.close()
+    mine = Trainer(cfg, open_suite(tiny_suite), run, False)
+    with pytest.raises(ModumorphError, match="checkpoint is for method 'metamorph'"):
+        mine.load_state_dict(state)
+    mine.envs.close()
+
+
+def test_metamorph_dropout_is_replayed_in_the_update(tiny_suite, tmp_path, monkeypatch):
+    """The first minibatch of an update sees ratio 1 exactly when masks are replayed."""
+    seen = {}
+    real_update = trainer_mod.ppo_update
+
+    def spy(policy, optimizer, batch, cfg, generator, bf16=False, all_reduce=None):
+        obs = {k: v[:64] for k, v in batch["obs"].items()}
+        policy.train()  # as ppo_update does
+        with torch.no_grad():
+            lp, _, _ = policy.evaluate_actions(
+                obs, batch["actions"][:64], batch["robot_ids"][:64],
+                dropout_seeds=batch.get("dropout_seeds", torch.zeros(0))[:64]
+                if "dropout_seeds" in batch else None,
+            )  # fmt: skip
+        seen[cfg.consistent_dropout] = float((lp - batch["log_probs"][:64]).abs().max())
+        return real_update(policy, optimizer, batch, cfg, generator, bf16, all_reduce)
+
+    monkeypatch.setattr(trainer_mod, "ppo_update", spy)
+    for consistent in (True, False):
+        cfg = _cfg(tiny_suite, method="metamorph", total_steps=128,
+                   ppo={"consistent_dropout": consistent})  # fmt: skip
+        run = RunDir.create(tmp_path / f"r{consistent}", cfg)
+        Trainer(cfg, open_suite(tiny_suite), run, False).train()
+    assert seen[True] < 1e-4  # same sub-network as in the rollout
+    assert seen[False] > 1e-3  # the reference's fresh masks: the ratio is already off
