@@ -151,6 +151,7 @@ def build_parser() -> argparse.ArgumentParser:
     tr.add_argument("--deterministic", action="store_true", help="one worker, exact resume")
     tr.add_argument("--no-eval", action="store_true", help="skip the zero-shot evaluation")
     tr.add_argument("--no-progress", action="store_true", help="no progress bar")
+    tr.add_argument("--dry-run", action="store_true", help="print the resolved config and exit")
     tr.set_defaults(handler=_train)
 
     bench = sub.add_parser("bench", help="throughput benchmarks (pass --help after the name)")

@@ -69,6 +69,13 @@ def run_train(args) -> int:
         cfg = resolve_train_config(args.preset, *layers)
         if args.single_robot and cfg.method == "modumorph" and not args.method:
             cfg = resolve_train_config(args.preset, *layers, {"method": "mlp"})
+        if args.dry_run:
+            import yaml
+
+            from modumorph.config import to_dict
+
+            print(yaml.safe_dump(to_dict(cfg), sort_keys=False), end="")
+            return 0
         if not args.out:
             raise ModumorphError("--out RUN_DIR is required (where the run is written)")
         resume = False

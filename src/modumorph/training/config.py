@@ -103,7 +103,12 @@ class TrainConfig:
 
 # Named size presets: partial dicts applied before the YAML file and the overrides.
 PRESETS: dict[str, dict[str, Any]] = {
-    "paper": {"policy_size": "paper", "total_steps": 100_000_000, "workers": 16},
+    "paper": {
+        "policy_size": "paper",
+        "total_steps": 100_000_000,
+        "workers": 16,
+        "eval_episodes": 32,
+    },
     "cpu": {
         "policy_size": "small",
         "total_steps": 1_000_000,

@@ -100,7 +100,8 @@ class Trainer:
         self.iteration = 0
         self.env_steps = 0
         self.episode_returns: list[float] = []
-        self.robot_returns: dict[int, list[float]] = {}
+        self.episode_lengths: list[int] = []
+        self._robot_iter: dict[int, list[tuple[float, int]]] = {}
 
     # -- state ----------------------------------------------------------------------------------
     def state_dict(self) -> dict:
@@ -251,9 +252,20 @@ class Trainer:
             return
         ep = infos["episode"]
         for i in np.flatnonzero(infos["_episode"]):
-            r = float(ep["r"][i])
+            r, length, rid = float(ep["r"][i]), int(ep["l"][i]), int(ep["robot_id"][i])
             self.episode_returns.append(r)
-            self.robot_returns.setdefault(int(ep["robot_id"][i]), []).append(r)
+            self.episode_lengths.append(length)
+            self._robot_iter.setdefault(rid, []).append((r, length))
+
+    def _robot_summary(self) -> dict:
+        """Per-robot mean return and length of this iteration's finished episodes."""
+        names = self.suite.names
+        out = {
+            names[rid]: [float(np.mean([r for r, _ in eps])), float(np.mean([n for _, n in eps]))]
+            for rid, eps in sorted(self._robot_iter.items())
+        }
+        self._robot_iter = {}
+        return out
 
     # -- the run --------------------------------------------------------------------------------
     def train(self) -> TrainResult:
@@ -301,6 +313,7 @@ class Trainer:
             group["lr"] = lr
         start = time.perf_counter()
         n_before = len(self.episode_returns)
+        n_len_before = len(self.episode_lengths)
         obs, robot_ids, batch, t_sim, t_inf = self._collect(obs, robot_ids)
         t0 = time.perf_counter()
         stats = ppo_update(self.policy, self.optimizer, batch, cfg.ppo, self.generator, cfg.bf16)
@@ -317,6 +330,9 @@ class Trainer:
             "iteration": self.iteration,
             "env_steps": self.env_steps,
             "mean_return": float(np.mean(recent)) if recent else float("nan"),
+            "mean_length": float(np.mean(self.episode_lengths[n_len_before:]))
+            if len(self.episode_lengths) > n_len_before
+            else float("nan"),
             "episodes": len(self.episode_returns) - n_before,
             "lr": lr,
             "explained_variance": float(1 - np.var(returns - values) / var) if var > 0 else 0.0,
@@ -326,7 +342,9 @@ class Trainer:
             "time_inference": t_inf,
             "time_update": t_upd,
         }
-        self.run.logger.log(row, {"ratio_hist": stats.ratio_hist})
+        extras = {"ratio_hist": stats.ratio_hist, "robots": self._robot_summary(),
+                  "sampler_p": self.envs.sampler.probabilities()}  # fmt: skip
+        self.run.logger.log(row, extras)
         row["_obs"], row["_robot_ids"] = obs, robot_ids
         return row
 

@@ -1,0 +1,48 @@
+"""Training configs: the paper's per-task settings, presets, overrides and strict keys."""
+
+from __future__ import annotations
+
+import pytest
+
+from modumorph.config import parse_overrides
+from modumorph.errors import ConfigError
+from modumorph.training.config import resolve_train_config
+
+# Paper, appendix table:ES (early-stopping thresholds per method and environment).
+ES = {
+    "metamorph-star": {"ft": 0.05, "incline": 0.03, "exploration": 0.03, "vt": 0.03, "obstacles": 0.03},
+    "fa": {"ft": 0.05, "incline": 0.05, "exploration": 0.03, "vt": 0.03, "obstacles": 0.03},
+    "hn": {"ft": 0.05, "incline": 0.05, "exploration": 0.03, "vt": 0.03, "obstacles": 0.03},
+    "modumorph": {"ft": 0.05, "incline": 0.05, "exploration": 0.03, "vt": 0.03, "obstacles": 0.03},
+}  # fmt: skip
+
+
+@pytest.mark.parametrize("task", ["ft", "incline", "exploration", "vt", "obstacles"])
+def test_paper_preset_matches_the_paper(task):
+    for method, table in ES.items():
+        cfg = resolve_train_config("paper", {"task": task, "method": method})
+        assert cfg.ppo.kl_threshold == table[task]
+        assert cfg.total_steps == (200_000_000 if task in ("vt", "obstacles") else 100_000_000)
+        assert (cfg.ppo.num_envs, cfg.ppo.rollout_steps) == (32, 2560)
+        assert (cfg.ppo.epochs, cfg.ppo.minibatch_size, cfg.ppo.lr) == (8, 5120, 3e-4)
+        assert (cfg.policy.height_map is not None) == (task in ("vt", "obstacles"))
+    mm = resolve_train_config("paper", {"task": task, "method": "metamorph"})
+    assert mm.ppo.kl_threshold == 0.2 and mm.policy.pos_embedding and mm.policy.embed_dropout == 0.1
+    assert resolve_train_config("paper", {"task": task}).iterations in (1220, 2441)
+
+
+def test_overrides_and_strict_keys():
+    layer = parse_overrides(["ppo.kl_threshold=0.03", "seed=7", "policy.d_model=64",
+                             "policy.fa_context_dims=[64,64,64]"])  # fmt: skip
+    cfg = resolve_train_config("cpu", layer)
+    assert cfg.ppo.kl_threshold == 0.03 and cfg.seed == 7 and cfg.policy.d_model == 64
+    with pytest.raises(ConfigError, match="did you mean 'epochs'"):
+        resolve_train_config("cpu", parse_overrides(["ppo.epoch=3"]))
+    with pytest.raises(ConfigError, match="did you mean 'total_steps'"):
+        resolve_train_config("cpu", {"total_step": 5})
+    with pytest.raises(ConfigError, match="expected an integer"):
+        resolve_train_config("cpu", parse_overrides(["ppo.epochs=two"]))
+    with pytest.raises(ConfigError, match="unknown preset"):
+        resolve_train_config("laptop")
+    with pytest.raises(ConfigError, match="KEY=VALUE"):
+        parse_overrides(["ppo.epochs"])
