@@ -15,6 +15,9 @@ from modumorph.errors import RobotFileError
 from modumorph.robots import features as F
 from modumorph.robots.morphology import Morphology
 
+_P1 = np.array([1, 2, 0])  # cross product a x b = a[P1] * b[P2] - a[P2] * b[P1]
+_P2 = np.array([2, 0, 1])
+
 
 class LimbObservation:
     """Builds the contract's per-limb observation for ``morph`` inside ``model``."""
@@ -30,6 +33,10 @@ class LimbObservation:
         self.n = n
         self.body_ids = np.asarray([model.body(limb.name).id for limb in morph.limbs])
         self.root_com = int(model.body_rootid[self.body_ids[0]])
+        first = int(self.body_ids[0])
+        consecutive = np.array_equal(self.body_ids, np.arange(first, first + n))
+        # Slices give views; fancy indexing would copy at every step.
+        self._bodies = slice(first, first + n) if consecutive else self.body_ids
 
         template = np.zeros((num_tokens, F.PROPRIO_DIM), dtype=np.float32)
         template[:n, F.LIMB_STATIC_SLICE] = morph.limb_static
@@ -63,23 +70,19 @@ class LimbObservation:
     def proprioceptive(self, data: mujoco.MjData) -> np.ndarray:
         """(S, 52) float32: the 52 features of reference facts 3.2 per real limb, zeros after."""
         out = self._template.copy()
-        ids = self.body_ids
-        xpos = data.xpos[ids]
-        # World-frame velocity of each body-frame origin, from MuJoCo's com-based cvel
-        # (what mj_objectVelocity with flg_local=0 returns, vectorised over limbs).
-        cvel = data.cvel[ids]
-        r = xpos - data.subtree_com[self.root_com]
+        bodies = self._bodies  # a slice when the limbs are consecutive bodies (the usual case)
+        xpos = data.xpos[bodies]
+        cvel = data.cvel[bodies]
         w = cvel[:, :3]
-        lin = cvel[:, 3:].copy()  # v + w x r, written out: np.cross costs more than the rest
-        lin[:, 0] += w[:, 1] * r[:, 2] - w[:, 2] * r[:, 1]
-        lin[:, 1] += w[:, 2] * r[:, 0] - w[:, 0] * r[:, 2]
-        lin[:, 2] += w[:, 0] * r[:, 1] - w[:, 1] * r[:, 0]
-        n = self.n
-        out[:n, F.XPOS] = xpos
-        out[:n, 0] -= xpos[0, 0]  # only x is relative to the torso (reference behaviour)
-        out[:n, F.XVELP] = lin
-        out[:n, F.XVELR] = cvel[:, :3]
-        out[:n, F.XQUAT] = data.xquat[ids]
+        # World-frame velocity of each body-frame origin from MuJoCo's com-based cvel:
+        # v + w x r with r from the subtree com (what mujoco_py's get_body_xvelp returned).
+        r = xpos - data.subtree_com[self.root_com]
+        dyn = out[: self.n]
+        dyn[:, F.XPOS] = xpos
+        dyn[:, 0] -= xpos[0, 0]  # only x is relative to the torso (reference behaviour)
+        dyn[:, F.XVELP] = cvel[:, 3:] + w[:, _P1] * r[:, _P2] - w[:, _P2] * r[:, _P1]
+        dyn[:, F.XVELR] = w
+        dyn[:, F.XQUAT] = data.xquat[bodies]
         flat = out.reshape(-1)
         flat[self._qpos_flat] = (data.qpos[self.qpos_adr] - self.q_lo) * self.q_scale
         flat[self._qvel_flat] = data.qvel[self.dof_adr]
