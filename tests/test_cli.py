@@ -76,3 +76,14 @@ def test_malformed_robot_file(tmp_path):
     proc = run("robots", "inspect", str(bad))
     assert proc.returncode == 2 and "Traceback" not in proc.stderr
     assert f"{bad}: malformed MJCF" in proc.stderr
+
+
+def test_rollout_runs_random_episodes(tmp_path, capsys):
+    suite = tmp_path / "suite"
+    assert main(["robots", "generate", "--count", "2", "--seed", "5", "--out", str(suite)]) == 0
+    capsys.readouterr()
+    args = ["rollout", "--robots", str(suite), "--num-envs", "2", "--workers", "0",
+            "--steps", "300", "--task", "exploration"]  # fmt: skip
+    assert main(args) == 0
+    out = capsys.readouterr().out
+    assert "600 env steps" in out and "2 robots" in out

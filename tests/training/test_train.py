@@ -146,3 +146,14 @@ def test_metamorph_dropout_is_replayed_in_the_update(tiny_suite, tmp_path, monke
         Trainer(cfg, open_suite(tiny_suite), run, False).train()
     assert seen[True] < 1e-4  # same sub-network as in the rollout
     assert seen[False] > 1e-3  # the reference's fresh masks: the ratio is already off
+
+
+def test_single_robot_budget_and_mlp_default(tiny_suite, capsys):
+    robot = sorted((tiny_suite / "xml").glob("*.xml"))[0]
+    args = ["train", "--preset", "smoke", "--single-robot", "sr-fair", "--robots", str(robot),
+            "--dry-run"]  # fmt: skip
+    assert main(args) == 0
+    out = capsys.readouterr().out
+    assert "method: mlp" in out and "total_steps: 1000000" in out
+    assert main([*args[:-1], "--single-robot", "sr-10m", "--dry-run"]) == 0
+    assert "total_steps: 10000000" in capsys.readouterr().out
