@@ -154,6 +154,12 @@ def build_parser() -> argparse.ArgumentParser:
     tr.add_argument("--dry-run", action="store_true", help="print the resolved config and exit")
     tr.set_defaults(handler=_train)
 
+    from modumorph.evaluation.cli import register as register_evaluation
+    from modumorph.evaluation.report_cli import register as register_report
+
+    register_evaluation(sub)
+    register_report(sub)
+
     bench = sub.add_parser("bench", help="throughput benchmarks (pass --help after the name)")
     bench.add_argument("what", choices=["env", "model"], help="which benchmark")
     bench.add_argument("rest", nargs=argparse.REMAINDER, help="arguments of the benchmark")

@@ -1,14 +1,24 @@
-"""Zero-shot returns of a trained policy on every robot of a suite, with frozen normalisers.
+"""Zero-shot rollouts: the raw return of fresh episodes of a frozen policy on every robot.
 
-Each robot gets ``episodes`` env slots; every slot records the raw return of its first
-episode (the published script's protocol, generalised from 32 slots to any count). Slots are
-filled ``num_envs`` at a time in the vector env, each episode starting from its own random
-initial state, and the env seeds derive from ``seed``, so a run is reproducible.
+The unit of work is one robot. Its ``episodes`` slots are run in blocks of
+``envs_per_robot`` parallel envs of that robot (the published script ran 32 envs per robot);
+every env contributes the return of its *first* episode, which starts from its own random
+initial state. All randomness of a block (the envs' reset seeds and the action noise) is
+derived from ``(protocol.seed, robot name, block index)`` alone, so a robot's returns do not
+depend on which other robots are evaluated, in which order, or with how many workers. That
+is what makes an evaluation both reproducible and resumable robot by robot.
+
+Robots are never mixed inside a block, and finished envs are reset onto the same robot (a
+fixed-robot sampler), so a worker compiles each robot once per env slot and never builds
+envs of robots it is not evaluating.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+import hashlib
+from collections.abc import Callable, Sequence
+from dataclasses import asdict, dataclass, field
+from typing import Any, Protocol
 
 import numpy as np
 import torch
@@ -16,23 +26,318 @@ import torch
 from modumorph.envs.factory import suite_env_factory
 from modumorph.envs.unimal_env import EnvConfig
 from modumorph.envs.vector import MultiRobotVectorEnv
+from modumorph.errors import ConfigError, ModumorphError
 from modumorph.robots.suites import Suite
 from modumorph.training.normalize import ObsNormalizer
+
+PROTOCOL_EPISODES = {"paper": 64, "published": 32}
+"""Default episodes per robot: the paper's 64 rollouts, the published script's 32 envs."""
+
+OBS_KEYS = ("context", "limb_mask", "action_mask", "height_map")
 
 
 @dataclass(frozen=True)
 class EvalProtocol:
+    """How a policy is evaluated; every field is recorded with the results.
+
+    ``paper``: 64 rollouts per robot from random initial states (the paper's Evaluation Setup;
+    it does not say whether actions were sampled, so ``deterministic`` chooses).
+    ``published``: the published ``tools/evaluate.py``: the first episode of each of 32 envs,
+    sampled actions, no fall termination. Both default to sampled actions and no fall
+    termination, the published defaults (reference facts 6, 8.2 item 7).
+    """
+
     episodes: int = 32
-    deterministic: bool = False  # the published script sampled actions
-    terminate_on_fall: bool = False  # ... and did not end episodes on falls (ft/vt)
+    deterministic: bool = False  # True: the Gaussian's mean; False: sampled actions
+    terminate_on_fall: bool = False  # the published script did not end episodes on falls
     seed: int = 1409
+    name: str = "published"
+    envs_per_robot: int = 32  # envs run together per robot (block size)
+    episode_steps: int = 1000  # the env's time limit (1000 in the reference)
+
+    def __post_init__(self) -> None:
+        for key in ("episodes", "envs_per_robot", "episode_steps"):
+            value = getattr(self, key)
+            if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+                raise ConfigError(f"evaluation {key}: expected a positive integer, got {value!r}")
+        if isinstance(self.seed, bool) or not isinstance(self.seed, int) or self.seed < 0:
+            raise ConfigError(f"evaluation seed: expected a non-negative integer, got {self.seed}")
+
+    @property
+    def block(self) -> int:
+        """Envs stepped together for one robot."""
+        return min(self.envs_per_robot, self.episodes)
 
     def describe(self) -> str:
         return (
-            f"{self.episodes} episodes per robot, "
+            f"{self.name}: {_plural(self.episodes, 'episode')} per robot, "
             f"{'deterministic (mean) actions' if self.deterministic else 'sampled actions'}, "
-            f"{'episodes end on falls' if self.terminate_on_fall else 'no fall termination'}"
+            f"{'episodes end on falls' if self.terminate_on_fall else 'no fall termination'}, "
+            f"seed {self.seed}, {_plural(self.block, 'env')} per robot, "
+            f"{self.episode_steps}-step limit"
         )
+
+    @property
+    def tag(self) -> str:
+        """Short name for output folders: the protocol plus every non-default flag."""
+        parts = [self.name]
+        if self.episodes != PROTOCOL_EPISODES.get(self.name, self.episodes):
+            parts.append(f"e{self.episodes}")
+        if self.deterministic:
+            parts.append("det")
+        if self.terminate_on_fall:
+            parts.append("fall")
+        if self.seed != EvalProtocol.seed:
+            parts.append(f"s{self.seed}")
+        if self.envs_per_robot != EvalProtocol.envs_per_robot:
+            parts.append(f"b{self.envs_per_robot}")
+        if self.episode_steps != EvalProtocol.episode_steps:
+            parts.append(f"t{self.episode_steps}")
+        return "_".join(parts)
+
+    def to_dict(self) -> dict[str, Any]:
+        return {**asdict(self), "description": self.describe()}
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> EvalProtocol:
+        return cls(**{k: data[k] for k in cls.__dataclass_fields__ if k in data})
+
+
+def _plural(n: int, word: str) -> str:
+    return f"{n} {word}{'' if n == 1 else 's'}"
+
+
+def make_protocol(
+    name: str = "paper",
+    episodes: int | None = None,
+    deterministic: bool = False,
+    terminate_on_fall: bool = False,
+    seed: int = 1409,
+    episode_steps: int = 1000,
+) -> EvalProtocol:
+    """A named protocol (``paper`` or ``published``) with the flags given."""
+    if name not in PROTOCOL_EPISODES:
+        raise ConfigError(f"unknown protocol {name!r}; expected paper or published")
+    return EvalProtocol(
+        episodes=PROTOCOL_EPISODES[name] if episodes is None else episodes,
+        deterministic=deterministic,
+        terminate_on_fall=terminate_on_fall,
+        seed=seed,
+        name=name,
+        episode_steps=episode_steps,
+    )
+
+
+class Actor(Protocol):
+    """What the evaluator needs of a policy (``ActorCritic`` has it; tests script it)."""
+
+    log_std: torch.Tensor
+
+    def prepare(self, obs: dict[str, torch.Tensor], robot_ids: torch.Tensor | None = None): ...
+
+    def action_mean(self, inp) -> torch.Tensor: ...
+
+    def eval(self): ...
+
+
+@dataclass
+class RobotResult:
+    """Every episode of one robot, in slot order."""
+
+    name: str
+    returns: list[float] = field(default_factory=list)
+    lengths: list[int] = field(default_factory=list)
+    unstable: int = 0  # episodes that ended because the physics blew up
+
+    @property
+    def mean(self) -> float:
+        return float(np.mean(self.returns))
+
+
+class _FixedRobotSampler:
+    """Always the robot being evaluated: autoresets of finished envs build nothing new."""
+
+    def __init__(self, num_robots: int):
+        self.num_robots = num_robots
+        self.robot = 0
+
+    def sample(self, n: int) -> np.ndarray:
+        return np.full(int(n), self.robot, dtype=np.int64)
+
+    def update(self, robot_ids, lengths) -> None:
+        pass
+
+    def end_iteration(self) -> None:
+        pass
+
+    def probabilities(self) -> np.ndarray:
+        p = np.zeros(self.num_robots)
+        p[self.robot] = 1.0
+        return p
+
+    def reseed(self, seed) -> None:
+        pass
+
+    def state_dict(self) -> dict:
+        return {"robot": self.robot}
+
+    def load_state_dict(self, state: dict) -> None:
+        self.robot = int(state["robot"])
+
+
+def block_seeds(seed: int, robot: str, block: int) -> tuple[int, int]:
+    """(vector-env reset seed, action-noise seed) of one block of one robot."""
+    digest = int.from_bytes(hashlib.sha256(robot.encode("utf-8")).digest()[:8], "little")
+    env_seed, noise_seed = np.random.SeedSequence([seed, digest, block]).generate_state(
+        2, dtype=np.uint64
+    )
+    return int(env_seed) & (2**63 - 1), int(noise_seed) & (2**63 - 1)
+
+
+def rollout_robots(
+    policy: Actor,
+    obs_norm: ObsNormalizer,
+    make_env: Callable,
+    names: Sequence[str],
+    protocol: EvalProtocol,
+    workers: int = 0,
+    todo: Sequence[int] | None = None,
+    on_result: Callable[[RobotResult], None] | None = None,
+) -> list[RobotResult]:
+    """Evaluate robots ``todo`` (indices into ``names``, default all) of an env factory.
+
+    ``make_env(robot_id)`` must be picklable when ``workers > 0``. ``on_result`` is called
+    after each robot (the evaluator writes it to disk there). Returns the results in order.
+    """
+    todo = list(range(len(names)) if todo is None else todo)
+    if not todo:
+        return []
+    block = protocol.block
+    sampler = _FixedRobotSampler(len(names))
+    per_worker = -(-block // max(1, workers))
+    envs = MultiRobotVectorEnv(
+        make_env, len(names), block, sampler, num_workers=workers, seed=protocol.seed,
+        max_cached_envs=2 * per_worker, auto_update_sampler=False,
+    )  # fmt: skip
+    policy.eval()
+    _clear_cache(policy)  # robot ids of this suite are not those seen in training
+    threads = torch.get_num_threads()
+    # Batches are at most envs_per_robot x tokens rows: one thread is fastest (several threads
+    # on small matrices mostly wait for each other) and leaves the cores to the simulators.
+    torch.set_num_threads(1)
+    out = []
+    try:
+        for robot in todo:
+            sampler.robot = robot
+            result = RobotResult(names[robot])
+            for j in range(-(-protocol.episodes // block)):
+                count = min(block, protocol.episodes - j * block)
+                _run_block(policy, obs_norm, envs, robot, j, count, protocol, result)
+            out.append(result)
+            if on_result is not None:
+                on_result(result)
+    finally:
+        torch.set_num_threads(threads)
+        envs.close()
+        _clear_cache(policy)
+    return out
+
+
+def _run_block(policy, obs_norm, envs, robot: int, j: int, count: int, protocol, result) -> None:
+    """First episode of ``count`` of the block's envs (the rest run but are not recorded)."""
+    env_seed, noise_seed = block_seeds(protocol.seed, result.name, j)
+    gen = torch.Generator().manual_seed(noise_seed)
+    n = envs.num_envs
+    obs, info = envs.reset(seed=env_seed, options={"robot_ids": [robot] * n})
+    returns = np.zeros(n)
+    lengths = np.zeros(n, np.int64)
+    unstable = np.zeros(n, bool)
+    done = np.zeros(n, bool)
+    done[count:] = True
+    for _ in range(protocol.episode_steps + 1):
+        if done.all():
+            break
+        action = _act(policy, obs_norm, obs, info["robot_id"], protocol.deterministic, gen)
+        obs, _, _, _, info = envs.step(action)
+        if "_episode" in info:
+            for i in np.flatnonzero(info["_episode"] & ~done):
+                returns[i] = info["episode"]["r"][i]
+                lengths[i] = info["episode"]["l"][i]
+                unstable[i] = "_unstable" in info and bool(
+                    info["_unstable"][i] and info["unstable"][i]
+                )
+                done[i] = True
+    if not done.all():
+        raise ModumorphError(
+            f"robot {result.name}: an episode did not end within {protocol.episode_steps} "
+            "steps (the env ignores its time limit)"
+        )
+    result.returns.extend(float(r) for r in returns[:count])
+    result.lengths.extend(int(x) for x in lengths[:count])
+    result.unstable += int(unstable[:count].sum())
+
+
+def _act(policy, obs_norm, obs, robot_ids, deterministic: bool, gen) -> np.ndarray:
+    proprio = obs_norm.normalize(obs["proprioceptive"], obs["limb_mask"])
+    tobs = {"proprioceptive": torch.from_numpy(proprio)}
+    for key in OBS_KEYS:
+        if key in obs:
+            tobs[key] = torch.from_numpy(np.ascontiguousarray(obs[key]))
+    with torch.inference_mode():
+        inp = policy.prepare(tobs, torch.as_tensor(robot_ids))
+        mean = policy.action_mean(inp).float()
+        # Drawn even when deterministic, so both modes consume the generator identically.
+        noise = torch.randn(mean.shape, generator=gen)
+        action = mean if deterministic else mean + torch.exp(policy.log_std.float()) * noise
+        mask = tobs["action_mask"] != 0
+        return torch.where(mask, action, torch.zeros_like(action)).numpy()
+
+
+def _clear_cache(policy) -> None:
+    clear = getattr(policy, "clear_cache", None)
+    if clear is not None:
+        clear()
+
+
+# -- suites -------------------------------------------------------------------------------------
+
+
+def robot_tokens(suite: Suite, name: str) -> int:
+    """Limb tokens (torso included) of a suite robot: from its metadata, else from the MJCF."""
+    import json
+
+    meta = suite.metadata_path(name)
+    if meta.is_file():
+        try:
+            num_limbs = json.loads(meta.read_text(encoding="utf-8")).get("num_limbs")
+        except (OSError, ValueError):
+            num_limbs = None
+        if isinstance(num_limbs, int):
+            return num_limbs + 1
+    from modumorph.robots.morphology import load_morphology
+
+    return load_morphology(suite.xml_path(name)).num_tokens
+
+
+def check_tokens(suite: Suite, num_tokens: int) -> None:
+    """One-line error for the first robot with more limb tokens than the model takes."""
+    for name in suite.names:
+        tokens = robot_tokens(suite, name)
+        if tokens > num_tokens:
+            raise ModumorphError(
+                f"{suite.xml_path(name)}: robot {name} has {tokens} limb tokens but the model "
+                f"takes {num_tokens}"
+            )
+
+
+def suite_factory(suite: Suite, task: str, protocol: EvalProtocol, num_tokens: int):
+    """``(make_env, num_robots)`` of a suite with the protocol's env options."""
+    env_cfg = EnvConfig(
+        num_tokens=num_tokens,
+        terminate_on_fall=protocol.terminate_on_fall,
+        max_episode_steps=protocol.episode_steps,
+    )
+    return suite_env_factory(suite, task, env_cfg)
 
 
 def evaluate_suite(
@@ -45,51 +350,13 @@ def evaluate_suite(
     num_envs: int = 16,
     workers: int = 2,
 ) -> dict[str, list[float]]:
-    """{robot name: [return of each episode]} for every robot of ``suite``."""
-    env_cfg = EnvConfig(num_tokens=num_tokens, terminate_on_fall=protocol.terminate_on_fall)
-    make_env, num_robots = suite_env_factory(suite, task, env_cfg)
-    slots = [r for r in range(num_robots) for _ in range(protocol.episodes)]
-    num_envs = max(1, min(num_envs, len(slots)))
-    results: dict[int, list[float]] = {r: [] for r in range(num_robots)}
-    envs = MultiRobotVectorEnv(
-        make_env, num_robots, num_envs, "uniform", num_workers=workers, seed=protocol.seed
-    )
-    policy.eval()
-    policy.clear_cache()  # robot ids of this suite are not those seen in training
-    gen = torch.Generator().manual_seed(protocol.seed)
-    try:
-        for start in range(0, len(slots), num_envs):
-            chunk = slots[start : start + num_envs]
-            ids = chunk + [chunk[-1]] * (num_envs - len(chunk))
-            obs, info = envs.reset(seed=protocol.seed + start, options={"robot_ids": ids})
-            done = np.zeros(num_envs, bool)
-            done[len(chunk) :] = True
-            while not done.all():
-                action = _act(policy, obs_norm, obs, info["robot_id"], protocol, gen)
-                obs, _, _, _, info = envs.step(action)
-                if "_episode" in info:
-                    for i in np.flatnonzero(info["_episode"] & ~done):
-                        results[ids[i]].append(float(info["episode"]["r"][i]))
-                        done[i] = True
-    finally:
-        envs.close()
-        policy.clear_cache()
-    return {suite.names[r]: rs for r, rs in results.items()}
+    """{robot name: [return of each episode]} for every robot of ``suite``.
 
-
-def _act(policy, obs_norm, obs, robot_ids, protocol: EvalProtocol, gen) -> np.ndarray:
-    tobs = {
-        "proprioceptive": torch.from_numpy(
-            obs_norm.normalize(obs["proprioceptive"], obs["limb_mask"])
-        )
-    }
-    for key in ("context", "limb_mask", "action_mask", "height_map"):
-        if key in obs:
-            tobs[key] = torch.from_numpy(np.ascontiguousarray(obs[key]))
-    with torch.no_grad():
-        mean, _, _ = policy.act(tobs, torch.as_tensor(robot_ids), deterministic=True)
-        if protocol.deterministic:
-            return mean.numpy()
-        std = torch.exp(policy.log_std.float())
-        noise = torch.randn(mean.shape, generator=gen) * std
-        return (mean + noise).numpy()
+    ``num_envs`` is accepted for compatibility and ignored: the envs per robot are the
+    protocol's ``envs_per_robot``, because the returns depend on it.
+    """
+    del num_envs
+    check_tokens(suite, num_tokens)
+    make_env, _ = suite_factory(suite, task, protocol, num_tokens)
+    results = rollout_robots(policy, obs_norm, make_env, suite.names, protocol, workers)
+    return {r.name: r.returns for r in results}

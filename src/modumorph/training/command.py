@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 
 import numpy as np
@@ -10,7 +9,7 @@ import numpy as np
 from modumorph.config import load_yaml, parse_overrides
 from modumorph.errors import ModumorphError
 from modumorph.robots.morphology import load_morphology
-from modumorph.robots.suites import Suite, open_suite, resolve_suite
+from modumorph.robots.suites import Suite, resolve_suite
 from modumorph.training.config import TrainConfig, resolve_train_config
 from modumorph.training.run_dir import RunDir
 
@@ -105,37 +104,20 @@ def run_train(args) -> int:
         print(f"mean return: first iterations {np.mean(curve[:k]):.1f}, "
               f"last iterations {np.mean(curve[-k:]):.1f}")  # fmt: skip
     if cfg.eval_robots and not args.no_eval:
-        _evaluate(trainer, cfg, run)
+        _evaluate(cfg, run)
     return 0
 
 
-def _evaluate(trainer, cfg: TrainConfig, run: RunDir) -> None:
-    from modumorph.evaluation.zero_shot import EvalProtocol, evaluate_suite
+def _evaluate(cfg: TrainConfig, run: RunDir) -> None:
+    """Zero-shot on the held-out suite, written like ``modumorph evaluate`` would."""
+    from modumorph.evaluation.evaluate import evaluate_run
+    from modumorph.evaluation.loading import load_run_policy
+    from modumorph.evaluation.zero_shot import make_protocol
 
-    suite = (
-        open_suite(cfg.eval_robots)
-        if not str(cfg.eval_robots).startswith("default")
-        else resolve_suite(cfg.eval_robots)
-    )
-    protocol = EvalProtocol(episodes=cfg.eval_episodes, seed=cfg.seed)
-    returns = evaluate_suite(
-        trainer.policy, trainer.obs_norm, suite, cfg.task, protocol,
-        num_tokens=cfg.num_tokens, workers=0 if cfg.deterministic else cfg.workers,
-    )  # fmt: skip
-    per_robot = {name: float(np.mean(rs)) for name, rs in returns.items()}
-    mean = float(np.mean(list(per_robot.values())))
-    out = run.path / "evaluation"
-    out.mkdir(exist_ok=True)
-    (out / "zero_shot.json").write_text(
-        json.dumps(
-            {
-                "protocol": protocol.describe(),
-                "suite": str(suite.root),
-                "mean": mean,
-                "returns": returns,
-            },
-            indent=1,
-        )  # fmt: skip
-    )
+    suite = resolve_suite(cfg.eval_robots)
+    protocol = make_protocol("paper", episodes=cfg.eval_episodes, seed=cfg.seed)
+    workers = 0 if cfg.deterministic else cfg.workers
+    result = evaluate_run(load_run_policy(run.path), suite, protocol, workers=workers)
+    mean = float(np.mean(list(result.robot_means.values())))
     print(f"zero-shot on {len(suite)} held-out robots ({protocol.describe()}): "
-          f"mean return {mean:.1f}")  # fmt: skip
+          f"mean return {mean:.1f} (details: {result.path})")  # fmt: skip

@@ -122,6 +122,7 @@ PRESETS: dict[str, dict[str, Any]] = {
         "policy_size": "small",
         "total_steps": 256,
         "workers": 0,
+        "torch_threads": 1,
         "checkpoint_every": 1,
         "eval_episodes": 1,
         "ppo": {

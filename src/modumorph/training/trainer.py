@@ -184,10 +184,10 @@ class Trainer:
         # (and, by default, replay each sample's mask in the update via its seed).
         dropout = cfg.policy.embed_dropout > 0
         self.policy.train(dropout)
-        # While env workers simulate, one inference thread avoids fighting them for cores.
+        # Rollout batches are tiny: one inference thread is faster than several (thread
+        # start-up dominates) and leaves the other cores to the env workers.
         update_threads = torch.get_num_threads()
-        if self.envs.num_workers > 0:
-            torch.set_num_threads(1)
+        torch.set_num_threads(1)
         for t in range(T):
             t0 = time.perf_counter()
             step_seeds = None

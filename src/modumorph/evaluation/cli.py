@@ -1,0 +1,211 @@
+"""The ``evaluate`` and ``compare`` subcommands, added to the main CLI by :func:`register`.
+
+Handlers return an exit code and raise ``ModumorphError`` for user errors (the main CLI prints
+those as one line and exits 2). Heavy imports happen inside the handlers so that ``--help``
+stays instant.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+from pathlib import Path
+
+from modumorph.errors import ModumorphError
+
+EVALUATE_USAGE = """\
+modumorph evaluate RUN_DIR [--robots DIR] [--episodes N] [--deterministic]
+                   [--terminate-on-fall] [--protocol paper|published] [--workers W]
+                   [--seed S] [--out NAME]
+modumorph evaluate RUN_DIR --variants DIR [--robots DIR] [...the same options]"""
+COMPARE_USAGE = """\
+modumorph compare RUN_DIR [RUN_DIR ...] [--by method] [--eval NAME]
+                  [--format md|latex|csv] [--out FILE]"""
+
+
+def register(subparsers) -> None:
+    """Add ``evaluate`` and ``compare`` to the main CLI's subparsers."""
+    ev = subparsers.add_parser(
+        "evaluate",
+        help="zero-shot returns of a trained run on a robot suite or its variants",
+        usage=EVALUATE_USAGE,
+        description="Run a run's checkpoint zero-shot (frozen normalisers) on every robot of a "
+        "suite; write every episode's return to RUN_DIR/evaluation/NAME/ (returns.json, "
+        "returns.csv, robots.csv) and print the per-robot table and the suite mean. "
+        "Interrupted evaluations continue where they stopped when the same command is rerun.",
+    )
+    ev.add_argument("run_dir", metavar="RUN_DIR", help="a training run directory")
+    ev.add_argument("--robots", help="suite dir or default[:test] (default: the run's "
+                    "eval_robots); with --variants: the unvaried robots")  # fmt: skip
+    ev.add_argument("--variants", metavar="DIR",
+                    help="a `modumorph robots vary` output (kinematics/ and dynamics/)")  # fmt: skip
+    ev.add_argument("--protocol", choices=["paper", "published"], default="paper",
+                    help="paper: 64 rollouts per robot; published: the published script's "
+                    "first episode of each of 32 envs (default: paper)")  # fmt: skip
+    ev.add_argument("--episodes", type=int, help="episodes per robot (default: 64 paper, "
+                    "32 published)")  # fmt: skip
+    ev.add_argument("--deterministic", action="store_true",
+                    help="act with the Gaussian's mean (default: sampled actions)")  # fmt: skip
+    ev.add_argument("--terminate-on-fall", action="store_true",
+                    help="end episodes on falls, as in training (default: no fall termination)")  # fmt: skip
+    ev.add_argument("--seed", type=int, default=1409, help="evaluation seed (default 1409)")
+    ev.add_argument("--workers", type=int, help="env worker processes, 0 = in-process "
+                    "(default: the run's workers, at most the CPU count)")  # fmt: skip
+    ev.add_argument("--episode-steps", type=int, default=1000,
+                    help="episode time limit in steps (default 1000, the env's)")  # fmt: skip
+    ev.add_argument("--out", metavar="NAME", help="output folder name under RUN_DIR/evaluation "
+                    "(default: <suite folder>_<protocol tag>)")  # fmt: skip
+    ev.add_argument("--no-progress", action="store_true", help="no per-robot progress lines")
+    ev.set_defaults(handler=run_evaluate)
+
+    cmp = subparsers.add_parser(
+        "compare",
+        help="table of methods x tasks over seeds, best and Welch's-test ties marked",
+        usage=COMPARE_USAGE,
+        description="Group runs by method (or any config key) across seeds and by task; each "
+        "cell is the mean ± std over seeds of the per-seed suite means. The best per task is "
+        "bold; entries not significantly different from it (Welch's t-test) are underlined "
+        "(LaTeX), marked † (Markdown) or flagged (CSV).",
+    )
+    cmp.add_argument("runs", nargs="+", metavar="RUN_DIR", help="training run directories")
+    cmp.add_argument("--by", default="method", help="config key to group by (default method)")
+    cmp.add_argument("--eval", dest="evaluation", metavar="NAME",
+                     help="which evaluation of each run (default: the most recent complete one)")  # fmt: skip
+    cmp.add_argument("--format", choices=["md", "latex", "csv"], default="md")
+    cmp.add_argument("--out", metavar="FILE", help="write the table here (default: stdout)")
+    cmp.add_argument("--alpha", type=float, default=0.05, help="significance level (0.05)")
+    cmp.add_argument("--ddof", type=int, default=0, choices=[0, 1],
+                     help="std over seeds: 0 = population (numpy, default), 1 = sample")  # fmt: skip
+    cmp.add_argument("--decimals", type=int, help="digits after the point (default: by size)")
+    cmp.add_argument("--transpose", action="store_true",
+                     help="environments as rows, methods as columns (the paper's orientation)")  # fmt: skip
+    cmp.set_defaults(handler=run_compare)
+
+
+class _Printer:
+    """Header and resume count on stdout; one progress line per robot on stderr."""
+
+    def __init__(self, show_progress: bool):
+        self.show_progress = show_progress
+        self.folder = None  # the evaluation running now
+
+    def start(self, ev) -> None:
+        from modumorph.evaluation.evaluate import format_header
+
+        self.folder = ev.path
+        print(format_header(ev), flush=True)
+        done = len(ev.results)
+        if done:
+            print(f"  resuming: {done} of {len(ev.names)} robots already evaluated", flush=True)
+
+    def robot(self, done: int, total: int, result) -> None:
+        if self.show_progress:
+            print(f"[{done}/{total}] {result.name}: mean {result.mean:.2f} over "
+                  f"{len(result.returns)} episodes", file=sys.stderr, flush=True)  # fmt: skip
+
+
+def _workers(args, cfg) -> int:
+    workers = cfg.workers if args.workers is None else args.workers
+    if workers < 0:
+        raise ModumorphError(f"--workers: expected 0 or more, got {workers}")
+    return min(workers, os.cpu_count() or 1) if args.workers is None else workers
+
+
+def run_evaluate(args) -> int:
+    from modumorph.evaluation.loading import load_run_policy
+    from modumorph.evaluation.zero_shot import make_protocol
+
+    if args.episodes is not None and args.episodes < 1:
+        raise ModumorphError(f"--episodes: expected a positive number, got {args.episodes}")
+    if args.out is not None and (
+        not args.out.strip() or Path(args.out).is_absolute() or ".." in Path(args.out).parts
+    ):
+        raise ModumorphError(
+            f"--out: expected a folder name under RUN_DIR/evaluation, got {args.out!r}"
+        )
+    if args.variants:  # check the folder before loading anything heavy
+        from modumorph.evaluation.variants import open_variants
+
+        open_variants(args.variants)
+    loaded = load_run_policy(args.run_dir)
+    protocol = make_protocol(
+        args.protocol, args.episodes, args.deterministic, args.terminate_on_fall, args.seed,
+        args.episode_steps,
+    )  # fmt: skip
+    workers = _workers(args, loaded.config)
+    printer = _Printer(not args.no_progress)
+    try:
+        return _evaluate(args, loaded, protocol, workers, printer)
+    except KeyboardInterrupt:
+        where = f" in {printer.folder}" if printer.folder else ""
+        print(f"interrupted; finished robots are saved{where}; rerun the same command to "
+              "continue", file=sys.stderr)  # fmt: skip
+        return 130
+
+
+def _evaluate(args, loaded, protocol, workers: int, printer: _Printer) -> int:
+    from modumorph.evaluation.evaluate import evaluate_run, format_table
+    from modumorph.robots.suites import resolve_suite
+
+    if args.variants:
+        from modumorph.evaluation.variants import evaluate_variants, format_report
+
+        report = evaluate_variants(loaded, args.variants, protocol, workers, args.robots,
+                                   args.out, printer)  # fmt: skip
+        for group, ev in report.evaluations.items():
+            print(f"{group}: suite mean {ev.suite_mean:.2f} over {len(ev.names)} robots")
+        print(format_report(report))
+        return 0
+    spec = args.robots or loaded.config.eval_robots
+    if not spec:
+        raise ModumorphError(f"{loaded.path}: the run has no eval_robots; pass --robots DIR")
+    suite = resolve_suite(spec)
+    ev = evaluate_run(loaded, suite, protocol, workers, args.out, progress=printer)
+    print(format_table(ev))
+    print(f"wrote {ev.path}/returns.json, returns.csv, robots.csv")
+    return 0
+
+
+def run_compare(args) -> int:
+    from modumorph.evaluation.compare import compare_runs, render
+    from modumorph.evaluation.evaluate import write_atomic
+
+    if not 0 < args.alpha < 1:
+        raise ModumorphError(f"--alpha: expected a level in (0, 1), got {args.alpha}")
+    table = compare_runs(args.runs, args.by, args.evaluation, args.alpha, args.ddof)
+    text = render(table, args.format, args.decimals, args.transpose)
+    if args.out:
+        write_atomic(Path(args.out), text)
+        print(f"wrote {args.out}", file=sys.stderr)
+    else:
+        print(text, end="")
+    return 0
+
+
+def build_parser_with_evaluation() -> argparse.ArgumentParser:
+    """The main parser with these subcommands added (until the main CLI registers them)."""
+    from modumorph import cli
+
+    parser = cli.build_parser()
+    sub = next(a for a in parser._actions if isinstance(a, argparse._SubParsersAction))
+    if "evaluate" not in sub.choices:
+        register(sub)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Like ``modumorph.cli.main`` but with ``evaluate`` and ``compare`` registered."""
+    args = build_parser_with_evaluation().parse_args(argv)
+    try:
+        return int(args.handler(args) or 0)
+    except ModumorphError as exc:
+        print(f"modumorph: error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("modumorph: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":  # python -m modumorph.evaluation.cli evaluate|compare ...
+    sys.exit(main())

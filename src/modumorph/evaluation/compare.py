@@ -1,0 +1,385 @@
+"""Comparing runs: methods x tasks, mean ± std over seeds, best and ties by Welch's t-test.
+
+This is the paper's ``table:generalization``: each cell is the mean ± std over training seeds
+of the per-seed suite mean return; the best method per task is bold, and the methods not
+significantly different from it (Welch's t-test, p >= 0.05) are underlined in LaTeX and marked
+† in Markdown. Each run contributes the suite mean of one of its evaluations
+(``evaluation/<name>/returns.json``; or the ``zero_shot.json`` that ``modumorph train``
+writes). Runs of one task must have been evaluated the same way (same protocol and robots):
+mixing them is refused, because it would compare different things.
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import json
+import math
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from modumorph.config import to_dict
+from modumorph.errors import ModumorphError
+from modumorph.evaluation.evaluate import list_evaluations, read_evaluation
+from modumorph.evaluation.stats import Marks, mark_best, mean_std
+from modumorph.policies.presets import METHODS, TASKS
+from modumorph.training.run_dir import RunDir
+
+METHOD_LABELS = {
+    "metamorph": "MetaMorph",
+    "metamorph-star": "MetaMorph*",
+    "fa": "FA",
+    "hn": "HN",
+    "modumorph": "FA+HN",
+    "mlp": "MLP",
+}
+TASK_LABELS = {
+    "ft": "FT",
+    "incline": "Incline",
+    "exploration": "Exploration",
+    "vt": "VT",
+    "obstacles": "Obstacles",
+}
+LEGACY = "zero_shot"  # evaluation/zero_shot.json written by `modumorph train`
+
+
+@dataclass(frozen=True)
+class RunScore:
+    """One run's score: its group (e.g. method), task, seed and suite mean."""
+
+    run: Path
+    group: str
+    task: str
+    seed: int
+    evaluation: str
+    score: float
+    signature: str  # protocol and robots: equal for runs that may be compared
+
+
+def _group_value(cfg, key: str) -> str:
+    value = to_dict(cfg)
+    for part in key.split("."):
+        if not isinstance(value, dict) or part not in value:
+            raise ModumorphError(f"--by {key}: no such config key (e.g. method, ppo.kl_threshold)")
+        value = value[part]
+    return str(value)
+
+
+def _candidates(run_dir: Path) -> dict[str, Path]:
+    found = list_evaluations(run_dir)
+    legacy = run_dir / "evaluation" / f"{LEGACY}.json"
+    if legacy.is_file() and LEGACY not in found:
+        found[LEGACY] = legacy
+    return found
+
+
+def _load(path: Path, name: str) -> tuple[float, str, bool, str]:
+    """(suite mean, signature, complete, status) of one evaluation file or folder."""
+    if path.suffix == ".json":  # the training command's summary
+        try:
+            data = json.loads(path.read_text(encoding="utf-8"))
+            return float(data["mean"]), f"{data['protocol']} on {Path(data['suite']).name} " \
+                f"({len(data['returns'])} robots)", True, ""  # fmt: skip
+        except (OSError, ValueError, KeyError, TypeError) as exc:
+            raise ModumorphError(f"{path}: unreadable evaluation ({exc})") from None
+    data = read_evaluation(path)
+    protocol = data["protocol"]["description"]
+    signature = f"{protocol} on {data.get('suite_name')} ({data['num_robots']} robots)"
+    status = f"{data['num_evaluated']} of {data['num_robots']} robots"
+    mean = data["suite_mean"]
+    return (float("nan") if mean is None else float(mean)), signature, data["complete"], status
+
+
+def run_score(run_dir: str | Path, evaluation: str | None = None, by: str = "method") -> RunScore:
+    """The score of one run from its chosen (default: most recent complete) evaluation."""
+    run, cfg = RunDir.open(run_dir, with_logger=False)
+    found = _candidates(run.path)
+    if not found:
+        raise ModumorphError(
+            f"{run.path}: no evaluation; run: modumorph evaluate {run.path} --robots DIR"
+        )
+    if evaluation is not None:
+        if evaluation not in found:
+            raise ModumorphError(
+                f"{run.path}: no evaluation named {evaluation!r} (has: {', '.join(sorted(found))})"
+            )
+        name = evaluation
+    else:
+        complete = {n: p for n, p in found.items() if _load(p, n)[2]}
+        if not complete:
+            raise ModumorphError(
+                f"{run.path}: no complete evaluation (has: {', '.join(sorted(found))})"
+            )
+        name = max(complete, key=lambda n: (_mtime(complete[n]), n))
+    score, signature, complete_flag, status = _load(found[name], name)
+    if not complete_flag:
+        raise ModumorphError(
+            f"{run.path}: evaluation {name!r} is incomplete ({status}); rerun the same "
+            "modumorph evaluate command to finish it"
+        )
+    return RunScore(run.path, _group_value(cfg, by), cfg.task, cfg.seed, name, score, signature)
+
+
+def _mtime(path: Path) -> float:
+    file = path if path.suffix == ".json" else path / "returns.json"
+    return file.stat().st_mtime
+
+
+@dataclass
+class Cell:
+    group: str
+    task: str
+    scores: list[RunScore]
+    mean: float
+    std: float
+    best: bool = False
+    not_different: bool = False  # not significantly different from the best (tie)
+    p_value: float | None = None  # Welch's test against the best (None: best or untestable)
+    test_note: str = ""  # why no test was possible
+
+    @property
+    def values(self) -> list[float]:
+        return [s.score for s in self.scores]
+
+    @property
+    def seeds(self) -> list[int]:
+        return [s.seed for s in self.scores]
+
+
+@dataclass
+class Table:
+    by: str
+    groups: list[str]
+    tasks: list[str]
+    cells: dict[tuple[str, str], Cell]
+    alpha: float
+    ddof: int
+    signatures: dict[str, str]  # task -> how its runs were evaluated
+    notes: list[str] = field(default_factory=list)
+
+
+def build_table(scores: Sequence[RunScore], by: str = "method", alpha: float = 0.05,
+                ddof: int = 0) -> Table:  # fmt: skip
+    """Cells per (group, task), best per task and the Welch's-test ties."""
+    if not scores:
+        raise ModumorphError("compare: no runs")
+    seen: dict[tuple[str, str, int], Path] = {}
+    for s in scores:
+        key = (s.group, s.task, s.seed)
+        if key in seen:
+            raise ModumorphError(
+                f"compare: {seen[key]} and {s.run} are both {by} {s.group} on {s.task} with "
+                f"seed {s.seed}"
+            )
+        seen[key] = s.run
+    signatures: dict[str, str] = {}
+    for s in scores:
+        if signatures.setdefault(s.task, s.signature) != s.signature:
+            first = next(x for x in scores if x.task == s.task)
+            raise ModumorphError(
+                f"compare: runs of task {s.task} were evaluated differently ({first.run}: "
+                f"{first.signature}; {s.run}: {s.signature}); choose one with --eval NAME"
+            )
+    cells: dict[tuple[str, str], Cell] = {}
+    for s in scores:
+        cells.setdefault((s.group, s.task), Cell(s.group, s.task, [], 0.0, 0.0)).scores.append(s)
+    for cell in cells.values():
+        cell.scores.sort(key=lambda s: s.seed)
+        cell.mean, cell.std = mean_std(cell.values, ddof=ddof)
+    groups = _order({s.group for s in scores}, METHODS if by == "method" else ())
+    tasks = _order({s.task for s in scores}, TASKS)
+    table = Table(by, groups, tasks, cells, alpha, ddof, signatures)
+    untested: list[str] = []
+    for task in tasks:
+        column = {g: cells[(g, task)].values for g in groups if (g, task) in cells}
+        marks: Marks = mark_best(column, alpha)
+        for g in column:
+            cell = cells[(g, task)]
+            cell.best = g == marks.best
+            test = marks.tests.get(g)
+            if test is not None:
+                cell.p_value = test.p
+                cell.not_different = marks.not_different(g)
+                cell.test_note = test.reason
+                if not test.testable:
+                    untested.append(f"{label(by, g)} on {TASK_LABELS.get(task, task)}")
+    table.notes = _notes(table, untested)
+    return table
+
+
+def _order(values: set[str], preferred: Sequence[str]) -> list[str]:
+    first = [v for v in preferred if v in values]
+    return first + sorted(values - set(first))
+
+
+def label(by: str, group: str) -> str:
+    return METHOD_LABELS.get(group, group) if by == "method" else f"{by}={group}"
+
+
+def _notes(table: Table, untested: list[str]) -> list[str]:
+    counts = sorted({len(c.scores) for c in table.cells.values()})
+    seeds = "/".join(str(n) for n in counts)
+    notes = [
+        f"Mean ± std (ddof={table.ddof}) over {seeds} training seed(s) of each run's mean "
+        "return over the evaluation robots."
+    ]
+    if counts == [1]:
+        notes.append(
+            "Single seed per cell: no significance test is possible; only the best is marked."
+        )
+    elif untested:
+        notes.append(f"No significance test (fewer than 2 seeds) for: {', '.join(untested)}.")
+    for task in table.tasks:
+        notes.append(f"{TASK_LABELS.get(task, task)}: {table.signatures[task]}.")
+    return notes
+
+
+# -- formats --------------------------------------------------------------------------------
+
+
+def _decimals(table: Table, decimals: int | None) -> int:
+    if decimals is not None:
+        return decimals
+    biggest = max((abs(c.mean) for c in table.cells.values() if math.isfinite(c.mean)), default=0)
+    return 0 if biggest >= 100 else 1 if biggest >= 10 else 2
+
+
+def _grid(
+    table: Table, transpose: bool
+) -> tuple[list[str], list[str], Callable[[str, str], Cell | None]]:
+    """Row keys, column keys and a lookup (row, col) -> cell, in the requested orientation."""
+    if transpose:  # the paper's orientation: environments as rows, methods as columns
+        return table.tasks, table.groups, lambda r, c: table.cells.get((c, r))
+    return table.groups, table.tasks, lambda r, c: table.cells.get((r, c))
+
+
+def _row_label(table: Table, key: str, transpose: bool) -> str:
+    return TASK_LABELS.get(key, key) if transpose else label(table.by, key)
+
+
+def _col_label(table: Table, key: str, transpose: bool) -> str:
+    return label(table.by, key) if transpose else TASK_LABELS.get(key, key)
+
+
+def _number(cell: Cell, decimals: int, pm: str) -> str:
+    """``mean ± std``; a single seed has no spread to show, so just the mean."""
+    if len(cell.scores) == 1:
+        return f"{cell.mean:.{decimals}f}"
+    return f"{cell.mean:.{decimals}f}{pm}{cell.std:.{decimals}f}"
+
+
+def to_markdown(table: Table, decimals: int | None = None, transpose: bool = False) -> str:
+    d = _decimals(table, decimals)
+    rows, cols, get = _grid(table, transpose)
+    corner = "Environment" if transpose else ("Method" if table.by == "method" else table.by)
+    lines = [
+        "| " + " | ".join([corner, *(_col_label(table, c, transpose) for c in cols)]) + " |",
+        "|---" + "|---:" * len(cols) + "|",
+    ]
+    for r in rows:
+        out = [_row_label(table, r, transpose)]
+        for c in cols:
+            cell = get(r, c)
+            if cell is None:
+                out.append("–")
+                continue
+            text = _number(cell, d, " ± ")
+            out.append(f"**{text}**" if cell.best else f"{text} †" if cell.not_different else text)
+        lines.append("| " + " | ".join(out) + " |")
+    lines.append("")
+    lines.append(
+        f"- **Bold**: best per environment. †: not significantly different from the best "
+        f"(Welch's t-test, p ≥ {table.alpha:g})."
+    )
+    lines.extend(f"- {note}" for note in table.notes)
+    return "\n".join(lines) + "\n"
+
+
+def _tex(text: str) -> str:
+    for a, b in (("\\", r"\textbackslash{}"), ("_", r"\_"), ("&", r"\&"), ("%", r"\%"),
+                 ("#", r"\#"), ("$", r"\$")):  # fmt: skip
+        text = text.replace(a, b)
+    return text
+
+
+def to_latex(table: Table, decimals: int | None = None, transpose: bool = False) -> str:
+    d = _decimals(table, decimals)
+    rows, cols, get = _grid(table, transpose)
+    corner = "Environment" if transpose else ("Method" if table.by == "method" else table.by)
+    lines = [
+        f"% Bold: best per environment; underline: not significantly different from the best "
+        f"(Welch's t-test, p >= {table.alpha:g}).",
+        *(f"% {_tex(n)}" for n in table.notes),
+        r"\begin{tabular}{l" + "c" * len(cols) + "}",
+        r"\toprule",
+        " & ".join([_tex(corner), *(_tex(_col_label(table, c, transpose)) for c in cols)]) + r" \\",
+        r"\midrule",
+    ]
+    for r in rows:
+        out = [_tex(_row_label(table, r, transpose))]
+        for c in cols:
+            cell = get(r, c)
+            if cell is None:
+                out.append("--")
+                continue
+            text = _number(cell, d, r"\pm")
+            if cell.best:
+                text = rf"\bf{{{text}}}"
+            elif cell.not_different:
+                text = rf"\underline{{{text}}}"
+            out.append(f"${text}$")
+        lines.append(" & ".join(out) + r" \\")
+    lines.append(r"\bottomrule")
+    single = [n for n in table.notes if n.startswith(("Single seed", "No significance"))]
+    for note in single:
+        lines.append(rf"\multicolumn{{{len(cols) + 1}}}{{l}}{{\footnotesize {_tex(note)}}} \\")
+    lines.append(r"\end{tabular}")
+    return "\n".join(lines) + "\n"
+
+
+CSV_COLUMNS = ("task", "mean", "std", "n_seeds", "seeds", "values", "best",
+               "not_significantly_different", "p_value_vs_best", "test", "runs", "evaluations")  # fmt: skip
+
+
+def to_csv(table: Table) -> str:
+    """One row per cell (long format); ``best`` and the tie flag as true/false."""
+    buf = io.StringIO()
+    writer = csv.writer(buf, lineterminator="\n")
+    writer.writerow([table.by, *CSV_COLUMNS])
+    for g in table.groups:
+        for t in table.tasks:
+            cell = table.cells.get((g, t))
+            if cell is None:
+                continue
+            if cell.best:
+                test = "best"
+            elif cell.p_value is None:
+                test = cell.test_note or "untested"
+            else:
+                test = "welch"
+            writer.writerow([
+                g, t, repr(cell.mean), repr(cell.std), len(cell.scores),
+                ";".join(map(str, cell.seeds)), ";".join(repr(v) for v in cell.values),
+                str(cell.best).lower(), str(cell.not_different).lower(),
+                "" if cell.p_value is None else repr(cell.p_value), test,
+                ";".join(str(s.run) for s in cell.scores),
+                ";".join(s.evaluation for s in cell.scores),
+            ])  # fmt: skip
+    return buf.getvalue()
+
+
+def compare_runs(run_dirs: Sequence[str | Path], by: str = "method", evaluation: str | None = None,
+                 alpha: float = 0.05, ddof: int = 0) -> Table:  # fmt: skip
+    """Read every run's score and build the table."""
+    return build_table([run_score(r, evaluation, by) for r in run_dirs], by, alpha, ddof)
+
+
+def render(table: Table, fmt: str, decimals: int | None = None, transpose: bool = False) -> str:
+    if fmt == "md":
+        return to_markdown(table, decimals, transpose)
+    if fmt == "latex":
+        return to_latex(table, decimals, transpose)
+    if fmt == "csv":
+        return to_csv(table)
+    raise ModumorphError(f"--format: expected md, latex or csv, got {fmt!r}")

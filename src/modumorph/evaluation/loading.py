@@ -1,0 +1,119 @@
+"""A trained run as an evaluator needs it: the policy with its weights, frozen normalisers.
+
+Everything that can be wrong with a run directory (no config, no checkpoint, a corrupt or
+foreign checkpoint, weights that do not fit the saved config) is found here, before any env
+is built, and reported as one line naming the file.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from modumorph.errors import ModumorphError
+from modumorph.policies.actor_critic import ActorCritic
+from modumorph.training.config import TrainConfig
+from modumorph.training.normalize import ObsNormalizer
+from modumorph.training.run_dir import CHECKPOINT, CONFIG, RunDir
+
+
+@dataclass
+class LoadedRun:
+    """A run ready to evaluate; ``policy`` is in eval mode, ``obs_norm`` frozen."""
+
+    path: Path
+    config: TrainConfig
+    policy: ActorCritic
+    obs_norm: ObsNormalizer
+    task: str
+    method: str
+    robots: tuple[str, ...]  # the training suite's robot names, sorted
+    iteration: int
+    env_steps: int
+
+    @property
+    def seed(self) -> int:
+        return self.config.seed
+
+    @property
+    def checkpoint(self) -> dict[str, int]:
+        """What identifies the weights an evaluation used."""
+        return {"iteration": self.iteration, "env_steps": self.env_steps}
+
+
+def load_run_policy(run_dir: str | Path) -> LoadedRun:
+    """Open ``run_dir`` and rebuild its policy from ``config.yaml`` and ``checkpoint.pt``."""
+    run, cfg = RunDir.open(run_dir, with_logger=False)
+    ckpt_path = run.path / CHECKPOINT
+    if not ckpt_path.is_file():
+        raise ModumorphError(f"{run.path}: no checkpoint ({CHECKPOINT}); train the run first")
+    from modumorph.training.checkpoint import load_checkpoint
+
+    state = load_checkpoint(ckpt_path)
+    for key in ("model", "obs_norm"):
+        if key not in state:
+            raise ModumorphError(f"{ckpt_path}: not a training checkpoint (no '{key}' entry)")
+    for key, expected in (("method", cfg.method), ("task", cfg.task)):
+        if key in state and state[key] != expected:
+            raise ModumorphError(
+                f"{ckpt_path}: checkpoint is for {key} '{state[key]}' but {run.path / CONFIG} "
+                f"says '{expected}'"
+            )
+    policy = ActorCritic(cfg.policy)
+    _load_weights(policy, state["model"], ckpt_path, run.path / CONFIG)
+    policy.eval()
+    obs_norm = ObsNormalizer(cfg.num_tokens, cfg.policy.obs_dim, clip=cfg.ppo.obs_clip)
+    norm = state["obs_norm"]
+    shape = np.shape(norm.get("mean")) if isinstance(norm, dict) else None
+    if shape != obs_norm.rms.mean.shape:
+        raise ModumorphError(
+            f"{ckpt_path}: observation statistics of shape {shape} do not match the config's "
+            f"{obs_norm.rms.mean.shape} (num_tokens x obs_dim)"
+        )
+    obs_norm.load_state_dict(norm)
+    obs_norm.frozen = True
+    return LoadedRun(
+        path=run.path,
+        config=cfg,
+        policy=policy,
+        obs_norm=obs_norm,
+        task=cfg.task,
+        method=cfg.method,
+        robots=tuple(state.get("robots", ())),
+        iteration=int(state.get("iteration", 0)),
+        env_steps=int(state.get("env_steps", 0)),
+    )
+
+
+def _load_weights(policy: ActorCritic, weights, ckpt_path: Path, cfg_path: Path) -> None:
+    """Strict load with a one-line message naming the first mismatching parameter."""
+    if not isinstance(weights, dict):
+        raise ModumorphError(f"{ckpt_path}: 'model' entry is not a state dict")
+    expected = policy.state_dict()
+    problem = None
+    missing = [k for k in expected if k not in weights]
+    unexpected = [k for k in weights if k not in expected]
+    if missing:
+        problem = f"parameter {missing[0]} is missing ({len(missing)} missing in all)"
+    elif unexpected:
+        problem = f"unexpected parameter {unexpected[0]} ({len(unexpected)} in all)"
+    else:
+        for key, tensor in expected.items():
+            got = weights[key]
+            if not isinstance(got, torch.Tensor) or got.shape != tensor.shape:
+                got_shape = tuple(got.shape) if isinstance(got, torch.Tensor) else type(got)
+                problem = f"{key} has shape {got_shape}, the config gives {tuple(tensor.shape)}"
+                break
+    if problem is None:
+        try:
+            policy.load_state_dict(weights)
+        except RuntimeError as exc:  # e.g. dtype trouble; keep the first informative line
+            lines = [ln.strip() for ln in str(exc).splitlines() if ln.strip()]
+            problem = lines[-1] if lines else type(exc).__name__
+    if problem is not None:
+        raise ModumorphError(
+            f"{ckpt_path}: weights do not match the model of {cfg_path} ({problem})"
+        )

@@ -1,0 +1,118 @@
+"""Helpers shared by the evaluation tests: a dummy env with known returns, a scripted policy
+and fake run directories (a config and an untrained checkpoint, no training needed).
+
+They live here, not in a test module, so that env workers can import the dummy env.
+"""
+
+from __future__ import annotations
+
+import functools
+from pathlib import Path
+
+import gymnasium as gym
+import numpy as np
+import torch
+
+S = 12  # tokens
+
+
+class DummyEnv(gym.Env):
+    """Episodes of ``length`` steps; reward ``robot_id + 1 + jitter * u + a[1, 0]`` per step.
+
+    ``u`` is drawn from the env's seeded generator at reset, so with ``jitter > 0`` every
+    episode's return depends on its reset seed; the action term makes it depend on the
+    action noise. With ``jitter=0`` and a zero-mean deterministic policy the return of robot
+    ``r`` is exactly ``length * (r + 1)``.
+    """
+
+    def __init__(self, robot_id: int, length: int = 4, jitter: float = 0.0):
+        self.robot_id, self.length, self.jitter = robot_id, length, jitter
+        self.observation_space = gym.spaces.Dict(
+            {
+                "proprioceptive": gym.spaces.Box(-np.inf, np.inf, (S, 52), np.float32),
+                "context": gym.spaces.Box(-1.0, 1.0, (S, 35), np.float32),
+                "limb_mask": gym.spaces.MultiBinary(S),
+                "action_mask": gym.spaces.MultiBinary((S, 2)),
+            }
+        )
+        self.action_space = gym.spaces.Box(-1.0, 1.0, (S, 2), np.float32)
+        self.t, self.u = 0, 0.0
+
+    def _obs(self) -> dict[str, np.ndarray]:
+        limb_mask = np.zeros(S, np.int8)
+        limb_mask[:3] = 1
+        action_mask = np.zeros((S, 2), np.int8)
+        action_mask[1:3] = 1
+        return {
+            "proprioceptive": np.zeros((S, 52), np.float32),
+            "context": np.zeros((S, 35), np.float32),
+            "limb_mask": limb_mask,
+            "action_mask": action_mask,
+        }
+
+    def reset(self, *, seed=None, options=None):
+        super().reset(seed=seed)
+        self.t, self.u = 0, float(self.np_random.random())
+        return self._obs(), {"robot_id": self.robot_id}
+
+    def step(self, action):
+        self.t += 1
+        reward = self.robot_id + 1 + self.jitter * self.u + float(action[1, 0])
+        return self._obs(), reward, False, self.t >= self.length, {"robot_id": self.robot_id}
+
+
+def make_dummy(robot_id: int, length: int = 4, jitter: float = 0.0) -> DummyEnv:
+    return DummyEnv(robot_id, length, jitter)
+
+
+def dummy_factory(length: int = 4, jitter: float = 0.0):
+    return functools.partial(make_dummy, length=length, jitter=jitter)
+
+
+class ScriptedPolicy:
+    """ActorCritic's evaluation interface with a constant action mean."""
+
+    def __init__(self, mean: float = 0.0, std: float = 0.5):
+        self.mean = mean
+        self.log_std = torch.full((S, 2), float(np.log(std)))
+        self.calls = 0
+
+    def eval(self):
+        return self
+
+    def clear_cache(self) -> None:
+        pass
+
+    def prepare(self, obs, robot_ids=None):
+        return obs
+
+    def action_mean(self, inp) -> torch.Tensor:
+        self.calls += 1
+        return torch.full((inp["proprioceptive"].shape[0], S, 2), self.mean)
+
+
+def identity_normalizer():
+    from modumorph.training.normalize import ObsNormalizer
+
+    return ObsNormalizer(S, 52)
+
+
+def fake_run(path: Path, suite: Path | str = "default", checkpoint: bool = True, **config):
+    """A run directory with an untrained checkpoint of the smoke-size model."""
+    from modumorph.policies.actor_critic import ActorCritic
+    from modumorph.training.checkpoint import save_checkpoint
+    from modumorph.training.config import resolve_train_config
+    from modumorph.training.normalize import ObsNormalizer
+    from modumorph.training.run_dir import RunDir
+
+    cfg = resolve_train_config("smoke", {"robots": str(suite), "eval_robots": None, **config})
+    run = RunDir.create(path, cfg)
+    run.logger.close()
+    if checkpoint:
+        torch.manual_seed(0)
+        policy = ActorCritic(cfg.policy)
+        norm = ObsNormalizer(cfg.num_tokens, cfg.policy.obs_dim)
+        state = {"iteration": 1, "env_steps": 128, "method": cfg.method, "task": cfg.task,
+                 "robots": [], "model": policy.state_dict(), "obs_norm": norm.state_dict()}  # fmt: skip
+        save_checkpoint(state, path / "checkpoint.pt")
+    return path

@@ -1,0 +1,161 @@
+"""compare: Welch's-test marks against scipy, the three output formats, run selection."""
+
+from __future__ import annotations
+
+import csv
+import io
+import os
+from pathlib import Path
+
+import numpy as np
+import pytest
+from scipy import stats as sps
+
+from modumorph.errors import ModumorphError
+from modumorph.evaluation.cli import main
+from modumorph.evaluation.compare import RunScore, build_table, to_csv, to_latex, to_markdown
+from modumorph.evaluation.evaluate import Evaluation, write_files
+from modumorph.evaluation.stats import mark_best, mean_std, suite_mean, welch
+from modumorph.evaluation.zero_shot import RobotResult, make_protocol
+from tests.evaluation import fake_run
+
+# FT: modumorph best; fa close (p > 0.05); metamorph-star far (p < 0.05).
+FT = {"modumorph": [1490.0, 1430.0, 1550.0], "fa": [1439.0, 1410.0, 1468.0],
+      "metamorph-star": [1266.0, 1250.0, 1282.0]}  # fmt: skip
+VT = {"modumorph": [900.0, 910.0, 920.0], "fa": [700.0, 710.0, 720.0],
+      "metamorph-star": [960.0, 1000.0, 1040.0]}  # fmt: skip
+
+
+def _scores(table: dict[str, dict[str, list[float]]]) -> list[RunScore]:
+    return [
+        RunScore(Path(f"/runs/{task}/{m}/{seed}"), m, task, seed, "test_paper", v, "same")
+        for task, cells in table.items()
+        for m, values in cells.items()
+        for seed, v in zip((1409, 1410, 1411), values, strict=False)
+    ]
+
+
+def test_welch_matches_scipy_and_decides_the_degenerate_cases():
+    far, close = welch(FT["metamorph-star"], FT["modumorph"]), welch(FT["fa"], FT["modumorph"])
+    assert far.p == sps.ttest_ind(FT["metamorph-star"], FT["modumorph"], equal_var=False).pvalue
+    assert close.p == sps.ttest_ind(FT["fa"], FT["modumorph"], equal_var=False).pvalue
+    assert far.p < 0.05 < close.p
+    assert not welch([1.0], [1.0, 2.0]).testable
+    assert welch([2.0, 2.0], [2.0, 2.0]).p == 1.0 and welch([1.0, 1.0], [2.0, 2.0]).p == 0.0
+    marks = mark_best(FT)
+    assert marks.best == "modumorph"
+    assert marks.not_different("fa") and not marks.not_different("metamorph-star")
+    assert suite_mean({"a": [1.0, 3.0], "b": [10.0]}) == 6.0  # robots weigh the same
+    assert mean_std([1.0, 3.0]) == (2.0, 1.0) and mean_std([1.0, 3.0], ddof=1)[1] == np.sqrt(2)
+
+
+def test_table_marks_and_the_three_formats():
+    table = build_table(_scores({"ft": FT, "vt": VT}))
+    assert table.groups == ["metamorph-star", "fa", "modumorph"]  # the paper's order
+    assert table.tasks == ["ft", "vt"]
+    ft = {g: table.cells[(g, "ft")] for g in table.groups}
+    assert ft["modumorph"].best and ft["fa"].not_different
+    assert not ft["metamorph-star"].best and not ft["metamorph-star"].not_different
+    assert ft["fa"].p_value == sps.ttest_ind(FT["fa"], FT["modumorph"], equal_var=False).pvalue
+    assert table.cells[("metamorph-star", "vt")].best
+    mean, std = ft["modumorph"].mean, ft["modumorph"].std
+    assert (mean, std) == (1490.0, float(np.std(FT["modumorph"])))
+
+    md = to_markdown(table)
+    lines = md.splitlines()
+    assert lines[0] == "| Method | FT | VT |"
+    assert lines[2].startswith("| MetaMorph* | 1266 ± 13 | **1000 ± 33** |")
+    assert "| FA | 1439 ± 24 † |" in lines[3]
+    assert lines[4].startswith("| FA+HN | **1490 ± 49** |")
+    assert "Welch's t-test" in md and "3 training seed(s)" in md
+
+    tex = to_latex(table, transpose=True)  # the paper's orientation
+    assert r"Environment & MetaMorph* & FA & FA+HN \\" in tex
+    assert r"FT & $1266\pm13$ & $\underline{1439\pm24}$ & $\bf{1490\pm49}$ \\" in tex
+    assert r"\toprule" in tex and r"\bottomrule" in tex
+
+    rows = list(csv.DictReader(io.StringIO(to_csv(table))))
+    by = {(r["method"], r["task"]): r for r in rows}
+    assert by[("modumorph", "ft")]["best"] == "true"
+    assert by[("fa", "ft")]["not_significantly_different"] == "true"
+    assert by[("metamorph-star", "ft")]["not_significantly_different"] == "false"
+    assert float(by[("fa", "ft")]["p_value_vs_best"]) == ft["fa"].p_value
+    assert by[("fa", "ft")]["seeds"] == "1409;1410;1411"
+
+
+def test_single_seed_has_no_test_and_says_so():
+    table = build_table(_scores({"ft": {"fa": [10.0], "modumorph": [12.0]}}))
+    assert table.cells[("modumorph", "ft")].best
+    assert not table.cells[("fa", "ft")].not_different
+    md = to_markdown(table)
+    assert "†" not in md.split("\n\n")[0] and "Single seed per cell" in md
+    assert "Single seed per cell" in to_latex(table)
+    row = next(r for r in csv.DictReader(io.StringIO(to_csv(table))) if r["method"] == "fa")
+    assert row["p_value_vs_best"] == "" and row["test"] == "fewer than 2 seeds"
+    mixed = build_table(_scores({"ft": {"fa": [10.0], "modumorph": [12.0, 13.0]}}))
+    assert "No significance test (fewer than 2 seeds) for: FA on FT" in to_markdown(mixed)
+
+
+def test_duplicates_and_mixed_protocols_are_refused():
+    scores = _scores({"ft": FT})
+    with pytest.raises(ModumorphError, match="both method fa on ft with seed 1409"):
+        build_table([*scores, scores[3]])
+    odd = RunScore(Path("/x"), "hn", "ft", 1409, "other", 1.0, "different")
+    with pytest.raises(ModumorphError, match="evaluated differently"):
+        build_table([*scores, odd])
+
+
+def _evaluation(run: Path, name: str, means: list[float], episodes: int = 2) -> None:
+    protocol = make_protocol("paper", episodes=episodes)
+    names = tuple(f"robot{i}" for i in range(len(means)))
+    header = {"name": name, "method": "x", "task": "ft", "checkpoint": {}, "suite": "/s",
+              "suite_name": "test", "protocol": protocol.to_dict()}  # fmt: skip
+    results = {n: RobotResult(n, [m] * episodes, [1000] * episodes) for n, m in zip(names, means, strict=True)}  # fmt: skip
+    (run / "evaluation" / name).mkdir(parents=True)
+    write_files(Evaluation(run / "evaluation" / name, header, names, results, {}))
+
+
+def test_compare_command_on_run_directories(tmp_path, capsys):
+    runs = []
+    for method, values in FT.items():
+        for seed, value in zip((1409, 1410, 1411), values, strict=True):
+            run = fake_run(tmp_path / f"{method}-{seed}", checkpoint=False, method=method,
+                           seed=seed)  # fmt: skip
+            _evaluation(run, "test_paper", [value - 1.0, value + 1.0])
+            runs.append(str(run))
+    out = tmp_path / "table.csv"
+    assert main(["compare", *runs, "--format", "csv", "--out", str(out)]) == 0
+    rows = {r["method"]: r for r in csv.DictReader(out.open())}
+    assert float(rows["modumorph"]["mean"]) == 1490.0 and rows["modumorph"]["best"] == "true"
+    assert rows["fa"]["not_significantly_different"] == "true"
+    assert main(["compare", *runs]) == 0
+    assert "**1490 ± 49**" in capsys.readouterr().out
+    # a newer evaluation is the default; --eval picks the older one
+    newest = Path(runs[0])
+    _evaluation(newest, "later", [0.0, 0.0], episodes=3)
+    os.utime(newest / "evaluation" / "later" / "returns.json", (2e9, 2e9))
+    assert main(["compare", *runs]) == 2
+    assert "evaluated differently" in capsys.readouterr().err
+    assert main(["compare", *runs, "--eval", "test_paper"]) == 0
+    capsys.readouterr()
+    # a run without any evaluation: one line naming it
+    bare = fake_run(tmp_path / "bare", checkpoint=False)
+    assert main(["compare", *runs, str(bare)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "bare: no evaluation" in err
+    assert main(["compare", runs[0], "--eval", "nope"]) == 2
+    assert "no evaluation named 'nope'" in capsys.readouterr().err
+
+
+def test_the_training_commands_zero_shot_json_is_read(tmp_path):
+    import json
+
+    from modumorph.evaluation.compare import run_score
+
+    run = fake_run(tmp_path / "run", checkpoint=False)
+    (run / "evaluation").mkdir()
+    data = {"protocol": "4 episodes per robot", "suite": "/x/test", "mean": 7.5,
+            "returns": {"a": [5.0, 5.0], "b": [10.0, 10.0]}}  # fmt: skip
+    (run / "evaluation" / "zero_shot.json").write_text(json.dumps(data))
+    score = run_score(run)
+    assert score.evaluation == "zero_shot" and score.score == 7.5 and score.group == "modumorph"

@@ -1,0 +1,92 @@
+"""Variants: one score per parameter, the ratio to the unvaried robots, folder errors."""
+
+from __future__ import annotations
+
+import csv
+import json
+
+import pytest
+
+from modumorph.errors import ModumorphError
+from modumorph.evaluation.cli import main
+from modumorph.evaluation.stats import variant_scores
+from modumorph.evaluation.variants import VARIANTS_CSV, VARIANTS_JSON, open_variants
+from modumorph.robots.generate import generate_suite
+from modumorph.robots.variations import PARAMETERS, vary_suite
+from tests.evaluation import fake_run
+
+
+def test_variant_scores_are_means_per_parameter_and_ratios_of_means():
+    info = {"a_gear_0": ("a", "gear"), "a_gear_1": ("a", "gear"), "b_gear_0": ("b", "gear"),
+            "a_density_0": ("a", "density")}  # fmt: skip
+    means = {"a_gear_0": 10.0, "a_gear_1": 20.0, "b_gear_0": 30.0, "a_density_0": 5.0}
+    scores = variant_scores(means, info, {"a": 40.0, "b": 20.0, "c": 1000.0}, PARAMETERS)
+    assert list(scores) == ["density", "gear"]  # the order of PARAMETERS, only those present
+    gear = scores["gear"]
+    assert gear.score == 20.0 and gear.robots == 3 and gear.originals == 2
+    assert gear.original_score == 30.0 and gear.ratio == 20.0 / 30.0
+    assert scores["density"].original_score == 40.0 and scores["density"].ratio == 5.0 / 40.0
+    with pytest.raises(ValueError, match="no unvaried result for robot b"):
+        variant_scores(means, info, {"a": 1.0})
+
+
+def test_variant_names_without_metadata_are_parsed(tmp_path):
+    for group, name in (("kinematics", "floor-1_limb_params_0"),
+                        ("kinematics", "floor-1_joint_angle_3"),
+                        ("dynamics", "floor-1_perturb_density_1"),
+                        ("dynamics", "floor-2_gear_0")):  # fmt: skip
+        (tmp_path / group / "xml").mkdir(parents=True, exist_ok=True)
+        (tmp_path / group / "xml" / f"{name}.xml").write_text("<mujoco/>")
+    variants = open_variants(tmp_path)
+    assert variants.info == {
+        "floor-1_limb_params_0": ("floor-1", "limb_params"),
+        "floor-1_joint_angle_3": ("floor-1", "joint_angle"),
+        "floor-1_perturb_density_1": ("floor-1", "density"),
+        "floor-2_gear_0": ("floor-2", "gear"),
+    }
+    assert variants.originals == ["floor-1", "floor-2"]
+
+
+def test_a_variants_dir_needs_both_subfolders(tmp_path):
+    (tmp_path / "kinematics" / "xml").mkdir(parents=True)
+    with pytest.raises(ModumorphError, match=r"no dynamics/xml folder") as err:
+        open_variants(tmp_path)
+    assert "\n" not in str(err.value)
+    with pytest.raises(ModumorphError, match="does not exist"):
+        open_variants(tmp_path / "missing")
+
+
+def test_evaluate_variants_end_to_end(tmp_path, capsys):
+    suite = tmp_path / "suite"
+    generate_suite(suite, count=1, seed=2)
+    vary_suite(suite, tmp_path / "var", seed=0, variants=1)
+    run = fake_run(tmp_path / "run", suite)
+    args = ["evaluate", str(run), "--variants", str(tmp_path / "var"), "--episodes", "1",
+            "--workers", "0", "--episode-steps", "20", "--no-progress"]  # fmt: skip
+    # the fake run's training suite is `suite`, so the originals are found without --robots
+    assert main(args) == 0
+    out = capsys.readouterr().out
+    folder = run / "evaluation" / "var_paper_e1_t20"
+    report = json.loads((folder / VARIANTS_JSON).read_text())
+    assert report["complete"] and list(report["parameters"]) == list(PARAMETERS)
+    originals = json.loads((folder / "originals" / "returns.json").read_text())
+    assert list(originals["robots"]) == ["gen-2-0"]
+    for parameter, entry in report["parameters"].items():
+        group = "kinematics" if parameter in ("limb_params", "joint_angle") else "dynamics"
+        data = json.loads((folder / group / "returns.json").read_text())
+        name = f"gen-2-0_{parameter}_0"
+        assert data["robots"][name]["parameter"] == parameter
+        assert entry["score"] == data["robots"][name]["mean"] and entry["robots"] == 1
+        assert entry["original_score"] == originals["suite_mean"]
+        assert entry["ratio"] == pytest.approx(entry["score"] / entry["original_score"])
+    rows = list(csv.DictReader((folder / VARIANTS_CSV).open()))
+    assert [r["parameter"] for r in rows] == list(PARAMETERS)
+    header = next(line for line in out.splitlines() if "armature" in line)
+    assert header.split() == list(PARAMETERS)
+    assert "ratio" in out
+    # --robots pointing at a suite without the originals: one-line error
+    other = tmp_path / "other"
+    generate_suite(other, count=1, seed=9)
+    assert main([*args, "--robots", str(other)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "has no robot gen-2-0" in err
