@@ -46,3 +46,11 @@ def test_overrides_and_strict_keys():
         resolve_train_config("laptop")
     with pytest.raises(ConfigError, match="KEY=VALUE"):
         parse_overrides(["ppo.epochs"])
+
+
+def test_cpu_preset_uses_bf16_only_where_native():
+    from modumorph.training.config import cpu_supports_bf16
+
+    assert resolve_train_config("cpu").bf16 == cpu_supports_bf16()
+    assert resolve_train_config("cpu", {"bf16": False}).bf16 is False
+    assert resolve_train_config("paper").bf16 is False  # fp32 stays the reference

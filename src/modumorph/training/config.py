@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import dataclasses
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any
 
 from modumorph.config import from_dict, unknown_key_error
@@ -145,6 +146,19 @@ PAPER_STEPS = {
 }
 
 
+def cpu_supports_bf16() -> bool:
+    """True when the CPU has native bfloat16 arithmetic (AVX512-BF16 or AMX), on Linux.
+
+    The learning benchmark (docs/learning) shows bf16 autocast learns as well as fp32 with a
+    3x faster update on such CPUs; elsewhere bf16 is emulated and slower, so fp32 stays.
+    """
+    try:
+        flags = Path("/proc/cpuinfo").read_text()
+    except OSError:
+        return False
+    return "avx512_bf16" in flags or "amx_bf16" in flags
+
+
 def merge(base: dict, extra: dict) -> dict:
     """Deep merge of nested dicts (extra wins)."""
     out = dict(base)
@@ -167,6 +181,8 @@ def resolve_train_config(preset: str = "paper", *layers: dict) -> TrainConfig:
     for key in raw:
         if key not in names:
             raise unknown_key_error(key, names)
+    if preset == "cpu" and "bf16" not in {k for layer in layers for k in layer}:
+        raw["bf16"] = cpu_supports_bf16()  # the CPU preset uses bf16 where it is native
     policy_overrides = dict(raw.pop("policy", {}) or {})
     ppo_raw = dict(raw.pop("ppo", {}) or {})
     top = from_dict(TrainConfig, raw)
