@@ -17,8 +17,9 @@ same task (ft), the same seed and the same step budget:
    rollout is computed as the trainer's ``mean_return`` (mean return of the episodes that
    finished during that rollout); the random level is the mean over all finished episodes
    (at least 50), with the std of the episode returns.
-2. **Training.** ``--preset cpu`` of each method (``metamorph-star``, ``modumorph``, and,
-   unless ``--no-bf16``, ``modumorph`` with ``bf16=true``), through ``Trainer`` directly with
+2. **Training.** ``--preset cpu`` of each method in fp32 (``bf16=false`` set explicitly,
+   since the preset turns bf16 on by itself where the CPU has it natively) and, unless
+   ``--no-bf16``, ``modumorph`` with ``bf16=true``, through ``Trainer`` directly with
    ``total_steps=--steps`` (the cosine learning-rate schedule follows that budget), no
    zero-shot evaluation. Each run directory (config, metrics, checkpoint) goes under
    ``--runs-dir`` (a temp folder by default), never into the repository.
@@ -100,7 +101,8 @@ def bench_suite(count: int):
 
 def run_specs(args) -> list[tuple[str, dict]]:
     """(run name, override layer) for every training run, in order."""
-    specs = [(m, {"method": m}) for m in args.methods]
+    # bf16 pinned on every run: the cpu preset picks bf16 itself on CPUs with native bf16.
+    specs = [(m, {"method": m, "bf16": False}) for m in args.methods]
     if not args.no_bf16 and "modumorph" in args.methods:
         specs.append(("modumorph-bf16", {"method": "modumorph", "bf16": True}))
     return specs

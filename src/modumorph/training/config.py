@@ -149,8 +149,9 @@ PAPER_STEPS = {
 def cpu_supports_bf16() -> bool:
     """True when the CPU has native bfloat16 arithmetic (AVX512-BF16 or AMX), on Linux.
 
-    The learning benchmark (docs/learning) shows bf16 autocast learns as well as fp32 with a
-    3x faster update on such CPUs; elsewhere bf16 is emulated and slower, so fp32 stays.
+    The learning benchmark (docs/learning) shows bf16 autocast learns as well as fp32; on such
+    CPUs the update is about 1.5-2x faster for the cpu preset and 3x at paper size (docs/
+    training.md). Elsewhere bf16 is emulated and slower, so fp32 stays.
     """
     try:
         flags = Path("/proc/cpuinfo").read_text()

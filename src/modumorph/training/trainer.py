@@ -323,7 +323,7 @@ class Trainer:
         self.iteration += 1
         self.env_steps += cfg.ppo.batch_size
         elapsed = time.perf_counter() - start
-        recent = self.episode_returns[n_before:] or self.episode_returns[-100:]
+        recent = self.episode_returns[n_before:]  # NaN below when no episode finished
         values, returns = batch["values"].numpy(), batch["returns"].numpy()
         var = float(np.var(returns))
         row = {
@@ -345,6 +345,9 @@ class Trainer:
         extras = {"ratio_hist": stats.ratio_hist, "robots": self._robot_summary(),
                   "sampler_p": self.envs.sampler.probabilities()}  # fmt: skip
         self.run.logger.log(row, extras)
+        # Keep the episode history bounded (the checkpoint stores the last 1000 returns).
+        del self.episode_returns[: max(0, len(self.episode_returns) - 1000)]
+        del self.episode_lengths[: max(0, len(self.episode_lengths) - 1000)]
         row["_obs"], row["_robot_ids"] = obs, robot_ids
         return row
 
