@@ -9,9 +9,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from modumorph.cli import main
 from modumorph.errors import ModumorphError
 from modumorph.evaluation import zero_shot
-from modumorph.evaluation.cli import main
 from modumorph.evaluation.evaluate import (
     PROGRESS,
     RETURNS_CSV,

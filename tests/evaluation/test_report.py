@@ -11,8 +11,9 @@ from pathlib import Path
 
 import pytest
 
+from modumorph.cli import main as cli_main
 from modumorph.errors import ModumorphError
-from modumorph.evaluation import report, report_cli
+from modumorph.evaluation import report
 from tests.evaluation.test_figures import make_robots, make_run
 
 CHROMIUM = Path("/usr/bin/chromium")
@@ -153,7 +154,7 @@ def test_report_cli_on_a_trained_run(tmp_path, capsys):
     finally:
         torch.set_num_threads(threads)
     capsys.readouterr()
-    rc = report_cli._standalone(["report", str(run), "--out", str(tmp_path / "rep"),
+    rc = cli_main(["report", str(run), "--out", str(tmp_path / "rep"),
                                  "--frames", "2", "--steps", "8"])  # fmt: skip
     text = capsys.readouterr().out
     assert rc == 0, text
@@ -184,7 +185,7 @@ def test_report_bad_input_is_one_line(tmp_path, capsys):
     with pytest.raises(ModumorphError, match="no checkpoint") as exc:
         report.build_report([run], tmp_path / "out")
     assert "\n" not in str(exc.value) and not (tmp_path / "out").exists()
-    assert report_cli._standalone(["report", str(run), "--out", str(tmp_path / "o")]) == 2
+    assert cli_main(["report", str(run), "--out", str(tmp_path / "o")]) == 2
     err = capsys.readouterr().err.strip()
     assert err.startswith("modumorph: error:") and "\n" not in err
     for opts in (report.ReportOptions(robots=(tmp_path / "x.xml",)),

@@ -7,8 +7,8 @@ import json
 
 import pytest
 
+from modumorph.cli import main
 from modumorph.errors import ModumorphError
-from modumorph.evaluation.cli import main
 from modumorph.evaluation.stats import variant_scores
 from modumorph.evaluation.variants import VARIANTS_CSV, VARIANTS_JSON, open_variants
 from modumorph.robots.generate import generate_suite

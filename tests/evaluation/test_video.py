@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 from PIL import Image
 
+from modumorph.cli import main as cli_main
 from modumorph.errors import ModumorphError
 from modumorph.evaluation import analysis, report_cli, video
 from tests.evaluation.test_figures import make_robots, make_run
@@ -88,7 +89,7 @@ def test_mp4_without_ffmpeg_is_a_one_line_error(tmp_path, setup, monkeypatch):
 
 
 def _cli(argv: list[str]) -> int:
-    return report_cli._standalone(argv)
+    return cli_main(argv)
 
 
 def test_render_cli(tmp_path, setup, capsys):

@@ -7,7 +7,6 @@ stays instant.
 
 from __future__ import annotations
 
-import argparse
 import os
 import sys
 from pathlib import Path
@@ -181,31 +180,3 @@ def run_compare(args) -> int:
     else:
         print(text, end="")
     return 0
-
-
-def build_parser_with_evaluation() -> argparse.ArgumentParser:
-    """The main parser with these subcommands added (until the main CLI registers them)."""
-    from modumorph import cli
-
-    parser = cli.build_parser()
-    sub = next(a for a in parser._actions if isinstance(a, argparse._SubParsersAction))
-    if "evaluate" not in sub.choices:
-        register(sub)
-    return parser
-
-
-def main(argv: list[str] | None = None) -> int:
-    """Like ``modumorph.cli.main`` but with ``evaluate`` and ``compare`` registered."""
-    args = build_parser_with_evaluation().parse_args(argv)
-    try:
-        return int(args.handler(args) or 0)
-    except ModumorphError as exc:
-        print(f"modumorph: error: {exc}", file=sys.stderr)
-        return 2
-    except KeyboardInterrupt:
-        print("modumorph: interrupted", file=sys.stderr)
-        return 130
-
-
-if __name__ == "__main__":  # python -m modumorph.evaluation.cli evaluate|compare ...
-    sys.exit(main())

@@ -7,7 +7,6 @@ the user chose a backend) before anything imports mujoco, so rendering works hea
 
 from __future__ import annotations
 
-import argparse
 import os
 from pathlib import Path
 
@@ -117,23 +116,3 @@ def register(subparsers) -> None:
                      help="compute the synergy number over these robots: 'train' (the run's "
                      "training suite), suite dirs or .xml files (no figures, one rollout each)")  # fmt: skip
     rep.set_defaults(handler=_report)
-
-
-def _standalone(argv: list[str] | None = None) -> int:
-    """Run the two subcommands without the main CLI (until it registers them)."""
-    import sys
-
-    from modumorph.errors import ModumorphError
-
-    parser = argparse.ArgumentParser(prog="modumorph")
-    register(parser.add_subparsers(dest="command", required=True))
-    args = parser.parse_args(argv)
-    try:
-        return int(args.handler(args) or 0)
-    except ModumorphError as exc:
-        print(f"modumorph: error: {exc}", file=sys.stderr)
-        return 2
-
-
-if __name__ == "__main__":
-    raise SystemExit(_standalone())
