@@ -160,7 +160,6 @@ def load_yaml(path: str | Path) -> dict:
 
 def save_yaml(cfg: Any, path: str | Path) -> None:
     """Write a config as YAML, atomically."""
-    path = Path(path)
-    tmp = path.with_suffix(path.suffix + ".tmp")
-    tmp.write_text(yaml.safe_dump(to_dict(cfg), sort_keys=False), encoding="utf-8")
-    tmp.replace(path)
+    from modumorph.fileio import write_text_atomic
+
+    write_text_atomic(path, yaml.safe_dump(to_dict(cfg), sort_keys=False))

@@ -168,14 +168,14 @@ def _evaluate(args, loaded, protocol, workers: int, printer: _Printer) -> int:
 
 def run_compare(args) -> int:
     from modumorph.evaluation.compare import compare_runs, render
-    from modumorph.evaluation.evaluate import write_atomic
+    from modumorph.fileio import write_text_atomic
 
     if not 0 < args.alpha < 1:
         raise ModumorphError(f"--alpha: expected a level in (0, 1), got {args.alpha}")
     table = compare_runs(args.runs, args.by, args.evaluation, args.alpha, args.ddof)
     text = render(table, args.format, args.decimals, args.transpose)
     if args.out:
-        write_atomic(Path(args.out), text)
+        write_text_atomic(Path(args.out), text)
         print(f"wrote {args.out}", file=sys.stderr)
     else:
         print(text, end="")

@@ -20,7 +20,6 @@ import csv
 import io
 import json
 import os
-import tempfile
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -37,6 +36,7 @@ from modumorph.evaluation.zero_shot import (
     rollout_robots,
     suite_factory,
 )
+from modumorph.fileio import write_text_atomic
 from modumorph.robots.suites import Suite
 
 FORMAT = "modumorph-evaluation/1"
@@ -111,22 +111,6 @@ class Evaluation:
 # -- files ----------------------------------------------------------------------------------
 
 
-def write_atomic(path: Path, text: str) -> None:
-    """Write ``text`` to ``path`` through a fsynced temporary file and a rename."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "w", encoding="utf-8", newline="") as fh:
-            fh.write(text)
-            fh.flush()
-            os.fsync(fh.fileno())
-        os.chmod(tmp, 0o644)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-
-
 def read_progress(path: Path) -> dict[str, RobotResult]:
     """Robots finished so far; a torn final line is cut off the file and ignored."""
     if not path.is_file():
@@ -172,7 +156,7 @@ def append_progress(path: Path, result: RobotResult) -> None:
 
 def write_files(ev: Evaluation) -> None:
     """``returns.json``, ``returns.csv`` and ``robots.csv``, each atomically."""
-    write_atomic(ev.path / RETURNS_JSON, json.dumps(ev.to_json(), indent=1) + "\n")
+    write_text_atomic(ev.path / RETURNS_JSON, json.dumps(ev.to_json(), indent=1) + "\n")
     episodes, robots = io.StringIO(), io.StringIO()
     ew, rw = csv.writer(episodes, lineterminator="\n"), csv.writer(robots, lineterminator="\n")
     ew.writerow(["robot", "episode", "return", "length"])
@@ -189,8 +173,8 @@ def write_files(ev: Evaluation) -> None:
         rw.writerow([name, len(r.returns), repr(mean), repr(std), repr(min(r.returns)),
                      repr(max(r.returns)), r.unstable, meta.get("variant_of", ""),
                      meta.get("parameter", "")])  # fmt: skip
-    write_atomic(ev.path / RETURNS_CSV, episodes.getvalue())
-    write_atomic(ev.path / ROBOTS_CSV, robots.getvalue())
+    write_text_atomic(ev.path / RETURNS_CSV, episodes.getvalue())
+    write_text_atomic(ev.path / ROBOTS_CSV, robots.getvalue())
 
 
 def read_evaluation(path: str | Path) -> dict[str, Any]:

@@ -25,10 +25,10 @@ from modumorph.evaluation.evaluate import (
     Progress,
     evaluate_run,
     suite_robot_meta,
-    write_atomic,
 )
 from modumorph.evaluation.stats import ParameterScore, variant_scores
 from modumorph.evaluation.zero_shot import EvalProtocol, check_tokens
+from modumorph.fileio import write_text_atomic
 from modumorph.robots.suites import Suite, open_suite, resolve_suite
 from modumorph.robots.variations import GROUPS, PARAMETERS
 
@@ -190,7 +190,7 @@ def evaluate_variants(
 
 
 def write_report(report: VariantReport) -> None:
-    write_atomic(report.path / VARIANTS_JSON, json.dumps(report.to_json(), indent=1) + "\n")
+    write_text_atomic(report.path / VARIANTS_JSON, json.dumps(report.to_json(), indent=1) + "\n")
     buf = io.StringIO()
     writer = csv.writer(buf, lineterminator="\n")
     writer.writerow(["parameter", "group", "score", "std_over_robots", "robots", "originals",
@@ -198,7 +198,7 @@ def write_report(report: VariantReport) -> None:
     for p, s in report.scores.items():
         writer.writerow([p, _group(p), repr(s.score), repr(s.std), s.robots, s.originals,
                          repr(s.original_score), "" if math.isnan(s.ratio) else repr(s.ratio)])  # fmt: skip
-    write_atomic(report.path / VARIANTS_CSV, buf.getvalue())
+    write_text_atomic(report.path / VARIANTS_CSV, buf.getvalue())
 
 
 def format_report(report: VariantReport) -> str:

@@ -15,8 +15,6 @@ that the rebuilt robot compiles to the same model.
 from __future__ import annotations
 
 import json
-import os
-import tempfile
 import xml.etree.ElementTree as ET
 from dataclasses import replace
 from pathlib import Path
@@ -25,6 +23,7 @@ import mujoco
 import numpy as np
 
 from modumorph.errors import ConfigError, ModumorphError, RobotFileError
+from modumorph.fileio import write_text_atomic
 from modumorph.robots import design_space as D
 from modumorph.robots import mutations as M
 from modumorph.robots.genome import (
@@ -84,24 +83,12 @@ def generate_suite(out_dir: Path, count: int, seed: int, prefix: str = "gen") ->
     return paths
 
 
-def _write_atomic(path: Path, text: str) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "w", encoding="utf-8", newline="\n") as f:
-            f.write(text)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-
-
 def write_robot(robot: GeneratedRobot, suite_dir: Path) -> Path:
     """Write ``xml/<name>.xml`` and ``metadata/<name>.json`` atomically; returns the xml path."""
     suite_dir = Path(suite_dir)
     xml_path = suite_dir / "xml" / f"{robot.name}.xml"
-    _write_atomic(suite_dir / "metadata" / f"{robot.name}.json", robot.metadata_json())
-    _write_atomic(xml_path, robot.xml)
+    write_text_atomic(suite_dir / "metadata" / f"{robot.name}.json", robot.metadata_json())
+    write_text_atomic(xml_path, robot.xml)
     return xml_path
 
 

@@ -30,9 +30,7 @@ from __future__ import annotations
 import hashlib
 import json
 import math
-import os
 import re
-import tempfile
 import xml.etree.ElementTree as ET
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass
@@ -42,6 +40,7 @@ import mujoco
 import numpy as np
 
 from modumorph.errors import ConfigError, ModumorphError, RobotFileError
+from modumorph.fileio import write_text_atomic
 from modumorph.robots import geometry as G
 from modumorph.robots.morphology import load_morphology, morphology_from_xml
 
@@ -153,11 +152,11 @@ def vary_suite(
 def write_variant(variant: Variant, out_dir: Path) -> Path:
     """Write a variant into ``out_dir/<group>/{xml,metadata}/`` (metadata first); returns the xml."""
     suite = Path(out_dir) / variant.group
-    _write_atomic(
+    write_text_atomic(
         suite / "metadata" / f"{variant.name}.json", json.dumps(variant.metadata, indent=2) + "\n"
     )
     xml_path = suite / "xml" / f"{variant.name}.xml"
-    _write_atomic(xml_path, variant.xml)
+    write_text_atomic(xml_path, variant.xml)
     return xml_path
 
 
@@ -562,16 +561,3 @@ def _check_index(what: str, value) -> int:
     if isinstance(value, bool) or not isinstance(value, int | np.integer) or value < 0:
         raise ConfigError(f"{what} must be a non-negative integer, got {value!r}")
     return int(value)  # a plain int, so that it can go into the json metadata
-
-
-def _write_atomic(path: Path, text: str) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "w", encoding="utf-8") as f:
-            f.write(text)
-        os.chmod(tmp, 0o644)  # mkstemp makes it owner-only; a suite is meant to be shared
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
