@@ -83,17 +83,11 @@ def run_train(args) -> int:
         raise ModumorphError(f"--single-robot needs one robot, the suite has {len(suite)}")
     if not resume:
         run = RunDir.create(args.out, cfg, force=args.force)
-    from modumorph.training.trainer import Trainer
+    from modumorph.training.trainer import train
 
     print(f"run {run.path}: {cfg.method} on {cfg.task}, {len(suite)} robots from {suite.root}, "
           f"{cfg.total_steps} steps ({cfg.iterations} iterations of {cfg.ppo.batch_size})")  # fmt: skip
-    trainer = Trainer(cfg, suite, run, progress=not args.no_progress)
-    if resume:
-        state = run.latest_checkpoint()
-        if state is None:
-            raise ModumorphError(f"{run.path}: no checkpoint to resume from")
-        trainer.load_state_dict(state)
-    result = trainer.train()
+    result = train(cfg, run, suite, resume=resume, progress=not args.no_progress)
     if result.interrupted:
         print(f"interrupted at iteration {result.iterations}; checkpoint saved in {run.path} "
               f"(continue with: modumorph train --resume {run.path})")  # fmt: skip

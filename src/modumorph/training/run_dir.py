@@ -11,7 +11,7 @@ from __future__ import annotations
 import shutil
 from pathlib import Path
 
-from modumorph.config import load_yaml, save_yaml, to_dict
+from modumorph.config import load_yaml, save_yaml
 from modumorph.errors import ModumorphError
 from modumorph.training.checkpoint import load_checkpoint, save_checkpoint
 from modumorph.training.config import TrainConfig, config_from_saved
@@ -31,7 +31,7 @@ class RunDir:
     def checkpoint_path(self) -> Path:
         return self.path / CHECKPOINT
 
-    def save_checkpoint(self, state: dict, iteration: int) -> Path:
+    def save_checkpoint(self, state: dict) -> Path:
         save_checkpoint(state, self.checkpoint_path)
         return self.checkpoint_path
 
@@ -73,7 +73,3 @@ class RunDir:
             raise ModumorphError(f"{path / CONFIG}: {exc}") from None
         logger = MetricsLogger(path, resume=True) if with_logger else None
         return cls(path, logger), cfg
-
-
-def config_dict(cfg: TrainConfig) -> dict:
-    return to_dict(cfg)

@@ -145,7 +145,7 @@ class Trainer:
         self.episode_returns = list(state.get("episode_returns", []))
 
     def save(self) -> Path:
-        return self.run.save_checkpoint(self.state_dict(), self.iteration)
+        return self.run.save_checkpoint(self.state_dict())
 
     # -- observations ---------------------------------------------------------------------------
     def _torch_obs(self, obs: dict[str, np.ndarray], update: bool) -> dict[str, torch.Tensor]:
@@ -272,7 +272,7 @@ class Trainer:
         cfg = self.cfg
         total = cfg.iterations
         interrupted = False
-        bar = _progress(total, self.iteration, cfg.ppo.batch_size, enabled=self.progress)
+        bar = _progress(total, self.iteration, enabled=self.progress)
         curve: list[float] = []
         # The state after the last completed update; an interruption saves this, never a
         # half-collected or half-updated state.
@@ -297,7 +297,7 @@ class Trainer:
                         self.save()
         except KeyboardInterrupt:
             interrupted = True
-            self.run.save_checkpoint(snapshot, int(snapshot["iteration"]))
+            self.run.save_checkpoint(snapshot)
             self.iteration, self.env_steps = snapshot["iteration"], snapshot["env_steps"]
         finally:
             if bar is not None:
@@ -352,7 +352,7 @@ class Trainer:
         return row
 
 
-def _progress(total: int, done: int, batch: int, enabled: bool):
+def _progress(total: int, done: int, enabled: bool):
     if not enabled:
         return None
     from tqdm import tqdm
@@ -363,10 +363,18 @@ def _progress(total: int, done: int, batch: int, enabled: bool):
 def train(
     cfg: TrainConfig, run: RunDir, suite: Suite, resume: bool = False, progress: bool = True
 ) -> TrainResult:
-    """Train (or resume) one run; returns when done or interrupted (checkpoint saved)."""
-    trainer = Trainer(cfg, suite, run, progress=progress)
+    """Train (or resume from ``run``'s checkpoint) one run; returns when done or interrupted
+    (checkpoint saved). The checkpoint is read before any env worker starts."""
+    state = None
     if resume:
         state = run.latest_checkpoint()
-        if state is not None:
+        if state is None:
+            raise ModumorphError(f"{run.path}: no checkpoint to resume from")
+    trainer = Trainer(cfg, suite, run, progress=progress)
+    if state is not None:
+        try:
             trainer.load_state_dict(state)
+        except BaseException:
+            trainer.envs.close()  # a checkpoint that does not fit must not leave workers behind
+            raise
     return trainer.train()
