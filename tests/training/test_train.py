@@ -126,7 +126,7 @@ def test_metamorph_dropout_is_replayed_in_the_update(tiny_suite, tmp_path, monke
     seen = {}
     real_update = trainer_mod.ppo_update
 
-    def spy(policy, optimizer, batch, cfg, generator, bf16=False, all_reduce=None):
+    def spy(policy, optimizer, batch, cfg, generator, bf16=False, dist=None):
         obs = {k: v[:64] for k, v in batch["obs"].items()}
         policy.train()  # as ppo_update does
         with torch.no_grad():
@@ -136,7 +136,7 @@ def test_metamorph_dropout_is_replayed_in_the_update(tiny_suite, tmp_path, monke
                 if "dropout_seeds" in batch else None,
             )  # fmt: skip
         seen[cfg.consistent_dropout] = float((lp - batch["log_probs"][:64]).abs().max())
-        return real_update(policy, optimizer, batch, cfg, generator, bf16, all_reduce)
+        return real_update(policy, optimizer, batch, cfg, generator, bf16, dist)
 
     monkeypatch.setattr(trainer_mod, "ppo_update", spy)
     for consistent in (True, False):

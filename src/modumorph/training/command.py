@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 from pathlib import Path
 
 import numpy as np
@@ -54,11 +55,12 @@ def training_suite(spec: str, num_tokens: int) -> Suite:
 
 
 def run_train(args) -> int:
+    """The command. Under ``torchrun`` every rank runs it; rank 0 alone writes and prints."""
+    main_rank = int(os.environ.get("RANK", "0")) == 0
     if args.resume:
-        run, cfg = RunDir.open(args.resume)
         if args.overrides or args.config:
             raise ModumorphError("--resume continues a run with its saved config; no overrides")
-        resume = True
+        _, cfg = RunDir.open(args.resume, with_logger=False)
     else:
         layers = []
         if args.config:
@@ -73,25 +75,37 @@ def run_train(args) -> int:
 
             from modumorph.config import to_dict
 
-            print(yaml.safe_dump(to_dict(cfg), sort_keys=False), end="")
+            if main_rank:
+                print(yaml.safe_dump(to_dict(cfg), sort_keys=False), end="")
             return 0
         if not args.out:
             raise ModumorphError("--out RUN_DIR is required (where the run is written)")
-        resume = False
     suite = training_suite(cfg.robots, cfg.num_tokens)
     if args.single_robot and len(suite) != 1:
         raise ModumorphError(f"--single-robot needs one robot, the suite has {len(suite)}")
-    if not resume:
-        run = RunDir.create(args.out, cfg, force=args.force)
-    from modumorph.training.trainer import train
+    from modumorph.training.distributed import init_distributed
+    from modumorph.training.trainer import local_ppo, train
 
-    print(f"run {run.path}: {cfg.method} on {cfg.task}, {len(suite)} robots from {suite.root}, "
-          f"{cfg.total_steps} steps ({cfg.iterations} iterations of {cfg.ppo.batch_size})")  # fmt: skip
-    result = train(cfg, run, suite, resume=resume, progress=not args.no_progress)
+    dist = init_distributed(cfg.device, cfg.dist_timeout_s)
+    try:
+        run = _open_run(args, cfg, dist)
+        batch = local_ppo(cfg.ppo, dist.world_size, cfg.global_batch).batch_size * dist.world_size
+        if dist.is_main:
+            ranks = f" on {dist.world_size} ranks ({dist.backend})" if dist.enabled else ""
+            print(f"run {run.path}: {cfg.method} on {cfg.task}, {len(suite)} robots from "
+                  f"{suite.root}{ranks}, {cfg.total_steps} steps "
+                  f"({max(1, cfg.total_steps // batch)} iterations of {batch})")  # fmt: skip
+        result = train(cfg, run, suite, resume=bool(args.resume),
+                       progress=not args.no_progress, dist=dist)  # fmt: skip
+    finally:
+        dist.close()
     if result.interrupted:
-        print(f"interrupted at iteration {result.iterations}; checkpoint saved in {run.path} "
-              f"(continue with: modumorph train --resume {run.path})")  # fmt: skip
+        if dist.is_main:
+            print(f"interrupted at iteration {result.iterations}; checkpoint saved in {run.path} "
+                  f"(continue with: modumorph train --resume {run.path})")  # fmt: skip
         return 130
+    if not dist.is_main:
+        return 0
     curve = [r for r in result.mean_returns if np.isfinite(r)]
     if curve:
         k = max(1, len(curve) // 5)
@@ -100,6 +114,23 @@ def run_train(args) -> int:
     if cfg.eval_robots and not args.no_eval:
         _evaluate(cfg, run)
     return 0
+
+
+def _open_run(args, cfg: TrainConfig, dist) -> RunDir | None:
+    """Rank 0 opens (resume) or creates the run directory; a problem stops every rank."""
+    run, problem = None, None
+    if dist.is_main:
+        try:
+            if args.resume:
+                run, _ = RunDir.open(args.resume)
+            else:
+                run = RunDir.create(args.out, cfg, force=args.force)
+        except ModumorphError as exc:
+            problem = str(exc)
+    problem = dist.broadcast(problem, "the run directory check")
+    if problem is not None:
+        raise ModumorphError(problem)
+    return run
 
 
 def _evaluate(cfg: TrainConfig, run: RunDir) -> None:

@@ -88,17 +88,25 @@ class TrainConfig:
     seed: int = 1409
     policy_size: str = "paper"
     num_tokens: int = 12
-    workers: int = 2
+    workers: int = 2  # env worker processes (per rank in a distributed run)
     sampler: str = "balanced"  # balanced (the reference) | uniform
     checkpoint_every: int = 10  # iterations
     deterministic: bool = False  # single worker, fresh episodes at each checkpoint: exact resume
     bf16: bool = False  # bfloat16 autocast for the update on CPU (fp32 is the reference)
-    torch_threads: int = 0  # 0 = leave torch's default
+    torch_threads: int = 0  # 0 = torch's default (distributed: the node's cores / local ranks)
+    device: str = "auto"  # learner and inference: auto (this rank's GPU if any), cpu, cuda[:N]
+    global_batch: bool = False  # distributed: ppo.num_envs/minibatch_size are split over ranks
+    dist_timeout_s: float = 1800.0  # a collective waiting longer fails (a rank died or hung)
     ppo: PPOConfig = field(default_factory=PPOConfig)
     policy: PolicyConfig = field(default_factory=PolicyConfig)
 
+    def __post_init__(self):
+        if not self.dist_timeout_s > 0:
+            raise ConfigError(f"dist_timeout_s: expected seconds > 0, got {self.dist_timeout_s}")
+
     @property
     def iterations(self) -> int:
+        """Iterations of one process; see ``Trainer.total_iterations`` for several ranks."""
         return max(1, self.total_steps // self.ppo.batch_size)
 
 

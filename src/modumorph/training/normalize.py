@@ -6,7 +6,8 @@ variance dragged towards zero. Here the statistics are still per (token slot, fe
 the reference, but only real limbs are counted (``limb_mask``). A slot no robot ever fills keeps
 mean 0 and variance 1.
 
-State is plain numpy (float64) so it can be checkpointed and merged across ranks exactly.
+State is plain numpy (float64) so it can be checkpointed and merged across ranks exactly
+(:func:`sync_statistics`, once per iteration in distributed runs).
 """
 
 from __future__ import annotations
@@ -14,25 +15,60 @@ from __future__ import annotations
 import numpy as np
 
 
+def merge_moments(mean, var, count, b_mean, b_var, b_count):
+    """Chan et al.'s parallel merge of (mean, var, count) with a batch's moments.
+
+    ``count`` may have fewer dimensions than ``mean`` (per-slot counts of per-feature
+    statistics) and may be zero on either side.
+    """
+    b_count = np.broadcast_to(np.asarray(b_count, dtype=np.float64), np.shape(count))
+    c = b_count.reshape(b_count.shape + (1,) * (np.ndim(mean) - b_count.ndim))
+    n = np.asarray(count, dtype=np.float64).reshape(c.shape)
+    total = n + c
+    w = np.divide(c, total, out=np.zeros_like(total), where=total > 0)
+    delta = b_mean - mean
+    new_mean = mean + delta * w
+    m2 = var * n + b_var * c + delta**2 * n * w
+    new_var = np.divide(m2, total, out=np.broadcast_to(var, m2.shape).copy(), where=total > 0)
+    return new_mean, new_var, count + b_count
+
+
 class RunningMeanStd:
-    """Parallel (Chan et al.) running mean/variance with per-element counts."""
+    """Parallel (Chan et al.) running mean/variance with per-element counts.
+
+    Besides the statistics, it keeps the moments of everything merged since the last
+    :meth:`merge_rounds` (the *delta*), so that ranks which started from the same statistics
+    can combine what each saw into exactly the statistics of all the data, in rank order.
+    """
 
     def __init__(self, shape: tuple[int, ...], count_shape: tuple[int, ...] | None = None):
         self.mean = np.zeros(shape, dtype=np.float64)
         self.var = np.ones(shape, dtype=np.float64)
         self.count = np.full(count_shape if count_shape is not None else shape, 1e-4)
+        self._start_delta()
+
+    def _start_delta(self) -> None:
+        self._start = (self.mean.copy(), self.var.copy(), self.count.copy())
+        self._delta = (np.zeros_like(self.mean), np.zeros_like(self.var), np.zeros_like(self.count))
 
     def update_moments(self, mean: np.ndarray, var: np.ndarray, count: np.ndarray) -> None:
         """Merge a batch given by its moments (count may be 0 where nothing was seen)."""
-        count = np.broadcast_to(count, self.count.shape).astype(np.float64)
-        c = count.reshape(count.shape + (1,) * (self.mean.ndim - count.ndim))
-        n = self.count.reshape(c.shape)
-        total = n + c
-        delta = mean - self.mean
-        self.mean = self.mean + delta * np.divide(c, total)
-        m2 = self.var * n + var * c + delta**2 * n * c / total
-        self.var = m2 / total
-        self.count = self.count + count
+        self.mean, self.var, self.count = merge_moments(
+            self.mean, self.var, self.count, mean, var, count
+        )
+        self._delta = merge_moments(*self._delta, mean, var, count)
+
+    def delta_state(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Moments of the data merged since the last :meth:`merge_rounds`."""
+        return tuple(x.copy() for x in self._delta)
+
+    def merge_rounds(self, deltas: list[tuple[np.ndarray, np.ndarray, np.ndarray]]) -> None:
+        """Statistics = those at the last merge + every rank's delta, in the order given."""
+        stats = tuple(x.copy() for x in self._start)
+        for delta in deltas:
+            stats = merge_moments(*stats, *delta)
+        self.mean, self.var, self.count = stats
+        self._start_delta()
 
     def state_dict(self) -> dict:
         return {"mean": self.mean.copy(), "var": self.var.copy(), "count": self.count.copy()}
@@ -41,6 +77,14 @@ class RunningMeanStd:
         self.mean = np.asarray(state["mean"], dtype=np.float64).copy()
         self.var = np.asarray(state["var"], dtype=np.float64).copy()
         self.count = np.asarray(state["count"], dtype=np.float64).copy()
+        self._start_delta()
+
+
+def sync_statistics(rms: RunningMeanStd, dist, what: str) -> None:
+    """Collective: every rank ends with the statistics of all ranks' data (bit-identical)."""
+    if dist is None or not dist.enabled:
+        return
+    rms.merge_rounds(dist.gather(rms.delta_state(), what))
 
 
 class ObsNormalizer:

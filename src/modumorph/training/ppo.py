@@ -62,24 +62,32 @@ def ppo_update(
     cfg: PPOConfig,
     generator: torch.Generator,
     bf16: bool = False,
-    all_reduce=None,
+    dist=None,
 ) -> UpdateStats:
     """One PPO update over ``batch`` (flattened T*N samples).
 
     ``batch`` holds ``obs`` (dict), ``actions``, ``log_probs``, ``values``, ``advantages``
     (already normalised), ``returns``, ``robot_ids`` and, with consistent dropout, the
-    rollout's ``dropout_seeds``. ``all_reduce`` (optional) averages
-    gradients and the KL decision across ranks (distributed training).
+    rollout's ``dropout_seeds``. ``dist`` (a
+    :class:`~modumorph.training.distributed.DistContext`, optional) makes the update
+    data-parallel: the KL of each minibatch is averaged over ranks before the early-stopping
+    decision, so every rank stops at the same minibatch, and gradients are averaged over
+    ranks before clipping, so every rank takes the same step. Each rank's minibatch is
+    ``cfg.minibatch_size`` of its own samples; the global minibatch is ranks times that.
     """
     n = batch["actions"].shape[0]
     mb = cfg.minibatch_size
     stats = UpdateStats()
     params = [p for p in policy.parameters() if p.requires_grad]
     sums = {"policy_loss": 0.0, "value_loss": 0.0, "entropy": 0.0, "kl": 0.0, "clip": 0.0}
-    autocast = torch.autocast("cpu", dtype=torch.bfloat16) if bf16 else contextlib.nullcontext()
+    device = batch["actions"].device
+    autocast = (
+        torch.autocast(device.type, dtype=torch.bfloat16) if bf16 else contextlib.nullcontext()
+    )
+    distributed = dist is not None and dist.enabled
     policy.train()
     for epoch in range(cfg.epochs):
-        perm = torch.randperm(n, generator=generator)
+        perm = torch.randperm(n, generator=generator).to(device)
         hist = np.zeros(len(RATIO_BINS) - 1, dtype=np.int64)
         for k in range(n // mb):  # drop_last, as the reference
             idx = perm[k * mb : (k + 1) * mb]
@@ -91,8 +99,8 @@ def ppo_update(
                 )
             log_ratio = log_prob.float() - batch["log_probs"][idx]
             kl = approx_kl(log_ratio.detach(), cfg.kl_estimator)
-            if all_reduce is not None:
-                kl = all_reduce(kl)
+            if distributed:
+                kl = dist.mean(kl, "the KL early-stopping decision")
             if cfg.kl_early_stop and cfg.kl_threshold is not None and kl > cfg.kl_threshold:
                 stats.early_stop_epoch, stats.early_stop_minibatch = epoch, k
                 stats.approx_kl = float(kl)
@@ -115,15 +123,13 @@ def ppo_update(
             loss = cfg.value_coef * value_loss + policy_loss - cfg.entropy_coef * ent
             optimizer.zero_grad(set_to_none=True)
             loss.backward()
-            if all_reduce is not None:
-                for p in params:
-                    if p.grad is not None:
-                        p.grad = all_reduce(p.grad)
+            if distributed:
+                dist.average_gradients(params)
             grad_norm = torch.nn.utils.clip_grad_norm_(params, cfg.max_grad_norm)
             optimizer.step()
             with torch.no_grad():
                 r = ratio.detach().float()
-                hist += np.histogram(r.clamp(0, 2).numpy(), bins=RATIO_BINS)[0]
+                hist += np.histogram(r.clamp(0, 2).cpu().numpy(), bins=RATIO_BINS)[0]
                 sums["clip"] += float(((r - 1).abs() > cfg.clip_eps).float().mean())
             sums["policy_loss"] += policy_loss.item()
             sums["value_loss"] += value_loss.item()
@@ -144,7 +150,7 @@ def ppo_update(
     return stats
 
 
-def learning_rate(cfg: PPOConfig, iteration: int, total_iterations: int) -> float:
+def learning_rate(cfg: PPOConfig, iteration: float, total_iterations: int) -> float:
     """Cosine (or linear) decay with a linear warm-up, set once per iteration (facts 1.2)."""
     frac = iteration / max(total_iterations, 1)
     if cfg.lr_schedule == "cos":

@@ -11,11 +11,21 @@ update is saved and the run exits cleanly; ``resume=True`` continues from the la
 checkpoint. With ``deterministic=True`` (one in-process worker) every env starts a fresh
 episode at each checkpoint, so a resumed run ends with exactly the parameters of an
 uninterrupted one.
+
+Distributed (``torchrun``, see :mod:`modumorph.training.distributed`): each rank trains on its
+shard of the robots with its own vector env and seed stream; gradients, the KL decision, the
+advantage statistics, the normaliser and return statistics and the sampler's episode
+statistics are merged every iteration, so all ranks hold the same model and statistics.
+Rank 0 alone logs, checkpoints and evaluates. A checkpoint holds only state that is the same
+on every rank, so it resumes on any number of ranks (per-rank random streams are re-derived
+from the seed, the rank and the iteration).
 """
 
 from __future__ import annotations
 
 import copy
+import dataclasses
+import os
 import signal
 import time
 from dataclasses import dataclass, field
@@ -25,16 +35,20 @@ import numpy as np
 import torch
 
 from modumorph.envs.factory import suite_env_factory
+from modumorph.envs.sampling import make_sampler
 from modumorph.envs.unimal_env import EnvConfig
 from modumorph.envs.vector import MultiRobotVectorEnv
-from modumorph.errors import ModumorphError
+from modumorph.errors import ConfigError, ModumorphError
 from modumorph.policies.actor_critic import ActorCritic
+from modumorph.robots.morphology import load_morphology
 from modumorph.robots.suites import Suite
-from modumorph.training.config import TrainConfig
+from modumorph.training.config import PPOConfig, TrainConfig
+from modumorph.training.distributed import DistContext, RankLostError, pick_device, rank_seed
 from modumorph.training.gae import compute_gae
-from modumorph.training.normalize import ObsNormalizer, RewardScaler
+from modumorph.training.normalize import ObsNormalizer, RewardScaler, sync_statistics
 from modumorph.training.ppo import learning_rate, ppo_update
 from modumorph.training.run_dir import RunDir
+from modumorph.training.shards import ShardSampler, robot_cost, shard_robots
 
 STATIC_KEYS = ("context", "limb_mask", "action_mask")
 
@@ -70,15 +84,53 @@ class _Stop:
             signal.signal(signal.SIGTERM, self._old)
 
 
+def local_ppo(ppo: PPOConfig, world_size: int, global_batch: bool) -> PPOConfig:
+    """This rank's PPO sizes: the configured ones, or (``global_batch``) a 1/K share of them."""
+    if not global_batch or world_size == 1:
+        return ppo
+    for name in ("num_envs", "minibatch_size"):
+        if getattr(ppo, name) % world_size:
+            raise ConfigError(
+                f"global_batch: ppo.{name}={getattr(ppo, name)} is not divisible by the "
+                f"{world_size} ranks"
+            )
+    return dataclasses.replace(
+        ppo, num_envs=ppo.num_envs // world_size, minibatch_size=ppo.minibatch_size // world_size
+    )
+
+
 class Trainer:
-    def __init__(self, cfg: TrainConfig, suite: Suite, run: RunDir, progress: bool = True):
+    def __init__(
+        self,
+        cfg: TrainConfig,
+        suite: Suite,
+        run: RunDir | None,
+        progress: bool = True,
+        dist: DistContext | None = None,
+    ):
+        """``run`` is the run directory on rank 0 and None on the other ranks."""
+        self.dist = dist if dist is not None else DistContext(device=pick_device(cfg.device, 0))
+        if self.dist.enabled and cfg.deterministic:
+            raise ConfigError("deterministic: exact resume is for single-process runs only")
         self.cfg, self.suite, self.run, self.progress = cfg, suite, run, progress
-        ppo = cfg.ppo
+        self.device = self.dist.device
+        self.ppo = ppo = local_ppo(cfg.ppo, self.dist.world_size, cfg.global_batch)
+        self.global_batch_size = ppo.batch_size * self.dist.world_size
         if cfg.torch_threads > 0:
             torch.set_num_threads(cfg.torch_threads)
+        elif self.dist.enabled:  # ranks on one node share its cores
+            torch.set_num_threads(
+                max(1, len(os.sched_getaffinity(0)) // self.dist.local_world_size)
+            )
+        # Same initial parameters on every rank; then per-rank streams.
         torch.manual_seed(cfg.seed)
-        self.generator = torch.Generator().manual_seed(cfg.seed)
-        self.policy = ActorCritic(cfg.policy)
+        self.policy = ActorCritic(cfg.policy).to(self.device)
+        self.dist.broadcast_module(self.policy)
+        self.seed = cfg.seed
+        if self.dist.enabled:  # action noise, dropout masks and minibatches differ per rank
+            self.seed = rank_seed(cfg.seed, self.dist.rank)
+            torch.manual_seed(self.seed)
+        self.generator = torch.Generator().manual_seed(self.seed)
         self.optimizer = torch.optim.Adam(
             [p for p in self.policy.parameters() if p.requires_grad],
             lr=ppo.lr,
@@ -87,21 +139,44 @@ class Trainer:
         )
         self.obs_norm = ObsNormalizer(cfg.num_tokens, cfg.policy.obs_dim, clip=ppo.obs_clip)
         self.reward_scaler = RewardScaler(ppo.num_envs, ppo.gamma, clip=ppo.reward_clip)
+        self.shard, local_suite, sampler = self._shard(suite)
         env_cfg = EnvConfig(num_tokens=cfg.num_tokens)
-        make_env, num_robots = suite_env_factory(suite, cfg.task, env_cfg)
+        make_env, num_robots = suite_env_factory(local_suite, cfg.task, env_cfg)
         self.envs = MultiRobotVectorEnv(
             make_env,
             num_robots,
             ppo.num_envs,
-            cfg.sampler,
+            sampler,
             num_workers=0 if cfg.deterministic else cfg.workers,
-            seed=cfg.seed,
+            seed=self.seed,
         )
         self.iteration = 0
         self.env_steps = 0
         self.episode_returns: list[float] = []
         self.episode_lengths: list[int] = []
         self._robot_iter: dict[int, list[tuple[float, int]]] = {}
+        self._staging: dict[str, torch.Tensor] = {}
+        self._reset_seed: int | None = self.seed  # seed of the next env reset (None: go on)
+
+    @property
+    def total_iterations(self) -> int:
+        """Iterations done plus those the step budget leaves for this layout's global batch
+        (a run resumed on another number of ranks keeps its step budget)."""
+        left = (self.cfg.total_steps - self.env_steps) // self.global_batch_size
+        return max(1, self.iteration + max(0, left))
+
+    def _shard(self, suite: Suite):
+        """This rank's robots (global ids), their suite, and the sampler over them."""
+        if not self.dist.enabled:
+            return np.arange(len(suite)), suite, self.cfg.sampler
+        costs = [robot_cost(load_morphology(p, require_metadata=False).dof) for p in suite.paths]
+        shard = shard_robots(costs, self.dist.world_size)[self.dist.rank]
+        local = Suite(root=suite.root, names=tuple(suite.names[i] for i in shard))
+        base = make_sampler(self.cfg.sampler, len(suite))
+        sampler = ShardSampler(
+            base, shard, self.dist, np.random.SeedSequence(self.seed, spawn_key=(1,))
+        )
+        return np.asarray(shard), local, sampler
 
     # -- state ----------------------------------------------------------------------------------
     def state_dict(self) -> dict:
@@ -119,6 +194,7 @@ class Trainer:
             "torch_rng": torch.get_rng_state(),
             "generator": self.generator.get_state(),
             "episode_returns": list(self.episode_returns[-1000:]),
+            "world_size": self.dist.world_size,
         }
 
     def load_state_dict(self, state: dict) -> None:
@@ -138,14 +214,23 @@ class Trainer:
         self.obs_norm.load_state_dict(state["obs_norm"])
         self.reward_scaler.load_state_dict(state["reward_scaler"])
         self.envs.sampler.load_state_dict(state["sampler"])
-        torch.set_rng_state(state["torch_rng"])
-        self.generator.set_state(state["generator"])
         self.iteration = int(state["iteration"])
+        same_layout = int(state.get("world_size", 1)) == 1 and not self.dist.enabled
+        if same_layout and len(self.reward_scaler.returns) == self.ppo.num_envs:
+            torch.set_rng_state(state["torch_rng"])
+            self.generator.set_state(state["generator"])
+            self._reset_seed = None  # the env streams go on from the constructor's seed
+        else:  # per-rank streams of another layout: fresh ones for this rank and iteration
+            seed = rank_seed(self.cfg.seed, self.dist.rank, self.iteration)
+            torch.manual_seed(seed)
+            self.generator.manual_seed(seed)
+            self.reward_scaler.returns = np.zeros(self.ppo.num_envs)
+            self._reset_seed = seed  # reseeds the env streams and this rank's sampler draws
         self.env_steps = int(state["env_steps"])
         self.episode_returns = list(state.get("episode_returns", []))
 
-    def save(self) -> Path:
-        return self.run.save_checkpoint(self.state_dict())
+    def save(self) -> Path | None:
+        return self.run.save_checkpoint(self.state_dict()) if self.run is not None else None
 
     # -- observations ---------------------------------------------------------------------------
     def _torch_obs(self, obs: dict[str, np.ndarray], update: bool) -> dict[str, torch.Tensor]:
@@ -157,28 +242,43 @@ class Trainer:
             out[key] = torch.from_numpy(np.ascontiguousarray(obs[key]))
         if "height_map" in obs:
             out["height_map"] = torch.from_numpy(np.ascontiguousarray(obs["height_map"]))
+        return self._to_device(out)
+
+    def _to_device(self, tensors: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+        """CPU tensors to the learner's device through reused pinned host buffers (CUDA)."""
+        if self.device.type == "cpu":
+            return tensors
+        out = {}
+        for key, value in tensors.items():
+            staging = self._staging.get(key)
+            if staging is None or staging.shape != value.shape:
+                staging = self._staging[key] = torch.empty_like(value).pin_memory()
+            staging.copy_(value)
+            # Safe to reuse next step: the action read-back synchronises the stream first.
+            out[key] = staging.to(self.device, non_blocking=True)
         return out
 
     def _reset_envs(self) -> tuple[dict[str, torch.Tensor], torch.Tensor]:
         seed = self.cfg.seed + 7919 * self.iteration if self.cfg.deterministic else None
-        if seed is None and self.iteration == 0:
-            seed = self.cfg.seed
+        if seed is None:
+            seed, self._reset_seed = self._reset_seed, None
         obs, info = self.envs.reset(seed=seed)
         self.reward_scaler.returns[:] = 0.0
-        return self._torch_obs(obs, update=True), torch.as_tensor(info["robot_id"])
+        robot_ids = torch.as_tensor(info["robot_id"], device=self.device)
+        return self._torch_obs(obs, update=True), robot_ids
 
     # -- one iteration --------------------------------------------------------------------------
     def _collect(self, obs, robot_ids):
-        cfg, ppo = self.cfg, self.cfg.ppo
+        cfg, ppo, dev = self.cfg, self.ppo, self.device
         T, N = ppo.rollout_steps, ppo.num_envs
-        buf_obs = {k: torch.zeros((T, *v.shape), dtype=v.dtype) for k, v in obs.items()}
-        actions = torch.zeros((T, N, cfg.num_tokens, 2))
-        log_probs, values = torch.zeros(T, N), torch.zeros(T, N)
+        buf_obs = {k: torch.zeros((T, *v.shape), dtype=v.dtype, device=dev) for k, v in obs.items()}
+        actions = torch.zeros((T, N, cfg.num_tokens, 2), device=dev)
+        log_probs, values = torch.zeros(T, N, device=dev), torch.zeros(T, N, device=dev)
         rewards = np.zeros((T, N), np.float32)
         term, trunc = np.zeros((T, N), bool), np.zeros((T, N), bool)
         final_values = np.zeros((T, N), np.float32)
-        rids = torch.zeros((T, N), dtype=torch.long)
-        seeds = torch.zeros((T, N), dtype=torch.long)
+        rids = torch.zeros((T, N), dtype=torch.long, device=dev)
+        seeds = torch.zeros((T, N), dtype=torch.long, device=dev)
         t_sim = t_inf = 0.0
         # Act in the same mode as the update: with dropout, sample the rollout through it
         # (and, by default, replay each sample's mask in the update via its seed).
@@ -192,12 +292,12 @@ class Trainer:
             t0 = time.perf_counter()
             step_seeds = None
             if dropout and ppo.consistent_dropout:
-                step_seeds = torch.randint(0, 2**31 - 1, (N,), generator=self.generator)
+                step_seeds = torch.randint(0, 2**31 - 1, (N,), generator=self.generator).to(dev)
                 seeds[t] = step_seeds
             with torch.inference_mode():
                 action, log_prob, value = self.policy.act(obs, robot_ids, dropout_seeds=step_seeds)
             t1 = time.perf_counter()
-            next_obs, reward, terminated, truncated, infos = self.envs.step(action.numpy())
+            next_obs, reward, terminated, truncated, infos = self.envs.step(action.cpu().numpy())
             t2 = time.perf_counter()
             for key, value_t in obs.items():
                 buf_obs[key][t] = value_t
@@ -208,25 +308,24 @@ class Trainer:
             rewards[t] = self.reward_scaler(reward.astype(np.float64), terminated | truncated)
             self._record_episodes(infos)
             obs = self._torch_obs(next_obs, update=True)
-            robot_ids = torch.as_tensor(infos["robot_id"])
+            robot_ids = torch.as_tensor(infos["robot_id"], device=dev)
             t_sim += t2 - t1
             t_inf += t1 - t0 + (time.perf_counter() - t2)
         self.policy.eval()  # bootstrap values without dropout noise
         with torch.inference_mode():
-            last_values = self.policy.value(obs, robot_ids).numpy()
+            last_values = self.policy.value(obs, robot_ids).cpu().numpy()
         torch.set_num_threads(update_threads)
         adv, ret = compute_gae(
-            rewards, values.numpy(), term, trunc, final_values, last_values,
+            rewards, values.cpu().numpy(), term, trunc, final_values, last_values,
             ppo.gamma, ppo.gae_lambda, ppo.bootstrap_truncated,
         )  # fmt: skip
-        adv = (adv - adv.mean()) / (adv.std() + 1e-5)  # buffer-wide, as the reference
         batch = {
             "obs": {k: v.reshape(T * N, *v.shape[2:]) for k, v in buf_obs.items()},
             "actions": actions.reshape(T * N, cfg.num_tokens, 2),
             "log_probs": log_probs.reshape(-1),
             "values": values.reshape(-1),
-            "advantages": torch.from_numpy(adv.reshape(-1)),
-            "returns": torch.from_numpy(ret.reshape(-1)),
+            "advantages": torch.from_numpy(adv.reshape(-1)).to(dev),
+            "returns": torch.from_numpy(ret.reshape(-1)).to(dev),
             "robot_ids": rids.reshape(-1),
         }
         if dropout and ppo.consistent_dropout:
@@ -238,12 +337,12 @@ class Trainer:
         idx = np.flatnonzero(rows)
         final = {k: v[idx] for k, v in infos["final_obs"].items()}
         tobs = self._torch_obs(final, update=False)
-        finished_robot = torch.as_tensor(infos["episode"]["robot_id"][idx])
+        finished_robot = torch.as_tensor(infos["episode"]["robot_id"][idx], device=self.device)
         out = np.zeros(len(rows), np.float32)
         training = self.policy.training
         self.policy.eval()  # bootstrap values without dropout noise
         with torch.inference_mode():
-            out[idx] = self.policy.value(tobs, finished_robot).numpy()
+            out[idx] = self.policy.value(tobs, finished_robot).cpu().numpy()
         self.policy.train(training)
         return out
 
@@ -252,27 +351,33 @@ class Trainer:
             return
         ep = infos["episode"]
         for i in np.flatnonzero(infos["_episode"]):
-            r, length, rid = float(ep["r"][i]), int(ep["l"][i]), int(ep["robot_id"][i])
-            self.episode_returns.append(r)
-            self.episode_lengths.append(length)
+            r, length = float(ep["r"][i]), int(ep["l"][i])
+            rid = int(self.shard[int(ep["robot_id"][i])])  # suite-wide id
             self._robot_iter.setdefault(rid, []).append((r, length))
 
-    def _robot_summary(self) -> dict:
-        """Per-robot mean return and length of this iteration's finished episodes."""
-        names = self.suite.names
-        out = {
-            names[rid]: [float(np.mean([r for r, _ in eps])), float(np.mean([n for _, n in eps]))]
-            for rid, eps in sorted(self._robot_iter.items())
-        }
+    def _gather_episodes(self) -> tuple[list[float], list[int], dict]:
+        """This iteration's finished episodes of every rank: returns, lengths, per robot."""
+        mine = self._robot_iter
         self._robot_iter = {}
-        return out
+        merged: dict[int, list[tuple[float, int]]] = {}
+        for part in self.dist.gather(mine, "the episode statistics gather"):
+            for rid, eps in part.items():
+                merged.setdefault(rid, []).extend(eps)
+        returns = [r for rid in sorted(merged) for r, _ in merged[rid]]
+        lengths = [n for rid in sorted(merged) for _, n in merged[rid]]
+        names = self.suite.names
+        robots = {
+            names[rid]: [float(np.mean([r for r, _ in eps])), float(np.mean([n for _, n in eps]))]
+            for rid, eps in sorted(merged.items())
+        }
+        return returns, lengths, robots
 
     # -- the run --------------------------------------------------------------------------------
     def train(self) -> TrainResult:
         cfg = self.cfg
-        total = cfg.iterations
+        total = self.total_iterations
         interrupted = False
-        bar = _progress(total, self.iteration, enabled=self.progress)
+        bar = _progress(total, self.iteration, enabled=self.progress and self.dist.is_main)
         curve: list[float] = []
         # The state after the last completed update; an interruption saves this, never a
         # half-collected or half-updated state.
@@ -297,54 +402,99 @@ class Trainer:
                         self.save()
         except KeyboardInterrupt:
             interrupted = True
-            self.run.save_checkpoint(snapshot)
-            self.iteration, self.env_steps = snapshot["iteration"], snapshot["env_steps"]
+            self._save_snapshot(snapshot)
+        except RankLostError as exc:
+            path = self._save_snapshot(snapshot)
+            if path is not None:
+                raise RankLostError(
+                    f"{exc}; the state after iteration {snapshot['iteration']} is saved in "
+                    f"{path} (continue with: modumorph train --resume {self.run.path})"
+                ) from None
+            raise
         finally:
             if bar is not None:
                 bar.close()
             self.envs.close()
-            self.run.logger.close()
+            if self.run is not None:
+                self.run.logger.close()
         return TrainResult(self.iteration, self.env_steps, interrupted, curve)
 
+    def _save_snapshot(self, snapshot: dict) -> Path | None:
+        self.iteration, self.env_steps = snapshot["iteration"], snapshot["env_steps"]
+        if self.run is None:
+            return None
+        return self.run.save_checkpoint(snapshot)
+
+    def _normalise_advantages(self, batch: dict) -> None:
+        """Buffer-wide, as the reference; over all ranks' buffers in a distributed run."""
+        adv = batch["advantages"].double()
+        sums = self.dist.sum_array(
+            np.array([adv.numel(), float(adv.sum()), float((adv**2).sum())]),
+            "the advantage statistics",
+        )
+        mean = sums[1] / sums[0]
+        std = float(np.sqrt(max(sums[2] / sums[0] - mean**2, 0.0)))
+        batch["advantages"] = ((adv - mean) / (std + 1e-5)).float()
+
     def _iteration(self, obs, robot_ids, total: int) -> dict:
-        cfg = self.cfg
-        lr = learning_rate(cfg.ppo, self.iteration, total)
+        cfg, dist = self.cfg, self.dist
+        # Schedule by the fraction of the step budget spent (= iteration / total as long as
+        # the global batch never changed).
+        done = self.env_steps / self.global_batch_size
+        lr = learning_rate(cfg.ppo, done, max(1, cfg.total_steps // self.global_batch_size))
         for group in self.optimizer.param_groups:
             group["lr"] = lr
         start = time.perf_counter()
-        n_before = len(self.episode_returns)
-        n_len_before = len(self.episode_lengths)
         obs, robot_ids, batch, t_sim, t_inf = self._collect(obs, robot_ids)
         t0 = time.perf_counter()
-        stats = ppo_update(self.policy, self.optimizer, batch, cfg.ppo, self.generator, cfg.bf16)
+        self._normalise_advantages(batch)
+        stats = ppo_update(
+            self.policy, self.optimizer, batch, self.ppo, self.generator, cfg.bf16, dist=dist
+        )
         self.policy.clear_cache()
         t_upd = time.perf_counter() - t0
-        self.envs.end_iteration()
+        sync_statistics(self.obs_norm.rms, dist, "the observation statistics merge")
+        sync_statistics(self.reward_scaler.rms, dist, "the return statistics merge")
+        self.envs.end_iteration()  # with shards: merges the sampler's episode statistics
+        recent, lengths, robots = self._gather_episodes()
+        self.episode_returns.extend(recent)
+        self.episode_lengths.extend(lengths)
         self.iteration += 1
-        self.env_steps += cfg.ppo.batch_size
+        self.env_steps += self.global_batch_size
+        values, returns = batch["values"].double(), batch["returns"].double()
+        moments = dist.sum_array(
+            np.array([
+                returns.numel(), float(returns.sum()), float((returns**2).sum()),
+                float((returns - values).sum()), float(((returns - values) ** 2).sum()),
+                stats.policy_loss, stats.value_loss, stats.entropy, stats.clip_fraction,
+                stats.grad_norm,
+            ]), "the update statistics",
+        )  # fmt: skip
+        n = moments[0]
+        var = moments[2] / n - (moments[1] / n) ** 2
+        var_err = moments[4] / n - (moments[3] / n) ** 2
+        k = dist.world_size
+        stats.policy_loss, stats.value_loss, stats.entropy = (float(x / k) for x in moments[5:8])
+        stats.clip_fraction, stats.grad_norm = float(moments[8] / k), float(moments[9] / k)
         elapsed = time.perf_counter() - start
-        recent = self.episode_returns[n_before:]  # NaN below when no episode finished
-        values, returns = batch["values"].numpy(), batch["returns"].numpy()
-        var = float(np.var(returns))
         row = {
             "iteration": self.iteration,
             "env_steps": self.env_steps,
             "mean_return": float(np.mean(recent)) if recent else float("nan"),
-            "mean_length": float(np.mean(self.episode_lengths[n_len_before:]))
-            if len(self.episode_lengths) > n_len_before
-            else float("nan"),
-            "episodes": len(self.episode_returns) - n_before,
+            "mean_length": float(np.mean(lengths)) if lengths else float("nan"),
+            "episodes": len(recent),
             "lr": lr,
-            "explained_variance": float(1 - np.var(returns - values) / var) if var > 0 else 0.0,
+            "explained_variance": float(1 - var_err / var) if var > 0 else 0.0,
             **stats.as_row(),
-            "steps_per_s": cfg.ppo.batch_size / elapsed,
+            "steps_per_s": self.global_batch_size / elapsed,
             "time_sim": t_sim,
             "time_inference": t_inf,
             "time_update": t_upd,
         }
-        extras = {"ratio_hist": stats.ratio_hist, "robots": self._robot_summary(),
-                  "sampler_p": self.envs.sampler.probabilities()}  # fmt: skip
-        self.run.logger.log(row, extras)
+        if self.run is not None:
+            extras = {"ratio_hist": stats.ratio_hist, "robots": robots,
+                      "sampler_p": self.envs.sampler.probabilities()}  # fmt: skip
+            self.run.logger.log(row, extras)
         # Keep the episode history bounded (the checkpoint stores the last 1000 returns).
         del self.episode_returns[: max(0, len(self.episode_returns) - 1000)]
         del self.episode_lengths[: max(0, len(self.episode_lengths) - 1000)]
@@ -361,16 +511,33 @@ def _progress(total: int, done: int, enabled: bool):
 
 
 def train(
-    cfg: TrainConfig, run: RunDir, suite: Suite, resume: bool = False, progress: bool = True
+    cfg: TrainConfig,
+    run: RunDir | None,
+    suite: Suite,
+    resume: bool = False,
+    progress: bool = True,
+    dist: DistContext | None = None,
 ) -> TrainResult:
     """Train (or resume from ``run``'s checkpoint) one run; returns when done or interrupted
-    (checkpoint saved). The checkpoint is read before any env worker starts."""
-    state = None
+    (checkpoint saved). The checkpoint is read before any env worker starts.
+
+    Distributed: every rank calls this; ``run`` is None except on rank 0, which reads the
+    checkpoint and sends it to the others.
+    """
+    dist = dist if dist is not None else DistContext(device=pick_device(cfg.device, 0))
+    state, problem = None, None
+    if resume and dist.is_main:
+        try:
+            state = run.latest_checkpoint()
+            if state is None:
+                problem = f"{run.path}: no checkpoint to resume from"
+        except ModumorphError as exc:
+            problem = str(exc)
     if resume:
-        state = run.latest_checkpoint()
-        if state is None:
-            raise ModumorphError(f"{run.path}: no checkpoint to resume from")
-    trainer = Trainer(cfg, suite, run, progress=progress)
+        problem, state = dist.broadcast((problem, state), "the checkpoint broadcast")
+        if problem is not None:
+            raise ModumorphError(problem)
+    trainer = Trainer(cfg, suite, run, progress=progress, dist=dist)
     if state is not None:
         try:
             trainer.load_state_dict(state)

@@ -1,0 +1,103 @@
+"""One rank of a distributed test run: ``modumorph train`` plus the hooks the tests need.
+
+Run under ``torchrun`` or with RANK / WORLD_SIZE / MASTER_ADDR / MASTER_PORT set, as
+``python dist_driver.py MODE OUT_DIR [train arguments...]``. MODE:
+
+* ``dump``: after training, write this rank's parameters, statistics and shard to
+  ``OUT_DIR/rank{R}.pt``;
+* ``first``: write the first update's raw batch, parameters before and after and the lr;
+* ``die:K``: rank 1 exits abruptly when iteration K starts;
+* ``stall:K``: rank 1 stops responding (sleeps) when iteration K starts.
+
+Everything else is the library's real code path (``modumorph.cli.main``).
+"""
+
+from __future__ import annotations
+
+import os
+import sys
+import time
+
+import torch
+
+from modumorph.cli import main as cli_main
+from modumorph.training import trainer as trainer_mod
+
+
+def _params(module) -> dict[str, torch.Tensor]:
+    return {k: v.detach().cpu().clone() for k, v in module.state_dict().items()}
+
+
+def _install(mode: str, out: str, rank: int) -> None:
+    Trainer = trainer_mod.Trainer
+    if mode == "dump":
+        real_train = Trainer.train
+
+        def train_and_dump(self):
+            result = real_train(self)
+            torch.save(
+                {
+                    "params": _params(self.policy),
+                    "obs_norm": {
+                        k: torch.from_numpy(v) for k, v in self.obs_norm.rms.state_dict().items()
+                    },
+                    "reward": {
+                        k: torch.as_tensor(v)
+                        for k, v in self.reward_scaler.rms.state_dict().items()
+                    },
+                    "shard": [self.suite.names[i] for i in self.shard],
+                    "probabilities": torch.from_numpy(self.envs.sampler.probabilities()),
+                    "iteration": self.iteration,
+                },
+                f"{out}/rank{rank}.pt",
+            )
+            return result
+
+        Trainer.train = train_and_dump
+    elif mode == "first":
+        real_norm = Trainer._normalise_advantages
+
+        def capture(self, batch):
+            flat = {k: v for k, v in batch.items() if k != "obs"}
+            torch.save(
+                {
+                    "batch": {
+                        **{k: v.clone() for k, v in flat.items()},
+                        **{f"obs.{k}": v.clone() for k, v in batch["obs"].items()},
+                    },  # fmt: skip
+                    "before": _params(self.policy),
+                    "lr": self.optimizer.param_groups[0]["lr"],
+                },
+                f"{out}/batch{rank}.pt",
+            )
+            real_norm(self, batch)
+
+        real_iteration = Trainer._iteration
+
+        def first_only(self, obs, robot_ids, total):
+            row = real_iteration(self, obs, robot_ids, total)
+            if self.iteration == 1:
+                torch.save({"after": _params(self.policy)}, f"{out}/after{rank}.pt")
+            return row
+
+        Trainer._normalise_advantages = capture
+        Trainer._iteration = first_only
+    elif mode.startswith(("die:", "stall:")):
+        kind, at = mode.split(":")
+        real_iteration = Trainer._iteration
+
+        def faulty(self, obs, robot_ids, total):
+            if rank == 1 and self.iteration == int(at):
+                if kind == "die":
+                    os._exit(17)
+                time.sleep(3600)
+            return real_iteration(self, obs, robot_ids, total)
+
+        Trainer._iteration = faulty
+    else:
+        raise SystemExit(f"unknown mode {mode!r}")
+
+
+if __name__ == "__main__":
+    _install(sys.argv[1], sys.argv[2], int(os.environ.get("RANK", "0")))
+    sys.exit(cli_main(sys.argv[3:]))

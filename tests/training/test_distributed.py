@@ -1,0 +1,207 @@
+"""Distributed training: 2 ranks on CPU with gloo, on this machine, with tiny sizes.
+
+Each test launches real processes (``torchrun``, or two ranks started by hand where the test
+is about what a rank does on its own when another one fails) running ``modumorph train``
+through ``dist_driver.py``, which only adds hooks that write per-rank state or inject faults.
+"""
+
+from __future__ import annotations
+
+import os
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+import torch.distributed as dist
+
+from modumorph.cli import main
+from modumorph.robots.generate import generate_suite
+from modumorph.training.config import resolve_train_config
+from modumorph.training.distributed import DistContext, rank_seed
+from modumorph.training.ppo import ppo_update
+from modumorph.training.shards import ShardSampler, shard_robots
+from modumorph.training.trainer import ActorCritic, Trainer
+
+pytestmark = pytest.mark.skipif(not dist.is_gloo_available(), reason="torch built without gloo")
+
+DRIVER = Path(__file__).with_name("dist_driver.py")
+TINY = ["train", "--preset", "smoke", "--no-progress", "--no-eval", "--method", "modumorph"]
+
+
+@pytest.fixture(scope="module")
+def suite(tmp_path_factory) -> Path:
+    root = tmp_path_factory.mktemp("dist_suite")
+    generate_suite(root, count=5, seed=11)
+    return root
+
+
+def _env() -> dict:
+    env = dict(os.environ, OMP_NUM_THREADS="1", PYTHONUNBUFFERED="1")
+    env["PYTHONPATH"] = os.pathsep.join([str(DRIVER.parent), env.get("PYTHONPATH", "")])
+    return env
+
+
+def _torchrun(mode: str, out: Path, args: list[str], timeout: float = 180):
+    cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc-per-node",
+           "2", str(DRIVER), mode, str(out), *args]  # fmt: skip
+    return subprocess.run(cmd, env=_env(), capture_output=True, text=True, timeout=timeout)
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _by_hand(mode: str, out: Path, args: list[str]) -> list[subprocess.Popen]:
+    """Two ranks without torchrun's supervisor, so nothing but the rank itself reacts."""
+    port, procs = _free_port(), []
+    for rank in range(2):
+        env = _env() | {"RANK": str(rank), "WORLD_SIZE": "2", "LOCAL_RANK": str(rank),
+                        "LOCAL_WORLD_SIZE": "2", "MASTER_ADDR": "127.0.0.1",
+                        "MASTER_PORT": str(port)}  # fmt: skip
+        procs.append(subprocess.Popen([sys.executable, str(DRIVER), mode, str(out), *args],
+                                      env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                                      text=True))  # fmt: skip
+    return procs
+
+
+def _load(path: Path) -> dict:
+    return torch.load(path, weights_only=True)
+
+
+# -- pieces -----------------------------------------------------------------------------------
+
+
+def test_shards_are_disjoint_complete_and_balanced():
+    costs = [20 + d for d in (4, 12, 6, 9, 10, 3, 8, 12, 5, 7, 11)]
+    for k in (1, 2, 3, 4):
+        shards = shard_robots(costs, k)
+        flat = sorted(i for s in shards for i in s)
+        assert flat == list(range(len(costs)))
+        sizes = [len(s) for s in shards]
+        assert max(sizes) - min(sizes) <= 1
+        # Every rank steps as many envs: its speed is set by its robots' mean cost.
+        means = [np.mean([costs[i] for i in s]) for s in shards]
+        assert max(means) - min(means) <= 0.5 * (max(costs) - min(costs))
+    with pytest.raises(Exception, match="cannot be split over 4 ranks"):
+        shard_robots([1.0, 2.0, 3.0], 4)
+
+
+def test_shard_sampler_draws_only_its_robots_from_the_global_probabilities():
+    from modumorph.envs.sampling import BalancedSampler
+
+    base = BalancedSampler(6, warmup_iters=0, init_episodes=1)
+    sampler = ShardSampler(base, [1, 4, 5], DistContext(), rng=0)
+    sampler.update(np.array([0, 0, 2]), np.array([100.0, 100.0, 1000.0]))  # local ids
+    sampler.end_iteration()
+    assert base.episode_counts.tolist() == [0, 2, 0, 0, 0, 1]  # mapped to suite ids
+    p = base.probabilities()[[1, 4, 5]]
+    draws = np.bincount(sampler.sample(20000), minlength=3) / 20000
+    np.testing.assert_allclose(draws, p / p.sum(), atol=0.01)
+    assert sampler.num_robots == 3 and sampler.sample(50).max() < 3
+
+
+def test_rank_seeds_differ_and_are_stable():
+    seeds = {rank_seed(1409, r, it) for r in range(4) for it in range(3)}
+    assert len(seeds) == 12 and rank_seed(1409, 1, 2) == rank_seed(1409, 1, 2)
+
+
+# -- launched runs ----------------------------------------------------------------------------
+
+
+def test_two_ranks_stay_identical_and_shard_without_overlap(suite, tmp_path):
+    run = tmp_path / "run"
+    proc = _torchrun("dump", tmp_path, [*TINY, "--robots", str(suite), "--out", str(run),
+                                        "total_steps=768", "dist_timeout_s=60"])  # fmt: skip
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    r0, r1 = _load(tmp_path / "rank0.pt"), _load(tmp_path / "rank1.pt")
+    assert r0["iteration"] == r1["iteration"] == 3  # 768 / (2 ranks x 2 envs x 64 steps)
+    for key in r0["params"]:
+        assert torch.equal(r0["params"][key], r1["params"][key]), key
+    for group in ("obs_norm", "reward"):
+        for key in r0[group]:
+            assert torch.equal(r0[group][key], r1[group][key]), (group, key)
+    assert r0["obs_norm"]["count"].max() > 1  # the statistics did move
+    assert torch.equal(r0["probabilities"], r1["probabilities"])
+    assert not set(r0["shard"]) & set(r1["shard"])
+    assert sorted(r0["shard"] + r1["shard"]) == sorted(
+        p.stem for p in (suite / "xml").glob("*.xml")
+    )
+    # Only rank 0 writes the run: one metrics row per iteration, with the global step count.
+    rows = (run / "metrics.csv").read_text().splitlines()
+    assert len(rows) == 1 + 3 and rows[-1].split(",")[1] == "768"
+    assert "on 2 ranks (gloo)" in proc.stdout
+    # The first rows of the untrained policy differ from the trained one: it learned.
+    initial = ActorCritic(resolve_train_config("smoke", {"method": "modumorph"}).policy)
+    assert any(not torch.equal(v, initial.state_dict()[k]) for k, v in r0["params"].items())
+
+
+def test_two_ranks_match_one_rank_with_twice_the_batch_on_the_first_update(suite, tmp_path):
+    args = [*TINY, "--robots", str(suite), "--out", str(tmp_path / "run"), "total_steps=256",
+            "ppo.minibatch_size=128", "ppo.epochs=2", "dist_timeout_s=60"]  # fmt: skip
+    proc = _torchrun("first", tmp_path, args)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    parts = [_load(tmp_path / f"batch{r}.pt") for r in range(2)]
+    for key in parts[0]["before"]:
+        assert torch.equal(parts[0]["before"][key], parts[1]["before"][key])  # same start
+    parts[1]["batch"]["robot_ids"] += 100  # local ids of rank 1's shard: distinct robots
+    keys = parts[0]["batch"].keys()
+    full = {k: torch.cat([p["batch"][k] for p in parts]) for k in keys}
+    batch = {k: v for k, v in full.items() if not k.startswith("obs.")}
+    batch["obs"] = {k[4:]: v for k, v in full.items() if k.startswith("obs.")}
+    double = {"num_envs": 4, "minibatch_size": 256, "epochs": 2}  # one rank, twice the batch
+    cfg = resolve_train_config("smoke", {"method": "modumorph", "ppo": double})
+    Trainer._normalise_advantages(type("One", (), {"dist": DistContext()})(), batch)
+    policy = ActorCritic(cfg.policy)
+    policy.load_state_dict(parts[0]["before"])
+    opt = torch.optim.Adam(policy.parameters(), lr=parts[0]["lr"], eps=cfg.ppo.adam_eps)
+    stats = ppo_update(policy, opt, batch, cfg.ppo, torch.Generator().manual_seed(0))
+    assert stats.minibatches >= 1
+    after = _load(tmp_path / "after0.pt")["after"]
+    moved = 0.0
+    for key, value in policy.state_dict().items():
+        torch.testing.assert_close(after[key], value, rtol=1e-4, atol=1e-6)
+        moved = max(moved, float((value - parts[0]["before"][key]).abs().max()))
+    assert moved > 1e-4  # the update did change the parameters
+
+
+def test_a_dead_rank_stops_the_other_with_a_clear_error_and_a_resumable_checkpoint(suite, tmp_path):
+    run = tmp_path / "run"
+    args = [*TINY, "--robots", str(suite), "--out", str(run), "total_steps=1536",
+            "checkpoint_every=100", "dist_timeout_s=60"]  # fmt: skip
+    procs = _by_hand("die:2", tmp_path, args)
+    start = time.monotonic()
+    out0, err0 = procs[0].communicate(timeout=120)
+    procs[1].communicate(timeout=30)
+    assert time.monotonic() - start < 90
+    assert procs[1].returncode == 17
+    assert procs[0].returncode == 2, err0[-2000:]
+    assert "lost the group" in err0 and "Traceback" not in err0
+    assert "the state after iteration 2 is saved" in err0
+    # The checkpoint resumes on a different number of ranks: one.
+    assert main(["train", "--resume", str(run), "--no-progress", "--no-eval"]) == 0
+    rows = (run / "metrics.csv").read_text().splitlines()
+    assert [int(r.split(",")[0]) for r in rows[1:]] == list(range(1, 11))
+    assert rows[-1].split(",")[1] == "1536"  # 2 x 256 on two ranks, then 8 x 128 on one
+
+
+def test_a_stalled_rank_times_out_instead_of_hanging(suite, tmp_path):
+    args = [*TINY, "--robots", str(suite), "--out", str(tmp_path / "run"), "total_steps=1024",
+            "dist_timeout_s=8"]  # fmt: skip
+    procs = _by_hand("stall:1", tmp_path, args)
+    try:
+        start = time.monotonic()
+        _, err0 = procs[0].communicate(timeout=90)
+        assert procs[0].returncode == 2, err0[-2000:]
+        assert "lost the group" in err0 and "Traceback" not in err0
+        assert time.monotonic() - start < 60
+    finally:
+        for p in procs:
+            p.kill()
+            p.communicate()
