@@ -6,10 +6,12 @@ import mujoco
 import numpy as np
 import pytest
 
-from modumorph.envs.observations import LimbObservation
+from modumorph.envs.observations import LimbObservation, ProprioWriter
 from modumorph.errors import RobotFileError
 from modumorph.robots import features as F
 from modumorph.robots.morphology import load_morphology
+
+from . import _reference as reference
 
 
 def _scene(path):
@@ -77,3 +79,25 @@ def test_robot_with_more_limbs_than_tokens(f3_path):
     morph, model, _ = _scene(f3_path)
     with pytest.raises(RobotFileError, match="token count S is 8"):
         LimbObservation(morph, model, 8)
+
+
+def _same_bits(a: np.ndarray, b: np.ndarray) -> bool:
+    return a.dtype == b.dtype and a.shape == b.shape and a.tobytes() == b.tobytes()
+
+
+@pytest.mark.parametrize("share_memory", [True, False], ids=["mjdata-view", "private-copy"])
+def test_writer_is_bitwise_the_reference_formula(f1_path, f3_path, share_memory):
+    for path in (f1_path, f3_path):
+        morph, model, data = _scene(path)
+        obs = LimbObservation(morph, model, 12)
+        writer = ProprioWriter(obs, data, share_memory=share_memory)
+        assert writer._copied is not share_memory
+        out = np.full((12, F.PROPRIO_DIM), np.nan, dtype=np.float32)  # stale values
+        rng = np.random.default_rng(1)
+        for _ in range(60):  # the writer reads the live MjData after every step
+            data.ctrl[:] = rng.uniform(-1, 1, model.nu)
+            mujoco.mj_step(model, data, nstep=4)
+            writer.write(out)
+            expected = reference.proprioceptive(obs, data)
+            assert _same_bits(out, expected)
+            assert _same_bits(obs.proprioceptive(data), expected)

@@ -13,6 +13,8 @@ from modumorph.envs.unimal_env import UnimalEnv
 from modumorph.errors import ConfigError, RobotFileError
 from modumorph.robots.morphology import load_morphology
 
+from . import _reference as reference
+
 
 @pytest.mark.parametrize("task", ["ft", "vt"])
 def test_passes_gymnasium_env_checker(f1_path, task):
@@ -118,3 +120,46 @@ def test_renders_variable_terrain_after_reset(f1_path):
     second = env.render()
     assert first.shape == second.shape == (240, 320, 3)
     env.close()
+
+
+def _assert_same_step(got, want):
+    obs, reward, terminated, truncated, info = got
+    ref_obs, ref_reward, ref_terminated, ref_truncated, ref_info = want
+    assert obs.keys() == ref_obs.keys()
+    for key in obs:
+        assert obs[key].dtype == ref_obs[key].dtype and obs[key].shape == ref_obs[key].shape
+        assert obs[key].tobytes() == ref_obs[key].tobytes(), key
+    assert (reward, terminated, truncated) == (ref_reward, ref_terminated, ref_truncated)
+    assert type(terminated) is type(ref_terminated)
+    assert info == ref_info
+
+
+@pytest.mark.parametrize("task", ["ft", "vt"])
+def test_step_is_bitwise_the_reference_step(f1_path, f3_path, task):
+    """``step`` (and ``step_into`` into stale buffers) against the plain code it replaced:
+    random, NaN and huge actions, falls, unstable physics and truncation included."""
+    for path in (f1_path, f3_path):
+        fast, ref = (UnimalEnv(path, task, max_episode_steps=120) for _ in range(2))
+        rows = {k: np.full(s, 7, d) for k, s, d in fast._obs_layout}
+        rng = np.random.default_rng(0)
+        for episode in range(3):
+            a, _ = fast.reset(seed=episode)
+            b, _ = ref.reset(seed=episode)
+            for key in a:
+                assert a[key].tobytes() == reference.observation(ref)[key].tobytes()
+            for t in range(120):
+                action = rng.uniform(-1.5, 1.5, fast.action_space.shape).astype(np.float32)
+                if t % 17 == 5:
+                    action[rng.integers(12), rng.integers(2)] = np.nan
+                if t % 23 == 7:
+                    action[0, 0] = np.inf
+                if episode == 1 and t == 40:  # MuJoCo flags this state and resets it
+                    fast.data.qvel[:] = ref.data.qvel[:] = 1e12
+                if t % 2:
+                    got = fast.step(action)
+                else:
+                    got = (rows, *fast.step_into(action, rows))
+                want = reference.step(ref, action)
+                _assert_same_step(got, want)
+                if got[2] or got[3]:
+                    break

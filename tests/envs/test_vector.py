@@ -399,3 +399,32 @@ def test_real_unimal_env_in_workers(alarm):
         pad = obs["limb_mask"] == 0
         assert (obs["proprioceptive"][pad] == 0).all()
     envs.close()
+
+
+class _PlainStep(gym.Wrapper):
+    """A wrapper that changes nothing but hides ``step_into``: the generic worker path."""
+
+
+def _short_episode_factory():
+    _real_env_or_skip()
+    from modumorph.envs.factory import make_unimal_env
+    from modumorph.envs.unimal_env import EnvConfig
+
+    paths = tuple(str(p) for p in sorted(REAL_ROBOTS.glob("*.xml"))[:3])
+    config = EnvConfig(max_episode_steps=15)  # many resets in a short run
+    return functools.partial(make_unimal_env, paths=paths, task="ft", config=config), 3
+
+
+def test_unimal_step_into_path_matches_the_generic_step_path(alarm):
+    factory, num_robots = _short_episode_factory()
+    generic = MultiRobotVectorEnv(lambda r: _PlainStep(factory(r)), num_robots, 4, in_process=True)
+    expected = _trace(generic, 40)
+    generic.close()
+    for workers in (0, 2):
+        fast = MultiRobotVectorEnv(factory, num_robots, 4, num_workers=workers)
+        assert callable(getattr(type(factory(0)), "step_into", None))
+        got = _trace(fast, 40)
+        fast.close()
+        assert len(got) == len(expected)
+        for a, b in zip(expected, got, strict=True):
+            np.testing.assert_array_equal(a, b)

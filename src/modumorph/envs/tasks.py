@@ -328,8 +328,9 @@ class Task:
     def step(
         self, model, data, torso_xyz_before: np.ndarray, dt: float
     ) -> tuple[float, bool, dict]:
-        """Score one control step; the torso moved from ``torso_xyz_before`` to ``data.xpos``."""
-        x, y, z = (float(v) for v in data.xpos[self._bid])
+        """Score one control step; the torso moved from ``torso_xyz_before`` (a sequence of
+        x, y, z) to ``data.xpos``."""
+        x, y, z = data.xpos[self._bid].tolist()
         x_vel = (x - float(torso_xyz_before[0])) / dt
         y_vel = (y - float(torso_xyz_before[1])) / dt
         reward, x_pos, metric = self._reward(x, y, x_vel, y_vel)

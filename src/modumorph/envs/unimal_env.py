@@ -13,6 +13,7 @@ raising or returning NaNs.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -120,6 +121,16 @@ class UnimalEnv(gym.Env):
         self._warn_qvel = self.data.warning[mujoco.mjtWarning.mjWARN_BADQVEL]
         self._warn_qacc = self.data.warning[mujoco.mjtWarning.mjWARN_BADQACC]
         self._warnings_seen = 0
+        # Views into self.data read or written at every step (MjData never reallocates).
+        self._proprio = self.obs_builder.writer(self.data)
+        self._qpos = self.data.qpos
+        self._torso_xpos = self.data.xpos[self.torso_id]
+        self._ctrl_view = self.data.ctrl
+        self._ctrl = (
+            self._ctrl_view
+            if self.obs_builder.ctrl_is_all
+            else np.zeros(len(self.obs_builder.ctrl_ids))
+        )
 
         S = cfg.num_tokens
         obs_spaces = {
@@ -132,6 +143,10 @@ class UnimalEnv(gym.Env):
             obs_spaces["height_map"] = spaces.Box(-np.inf, np.inf, (1410,), np.float32)
         self.observation_space = spaces.Dict(obs_spaces)
         self.action_space = spaces.Box(-1.0, 1.0, (S, F.JOINT_SLOTS), np.float32)
+        self._action_shape = self.action_space.shape
+        self._obs_layout = tuple(
+            (key, sub.shape, sub.dtype) for key, sub in self.observation_space.spaces.items()
+        )
         self._steps = 0
         self._terrain_dirty = True
         self._renderer: mujoco.Renderer | None = None
@@ -147,38 +162,57 @@ class UnimalEnv(gym.Env):
         d.qpos[:] = d.qpos + self.np_random.uniform(-noise, noise, m.nq)
         d.qvel[:] = d.qvel + self.np_random.uniform(-noise, noise, m.nv)
         mujoco.mj_forward(m, d)
-        self._warnings_seen = (
-            self._warn_qpos.number + self._warn_qvel.number + self._warn_qacc.number
-        )
+        self._warnings_seen = self._warning_count()
         self._steps = 0
         self._terrain_dirty = True
-        return self._observation(), self._info({})
+        obs = self._new_obs()
+        self.write_obs(obs)
+        return obs, self._info({})
 
     def step(self, action):
+        obs = self._new_obs()  # gymnasium: fresh arrays per call (users may keep them)
+        reward, terminated, truncated, info = self.step_into(action, obs)
+        return obs, reward, terminated, truncated, info
+
+    def step_into(
+        self, action, out: dict[str, np.ndarray]
+    ) -> tuple[float, bool, bool, dict[str, Any]]:
+        """:meth:`step`, writing the observation into ``out`` (one C-contiguous array per
+        observation key, e.g. a vector env's shared-memory rows) instead of new arrays;
+        returns ``(reward, terminated, truncated, info)``. Saves the allocations and the
+        second copy per key of a vector env's worker loop."""
         m, d = self.model, self.data
-        b = self.obs_builder
-        ctrl = np.asarray(action, dtype=np.float64).reshape(self.action_space.shape)[
-            b.ctrl_token, b.ctrl_slot
-        ]
-        if not np.isfinite(ctrl.sum()):  # a NaN control would poison the state
-            ctrl = np.nan_to_num(ctrl, nan=0.0, posinf=1.0, neginf=-1.0)
-        d.ctrl[b.ctrl_ids] = ctrl
-        before = d.xpos[self.torso_id].copy()
+        self._apply_action(action)
+        before = self._torso_xpos.tolist()
         mujoco.mj_step(m, d, nstep=self.config.frame_skip)
         self._steps += 1
         truncated = self._steps >= self.config.max_episode_steps
         # MuJoCo resets the state itself when it detects a bad qpos, qvel or qacc and only
         # counts a warning, so the warning counters tell that the physics blew up.
-        warnings = self._warn_qpos.number + self._warn_qvel.number + self._warn_qacc.number
-        if warnings != self._warnings_seen or not np.isfinite(d.qpos.sum()):
+        warnings = self._warning_count()
+        if warnings != self._warnings_seen or not math.isfinite(np.add.reduce(self._qpos)):
             self._warnings_seen = warnings
-            obs = self._observation(safe=True)
+            self.write_obs(out, safe=True)
             info = self._info({"unstable": True, "termination": "unstable"})
-            return obs, 0.0, True, truncated, info
+            return 0.0, True, truncated, info
         reward, terminated, task_info = self.task.step(m, d, before, self.dt)
         if terminated and task_info["termination"] == "fall":
             terminated = self.config.terminate_on_fall
-        return self._observation(), reward, terminated, truncated, self._info(task_info)
+        self.write_obs(out)
+        return reward, terminated, truncated, self._info(task_info)
+
+    def write_obs(self, out: dict[str, np.ndarray], safe: bool = False) -> None:
+        """Write the current observation into ``out`` (every entry of every key);
+        ``safe`` replaces non-finite values (after unstable physics) by 0."""
+        self._proprio.write(out["proprioceptive"])
+        for key, arr in self._static_obs.items():
+            np.copyto(out[key], arr)
+        if self.task.uses_height_map:
+            out["height_map"][...] = self.task.height_map(self.data)
+        if safe:
+            for key in ("proprioceptive", "height_map"):
+                if key in out:
+                    np.nan_to_num(out[key], copy=False, nan=0.0, posinf=0.0, neginf=0.0)
 
     def render(self):
         if self.render_mode != "rgb_array":
@@ -211,20 +245,23 @@ class UnimalEnv(gym.Env):
             self._renderer = None
 
     # -- helpers -------------------------------------------------------------------------------
-    def _observation(self, safe: bool = False) -> dict[str, np.ndarray]:
+    def _new_obs(self) -> dict[str, np.ndarray]:
+        return {key: np.empty(shape, dtype) for key, shape, dtype in self._obs_layout}
+
+    def _apply_action(self, action) -> None:
+        """Controls from the (S, 2) action: real joint slots only, non-finite values
+        clipped (a NaN control would poison the state)."""
         b = self.obs_builder
-        proprio = b.proprioceptive(self.data)
-        # gymnasium requires fresh arrays per call (users may keep or modify them).
-        obs = {"proprioceptive": proprio}
-        for key, arr in self._static_obs.items():
-            obs[key] = arr.copy()
-        if self.task.uses_height_map:
-            obs["height_map"] = self.task.height_map(self.data).astype(np.float32, copy=False)
-        if safe:
-            for key in ("proprioceptive", "height_map"):
-                if key in obs:
-                    obs[key] = np.nan_to_num(obs[key], nan=0.0, posinf=0.0, neginf=0.0)
-        return obs
+        flat = np.asarray(action).reshape(self._action_shape).reshape(-1)
+        ctrl = self._ctrl
+        ctrl[:] = flat[b.ctrl_flat]  # float64, as data.ctrl
+        if not math.isfinite(np.add.reduce(ctrl)):
+            np.nan_to_num(ctrl, copy=False, nan=0.0, posinf=1.0, neginf=-1.0)
+        if ctrl is not self._ctrl_view:
+            self._ctrl_view[b.ctrl_ids] = ctrl
+
+    def _warning_count(self) -> int:
+        return self._warn_qpos.number + self._warn_qvel.number + self._warn_qacc.number
 
     def _info(self, extra: dict) -> dict:
         extra["robot_id"] = self.robot_id

@@ -258,7 +258,13 @@ def _close_quietly(env: gym.Env) -> None:
 
 
 class _EnvSlots:
-    """Steps a set of env slots in series; the same code runs in a worker or in-process."""
+    """Steps a set of env slots in series; the same code runs in a worker or in-process.
+
+    Each step writes every env's observation into its row of the shared ``obs/*`` buffers,
+    the last observation of a finished episode included: the parent copies those rows into
+    ``final_obs`` before the reset that overwrites them. Envs with ``step_into`` (the
+    UNIMAL env) write their rows directly; any other env's ``step`` result is copied in.
+    """
 
     def __init__(
         self,
@@ -268,13 +274,16 @@ class _EnvSlots:
     ):
         self.slots = list(slots)
         self.obs = {k: buffers[f"obs/{k}"] for k in pool.obs_spec}
-        self.final = {k: buffers[f"final/{k}"] for k in pool.obs_spec}
+        self.rows = {slot: {k: buf[slot] for k, buf in self.obs.items()} for slot in self.slots}
         self.action = buffers["action"]
         self.reward = buffers["reward"]
         self.terminated = buffers["terminated"]
         self.truncated = buffers["truncated"]
+        # The slots are consecutive env indices: one slice covers them in the (N,) buffers.
+        self.span = slice(self.slots[0], self.slots[-1] + 1)
         self.pool = pool
         self.active: dict[int, tuple[int, gym.Env]] = {}  # slot -> (robot, env)
+        self.steppers: dict[int, Callable[[np.ndarray, dict], tuple]] = {}
 
     def reset(self, items: Sequence[tuple[int, int, int]]) -> int:
         """Reset ``(slot, robot, seed)`` items (old envs go back to the pool first);
@@ -286,6 +295,7 @@ class _EnvSlots:
         for slot, robot, seed in items:
             env = self.pool.take(robot, slot)
             self.active[slot] = (robot, env)
+            self.steppers[slot] = _stepper(env)
             try:
                 obs, info = env.reset(seed=seed)
                 reported = info.get("robot_id", robot)
@@ -293,8 +303,8 @@ class _EnvSlots:
                     raise ValueError(
                         f"make_env({robot}) built an env reporting robot_id {reported}"
                     )
-                for key, buf in self.obs.items():
-                    buf[slot] = obs[key]
+                for key, buf in self.rows[slot].items():
+                    buf[...] = obs[key]
             except Exception as exc:
                 raise _EnvFailure(slot, robot, "reset", _one_line(exc)) from exc
         return self.pool.built
@@ -313,28 +323,51 @@ class _EnvSlots:
         """Step every slot with its action row; returns the finished slots' info scalars
         and the number of envs built so far."""
         finished = []
+        rewards, terminations, truncations = [], [], []
+        action, rows, steppers = self.action, self.rows, self.steppers
         for slot in self.slots:
-            robot, env = self.active[slot]
             try:
-                obs, reward, terminated, truncated, info = env.step(self.action[slot].copy())
-                self.reward[slot] = reward
-                self.terminated[slot] = terminated
-                self.truncated[slot] = truncated
-                done = bool(terminated) or bool(truncated)
-                target = self.final if done else self.obs
-                for key, buf in target.items():
-                    buf[slot] = obs[key]
+                reward, terminated, truncated, info = steppers[slot](action[slot], rows[slot])
             except Exception as exc:
+                robot = self.active[slot][0]
                 raise _EnvFailure(slot, robot, "step", _one_line(exc)) from exc
-            if done:
+            rewards.append(reward)
+            terminations.append(terminated)
+            truncations.append(truncated)
+            if terminated or truncated:
                 finished.append((slot, _info_scalars(info)))
+        # One conversion per buffer instead of three scalar writes per env.
+        self.reward[self.span] = rewards
+        self.terminated[self.span] = terminations
+        self.truncated[self.span] = truncations
         return finished, self.pool.built
 
     def close(self) -> None:
         for _, env in self.active.values():
             _close_quietly(env)
         self.active.clear()
+        self.steppers.clear()
         self.pool.close()
+
+
+def _stepper(env: gym.Env) -> Callable[[np.ndarray, dict[str, np.ndarray]], tuple]:
+    """``(action_row, obs_rows) -> (reward, terminated, truncated, info)`` for ``env``.
+
+    The env's own ``step_into`` when its class defines one (looked up on the class, so
+    that a wrapper forwarding attributes to the env inside is never bypassed); otherwise
+    ``step`` on a copy of the action row (the env may keep it; the buffer changes next
+    step), its observation copied into the rows.
+    """
+    if callable(getattr(type(env), "step_into", None)):
+        return env.step_into
+
+    def step(action: np.ndarray, rows: dict[str, np.ndarray]) -> tuple:
+        obs, reward, terminated, truncated, info = env.step(action.copy())
+        for key, buf in rows.items():
+            buf[...] = obs[key]
+        return reward, terminated, truncated, info
+
+    return step
 
 
 def _worker_main(
@@ -502,7 +535,6 @@ class MultiRobotVectorEnv(VectorEnv):
         specs: list[tuple[str, tuple[int, ...], np.dtype]] = []
         for key, (shape, dtype) in self._obs_spec.items():
             specs.append((f"obs/{key}", (n, *shape), dtype))
-            specs.append((f"final/{key}", (n, *shape), dtype))
         specs += [
             (
                 "action",
@@ -553,7 +585,6 @@ class MultiRobotVectorEnv(VectorEnv):
             self._start_workers(shared)
         self._buf = buffers
         self._obs_view = {k: buffers[f"obs/{k}"] for k in self._obs_spec}
-        self._final_view = {k: buffers[f"final/{k}"] for k in self._obs_spec}
 
     # -- workers -----------------------------------------------------------------------------
 
@@ -795,10 +826,8 @@ class MultiRobotVectorEnv(VectorEnv):
             infos["final_obs"] = obs
         else:
             idx = np.flatnonzero(done)
-            final = {k: v.copy() for k, v in self._obs_view.items()}
-            for key, buf in self._final_view.items():
-                final[key][idx] = buf[idx]
-            infos["final_obs"] = final
+            # Every row still holds the observation the step led to: copy before the reset.
+            infos["final_obs"] = {k: v.copy() for k, v in self._obs_view.items()}
             episode["r"][idx] = self._ep_return[idx]
             episode["l"][idx] = self._ep_length[idx]
             episode["robot_id"][idx] = self._robot_ids[idx]
