@@ -205,3 +205,33 @@ def test_a_stalled_rank_times_out_instead_of_hanging(suite, tmp_path):
         for p in procs:
             p.kill()
             p.communicate()
+
+
+def test_a_one_rank_checkpoint_resumes_on_two_ranks(suite, tmp_path, monkeypatch):
+    from modumorph.robots.suites import open_suite
+    from modumorph.training import trainer as trainer_mod
+    from modumorph.training.run_dir import RunDir
+
+    cfg = resolve_train_config("smoke", {"robots": str(suite), "total_steps": 1024,
+                                         "eval_robots": None, "checkpoint_every": 100})  # fmt: skip
+    real_update, calls = trainer_mod.ppo_update, {"n": 0}
+
+    def interrupting_update(*args, **kwargs):
+        calls["n"] += 1
+        if calls["n"] == 3:  # Ctrl-C in the third iteration
+            raise KeyboardInterrupt
+        return real_update(*args, **kwargs)
+
+    monkeypatch.setattr(trainer_mod, "ppo_update", interrupting_update)
+    run = tmp_path / "run"
+    result = Trainer(cfg, open_suite(suite), RunDir.create(run, cfg), False).train()
+    assert result.interrupted and result.iterations == 2  # 2 x 128 steps done, 768 left
+    proc = _torchrun("dump", tmp_path, ["train", "--resume", str(run), "--no-progress",
+                                        "--no-eval"])  # fmt: skip
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    r0, r1 = _load(tmp_path / "rank0.pt"), _load(tmp_path / "rank1.pt")
+    assert r0["iteration"] == r1["iteration"] == 2 + 3  # 768 left / (2 ranks x 128)
+    for key in r0["params"]:
+        assert torch.equal(r0["params"][key], r1["params"][key]), key
+    rows = (run / "metrics.csv").read_text().splitlines()
+    assert [int(r.split(",")[1]) for r in rows[1:]] == [128, 256, 512, 768, 1024]

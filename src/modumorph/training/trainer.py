@@ -155,7 +155,7 @@ class Trainer:
         self.episode_returns: list[float] = []
         self.episode_lengths: list[int] = []
         self._robot_iter: dict[int, list[tuple[float, int]]] = {}
-        self._staging: dict[str, torch.Tensor] = {}
+        self._staging: dict[tuple, torch.Tensor] = {}
         self._reset_seed: int | None = self.seed  # seed of the next env reset (None: go on)
 
     @property
@@ -250,9 +250,10 @@ class Trainer:
             return tensors
         out = {}
         for key, value in tensors.items():
-            staging = self._staging.get(key)
-            if staging is None or staging.shape != value.shape:
-                staging = self._staging[key] = torch.empty_like(value).pin_memory()
+            slot = (key, tuple(value.shape))  # full batches and final-observation subsets
+            staging = self._staging.get(slot)
+            if staging is None:
+                staging = self._staging[slot] = torch.empty_like(value).pin_memory()
             staging.copy_(value)
             # Safe to reuse next step: the action read-back synchronises the stream first.
             out[key] = staging.to(self.device, non_blocking=True)
