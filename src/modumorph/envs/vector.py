@@ -60,6 +60,13 @@ RESERVED_INFO_KEYS = frozenset({"robot_id", "robot", "episode", "final_obs", "fi
 
 _ALIGN = 64
 
+#: The two messages of every step, raw bytes instead of pickles (the replies of the other
+#: commands are pickles, which never start with these bytes): parent -> worker "step
+#: every slot", and worker -> parent "stepped, no episode ended". Every other step reply
+#: is a pickled ``("ok", (finished, built))`` or ``("error", message)``.
+_STEP = b"s"
+_STEPPED = b"k"
+
 
 @dataclass(frozen=True)
 class VectorEnvOptions:
@@ -395,15 +402,22 @@ def _worker_main(
     try:
         conn.send(("ok", None))
         while True:
-            command, arg = conn.recv()
+            raw = conn.recv_bytes()
+            command, arg = ("step", None) if raw == _STEP else pickle.loads(raw)
             if command == "close":
                 break
             try:
-                conn.send(("ok", handlers[command](arg)))
+                result = handlers[command](arg)
             except _EnvFailure as exc:
                 conn.send(("error", exc.message))
+                continue
             except Exception as exc:
                 conn.send(("error", f"worker {index}: {command}: {_one_line(exc)}"))
+                continue
+            if command == "step" and not result[0]:
+                conn.send_bytes(_STEPPED)  # steps build no envs: the count is unchanged
+            else:
+                conn.send(("ok", result))
     except (EOFError, BrokenPipeError, ConnectionResetError, KeyboardInterrupt):
         pass  # the parent went away
     finally:
@@ -625,9 +639,13 @@ class MultiRobotVectorEnv(VectorEnv):
         self.close()
         raise ModumorphError(f"vector env: {message}")
 
-    def _send(self, index: int, message: tuple[str, Any]) -> None:
+    def _send(self, index: int, message: tuple[str, Any] | bytes) -> None:
+        """Send a pickled control message, or raw bytes (:data:`_STEP`)."""
         try:
-            self._conns[index].send(message)
+            if isinstance(message, bytes):
+                self._conns[index].send_bytes(message)
+            else:
+                self._conns[index].send(message)
         except (OSError, ValueError):
             code = self._procs[index].exitcode
             self._fail(f"{self._describe_worker(index)} is gone (exit code {code})")
@@ -677,7 +695,7 @@ class MultiRobotVectorEnv(VectorEnv):
 
     def _receive(self, index: int, phase: str, results: dict[int, Any], errors: list[str]) -> None:
         try:
-            status, payload = self._conns[index].recv()
+            raw = self._conns[index].recv_bytes()
         except (EOFError, OSError):
             self._procs[index].join(timeout=1.0)
             errors.append(
@@ -685,6 +703,10 @@ class MultiRobotVectorEnv(VectorEnv):
                 f"(exit code {self._procs[index].exitcode})"
             )
             return
+        if raw == _STEPPED:
+            results[index] = None
+            return
+        status, payload = pickle.loads(raw)
         if status == "error":
             errors.append(payload)
         else:
@@ -791,7 +813,7 @@ class MultiRobotVectorEnv(VectorEnv):
         np.copyto(self._buf["action"], actions, casting="same_kind")
         if self.num_workers > 0:
             for index in range(self.num_workers):
-                self._send(index, ("step", None))
+                self._send(index, _STEP)
         self._pending = "step"
 
     def step_wait(
@@ -805,8 +827,10 @@ class MultiRobotVectorEnv(VectorEnv):
             finished, self._built[0] = self._run_in_process(lambda core: core.step())
         else:
             replies = self._gather(range(self.num_workers), "step", self.options.step_timeout_s)
-            finished = [item for index in sorted(replies) for item in replies[index][0]]
-            self._note_built({index: reply[1] for index, reply in replies.items()})
+            # None: the worker stepped and no episode of its envs ended (_STEPPED).
+            full = {index: reply for index, reply in replies.items() if reply is not None}
+            finished = [item for index in sorted(full) for item in full[index][0]]
+            self._note_built({index: reply[1] for index, reply in full.items()})
 
         reward = self._buf["reward"].copy()
         terminated = self._buf["terminated"].copy()
