@@ -136,7 +136,7 @@ def _assert_same_step(got, want):
 
 @pytest.mark.parametrize("task", ["ft", "vt"])
 def test_step_is_bitwise_the_reference_step(f1_path, f3_path, task):
-    """``step`` (and ``step_into`` into stale buffers) against the plain code it replaced:
+    """``step`` and ``step_into`` (full, and changing entries only) against the plain code:
     random, NaN and huge actions, falls, unstable physics and truncation included."""
     for path in (f1_path, f3_path):
         fast, ref = (UnimalEnv(path, task, max_episode_steps=120) for _ in range(2))
@@ -147,6 +147,7 @@ def test_step_is_bitwise_the_reference_step(f1_path, f3_path, task):
             b, _ = ref.reset(seed=episode)
             for key in a:
                 assert a[key].tobytes() == reference.observation(ref)[key].tobytes()
+            fast.write_obs(rows)  # rows now hold this env's full observation
             for t in range(120):
                 action = rng.uniform(-1.5, 1.5, fast.action_space.shape).astype(np.float32)
                 if t % 17 == 5:
@@ -157,8 +158,8 @@ def test_step_is_bitwise_the_reference_step(f1_path, f3_path, task):
                     fast.data.qvel[:] = ref.data.qvel[:] = 1e12
                 if t % 2:
                     got = fast.step(action)
-                else:
-                    got = (rows, *fast.step_into(action, rows))
+                else:  # full writes and, in between, only the entries that change
+                    got = (rows, *fast.step_into(action, rows, statics=t % 4 == 0))
                 want = reference.step(ref, action)
                 _assert_same_step(got, want)
                 if got[2] or got[3]:

@@ -428,3 +428,20 @@ def test_unimal_step_into_path_matches_the_generic_step_path(alarm):
         assert len(got) == len(expected)
         for a, b in zip(expected, got, strict=True):
             np.testing.assert_array_equal(a, b)
+
+
+def test_views_instead_of_copies_are_read_only():
+    views = MultiRobotVectorEnv(make_dummy, 3, 2, in_process=True, copy_obs=False)
+    copies = MultiRobotVectorEnv(make_dummy, 3, 2, in_process=True)
+    for envs in (views, copies):
+        envs.reset(seed=1)
+    for _ in range(6):
+        a = views.step(np.zeros((2, S, 2)))[0]
+        b = copies.step(np.zeros((2, S, 2)))[0]
+        for key in a:
+            np.testing.assert_array_equal(a[key], b[key])
+            assert not a[key].flags.writeable and b[key].flags.writeable
+    with pytest.raises(ValueError, match="read-only"):
+        a["context"][0] = 0
+    views.close()
+    copies.close()

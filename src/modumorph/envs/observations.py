@@ -93,8 +93,9 @@ class ProprioWriter:
     1. one ``take`` gathers every MjData value needed, in the order used below, from a
        flat float64 view of MjData's buffer (``_arena``) into the staging vector ``g``;
     2. five whole-block ufuncs on ``g`` compute ``v + w x r`` and the joint normalisation;
-    3. the template (static features) is copied into ``out``, one scatter writes all
-       dynamic values (cast to float32), one subtraction makes x relative to the torso.
+    3. two calls make x relative to the torso, the template (static features and zero
+       padding) is copied into ``out`` unless it already holds it, and one scatter writes
+       every dynamic value (cast to float32).
 
     The arithmetic is the same, in the same order and precision, as the plain formula
     (``tests/envs/test_observations.py`` checks bitwise equality against it).
@@ -148,8 +149,10 @@ class ProprioWriter:
         )
         self._q_lo, self._q_scale = obs.q_lo, obs.q_scale
 
-    def write(self, out: np.ndarray) -> None:
-        """Fill the (S, 52) float32 ``out`` (every entry is written)."""
+    def write(self, out: np.ndarray, statics: bool = True) -> None:
+        """Fill the (S, 52) float32 ``out``: every entry, or with ``statics=False`` only
+        the dynamic ones (``out`` then already holds this robot's static columns and
+        zero padding from an earlier write)."""
         if self._copied:
             _refresh(self._arena, self._data, self._SOURCES)
         v = self._v
@@ -164,7 +167,8 @@ class ProprioWriter:
         # value as the reference did: x - x0 in float64 from float32(x), then float32.
         np.copyto(self._x32, self._x)
         np.subtract(self._x32, v["x0"], out=self._x)
-        np.copyto(out, self._template)
+        if statics:
+            np.copyto(out, self._template)
         np.put(out, self._dst, self._dyn)
 
 

@@ -175,12 +175,18 @@ class UnimalEnv(gym.Env):
         return obs, reward, terminated, truncated, info
 
     def step_into(
-        self, action, out: dict[str, np.ndarray]
+        self, action, out: dict[str, np.ndarray], statics: bool = True
     ) -> tuple[float, bool, bool, dict[str, Any]]:
         """:meth:`step`, writing the observation into ``out`` (one C-contiguous array per
         observation key, e.g. a vector env's shared-memory rows) instead of new arrays;
-        returns ``(reward, terminated, truncated, info)``. Saves the allocations and the
-        second copy per key of a vector env's worker loop."""
+        returns ``(reward, terminated, truncated, info)``.
+
+        ``statics=False`` leaves the entries that never change for this env (the static
+        proprioceptive columns, padded tokens, context and masks) as they are: ``out`` must
+        then hold a complete observation this env wrote before (by a reset or an earlier
+        step). A vector env's worker writes the full observation at reset and only the
+        changing entries at every step, which is fewer numpy calls and less memory traffic.
+        """
         m, d = self.model, self.data
         self._apply_action(action)
         before = self._torso_xpos.tolist()
@@ -192,21 +198,25 @@ class UnimalEnv(gym.Env):
         warnings = self._warning_count()
         if warnings != self._warnings_seen or not math.isfinite(np.add.reduce(self._qpos)):
             self._warnings_seen = warnings
-            self.write_obs(out, safe=True)
+            self.write_obs(out, safe=True, statics=statics)
             info = self._info({"unstable": True, "termination": "unstable"})
             return 0.0, True, truncated, info
         reward, terminated, task_info = self.task.step(m, d, before, self.dt)
         if terminated and task_info["termination"] == "fall":
             terminated = self.config.terminate_on_fall
-        self.write_obs(out)
+        self.write_obs(out, statics=statics)
         return reward, terminated, truncated, self._info(task_info)
 
-    def write_obs(self, out: dict[str, np.ndarray], safe: bool = False) -> None:
-        """Write the current observation into ``out`` (every entry of every key);
-        ``safe`` replaces non-finite values (after unstable physics) by 0."""
-        self._proprio.write(out["proprioceptive"])
-        for key, arr in self._static_obs.items():
-            np.copyto(out[key], arr)
+    def write_obs(
+        self, out: dict[str, np.ndarray], safe: bool = False, statics: bool = True
+    ) -> None:
+        """Write the current observation into ``out``: every entry, or with
+        ``statics=False`` only those that change (see :meth:`step_into`); ``safe``
+        replaces non-finite values (after unstable physics) by 0."""
+        self._proprio.write(out["proprioceptive"], statics)
+        if statics:
+            for key, arr in self._static_obs.items():
+                np.copyto(out[key], arr)
         if self.task.uses_height_map:
             out["height_map"][...] = self.task.height_map(self.data)
         if safe:

@@ -82,8 +82,9 @@ class VectorEnvOptions:
     in_process: bool = False
     """Run every env in the calling process (tests, debugging, profiling)."""
     copy_obs: bool = True
-    """Return copies of the observation buffers (safe to keep); False returns views that
-    the next step overwrites."""
+    """Return copies of the observation buffers (safe to keep); False returns read-only
+    views that the next step overwrites (read-only because the workers rewrite only the
+    entries that change: a write into a view would persist)."""
     auto_update_sampler: bool = True
     """Feed every finished episode to ``sampler.update`` (the trainer then only calls
     :meth:`MultiRobotVectorEnv.end_iteration`)."""
@@ -360,13 +361,21 @@ class _EnvSlots:
 def _stepper(env: gym.Env) -> Callable[[np.ndarray, dict[str, np.ndarray]], tuple]:
     """``(action_row, obs_rows) -> (reward, terminated, truncated, info)`` for ``env``.
 
-    The env's own ``step_into`` when its class defines one (looked up on the class, so
+    The env's own ``step_into`` (see ``UnimalEnv.step_into``) when its class defines
+    one (looked up on the class, so
     that a wrapper forwarding attributes to the env inside is never bypassed); otherwise
     ``step`` on a copy of the action row (the env may keep it; the buffer changes next
     step), its observation copied into the rows.
     """
     if callable(getattr(type(env), "step_into", None)):
-        return env.step_into
+        step_into = env.step_into
+
+        def step_rows(action: np.ndarray, rows: dict[str, np.ndarray]) -> tuple:
+            # The rows hold this env's full observation since its reset: write only the
+            # entries that change.
+            return step_into(action, rows, False)
+
+        return step_rows
 
     def step(action: np.ndarray, rows: dict[str, np.ndarray]) -> tuple:
         obs, reward, terminated, truncated, info = env.step(action.copy())
@@ -599,6 +608,7 @@ class MultiRobotVectorEnv(VectorEnv):
             self._start_workers(shared)
         self._buf = buffers
         self._obs_view = {k: buffers[f"obs/{k}"] for k in self._obs_spec}
+        self._obs_readonly = {k: _readonly(v) for k, v in self._obs_view.items()}
 
     # -- workers -----------------------------------------------------------------------------
 
@@ -874,7 +884,7 @@ class MultiRobotVectorEnv(VectorEnv):
     def _obs_out(self) -> dict[str, np.ndarray]:
         if self.options.copy_obs:
             return {k: v.copy() for k, v in self._obs_view.items()}
-        return dict(self._obs_view)
+        return dict(self._obs_readonly)
 
     # -- sampler, lifecycle ------------------------------------------------------------------
 
@@ -927,6 +937,12 @@ class MultiRobotVectorEnv(VectorEnv):
         """Stop the workers and close every env; idempotent, also runs on GC and exit."""
         self._pending = None
         self._finalizer()
+
+
+def _readonly(array: np.ndarray) -> np.ndarray:
+    view = array.view()
+    view.flags.writeable = False
+    return view
 
 
 def _stack_info_scalars(
