@@ -97,7 +97,7 @@ def test_shard_sampler_draws_only_its_robots_from_the_global_probabilities():
     from modumorph.envs.sampling import BalancedSampler
 
     base = BalancedSampler(6, warmup_iters=0, init_episodes=1)
-    sampler = ShardSampler(base, [1, 4, 5], DistContext(), rng=0)
+    sampler = ShardSampler(base, [[1, 4, 5]], DistContext(), rng=0)
     sampler.update(np.array([0, 0, 2]), np.array([100.0, 100.0, 1000.0]))  # local ids
     sampler.end_iteration()
     assert base.episode_counts.tolist() == [0, 2, 0, 0, 0, 1]  # mapped to suite ids
@@ -105,6 +105,10 @@ def test_shard_sampler_draws_only_its_robots_from_the_global_probabilities():
     draws = np.bincount(sampler.sample(20000), minlength=3) / 20000
     np.testing.assert_allclose(draws, p / p.sum(), atol=0.01)
     assert sampler.num_robots == 3 and sampler.sample(50).max() < 3
+    two = ShardSampler(base, [[0, 2, 3], [1, 4, 5]], DistContext(rank=1, world_size=2), rng=0)
+    eff = two.probabilities()  # what both ranks draw together: half the steps per shard
+    np.testing.assert_allclose(eff[[1, 4, 5]], 0.5 * p / p.sum())
+    assert abs(eff.sum() - 1) < 1e-12
 
 
 def test_rank_seeds_differ_and_are_stable():
@@ -150,7 +154,6 @@ def test_two_ranks_match_one_rank_with_twice_the_batch_on_the_first_update(suite
     parts = [_load(tmp_path / f"batch{r}.pt") for r in range(2)]
     for key in parts[0]["before"]:
         assert torch.equal(parts[0]["before"][key], parts[1]["before"][key])  # same start
-    parts[1]["batch"]["robot_ids"] += 100  # local ids of rank 1's shard: distinct robots
     keys = parts[0]["batch"].keys()
     full = {k: torch.cat([p["batch"][k] for p in parts]) for k in keys}
     batch = {k: v for k, v in full.items() if not k.startswith("obs.")}
@@ -235,3 +238,31 @@ def test_a_one_rank_checkpoint_resumes_on_two_ranks(suite, tmp_path, monkeypatch
         assert torch.equal(r0["params"][key], r1["params"][key]), key
     rows = (run / "metrics.csv").read_text().splitlines()
     assert [int(r.split(",")[1]) for r in rows[1:]] == [128, 256, 512, 768, 1024]
+
+
+def test_a_signal_to_one_rank_stops_all_ranks_at_the_same_iteration(suite, tmp_path):
+    import signal
+
+    run = tmp_path / "run"
+    args = [*TINY, "--robots", str(suite), "--out", str(run), "total_steps=100000",
+            "checkpoint_every=1000", "dist_timeout_s=60"]  # fmt: skip
+    procs = _by_hand("dump", tmp_path, args)
+    try:
+        deadline = time.monotonic() + 90
+        while (
+            not (run / "metrics.csv").is_file()
+            or len((run / "metrics.csv").read_text().splitlines()) < 3
+        ):
+            assert time.monotonic() < deadline and procs[0].poll() is None
+            time.sleep(0.2)
+        procs[1].send_signal(signal.SIGTERM)  # as SLURM or a user would, to one rank only
+        outs = [p.communicate(timeout=60) for p in procs]
+    finally:
+        for p in procs:
+            p.kill()
+    assert [p.returncode for p in procs] == [130, 130], outs[0][1][-2000:]
+    r0, r1 = _load(tmp_path / "rank0.pt"), _load(tmp_path / "rank1.pt")
+    assert r0["iteration"] == r1["iteration"] >= 2
+    state = torch.load(run / "checkpoint.pt", weights_only=True)
+    assert state["iteration"] == r0["iteration"]  # rank 0 saved the iteration all stopped at
+    assert "interrupted at iteration" in outs[0][0]

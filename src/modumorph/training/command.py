@@ -84,12 +84,12 @@ def run_train(args) -> int:
     if args.single_robot and len(suite) != 1:
         raise ModumorphError(f"--single-robot needs one robot, the suite has {len(suite)}")
     from modumorph.training.distributed import init_distributed
-    from modumorph.training.trainer import local_ppo, train
+    from modumorph.training.trainer import check_layout, learner_device, train
 
-    dist = init_distributed(cfg.device, cfg.dist_timeout_s)
+    dist = init_distributed(learner_device(cfg), cfg.dist_timeout_s)
     try:
+        batch = check_layout(cfg, dist.world_size).batch_size * dist.world_size
         run = _open_run(args, cfg, dist)
-        batch = local_ppo(cfg.ppo, dist.world_size, cfg.global_batch).batch_size * dist.world_size
         if dist.is_main:
             ranks = f" on {dist.world_size} ranks ({dist.backend})" if dist.enabled else ""
             print(f"run {run.path}: {cfg.method} on {cfg.task}, {len(suite)} robots from "

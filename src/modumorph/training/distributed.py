@@ -74,7 +74,9 @@ class DistContext:
     def _run(self, what: str, fn, *args, **kwargs):
         try:
             return fn(*args, **kwargs)
-        except (RuntimeError, dist.DistError) as exc:  # DistBackendError, timeouts, resets
+        except RuntimeError as exc:
+            if not _is_comm_failure(exc):
+                raise  # a real bug or an out-of-memory error, not a lost rank
             first = (str(exc).strip().splitlines() or [type(exc).__name__])[0][:160]
             raise RankLostError(
                 f"distributed: rank {self.rank} of {self.world_size} lost the group during "
@@ -147,6 +149,18 @@ class DistContext:
                 pass  # the group is already broken; the process exits anyway
 
 
+_COMM_WORDS = ("gloo", "nccl", "connection", "timed out", "timeout", "socket", "peer", "closed")
+
+
+def _is_comm_failure(exc: RuntimeError) -> bool:
+    """A failing collective: the backend's own error types, or gloo's plain RuntimeErrors
+    about connections and timeouts."""
+    if isinstance(exc, dist.DistError):
+        return True
+    text = str(exc).lower()
+    return any(word in text for word in _COMM_WORDS)
+
+
 def pick_device(requested: str, local_rank: int) -> torch.device:
     """``auto``: this rank's GPU when CUDA is present, else the CPU."""
     if requested == "auto":
@@ -183,7 +197,7 @@ def init_distributed(device: str = "auto", timeout_s: float = 1800.0) -> DistCon
     world = _env_int("WORLD_SIZE", 1)
     rank = _env_int("RANK", 0)
     local_rank = _env_int("LOCAL_RANK", 0)
-    local_world = _env_int("LOCAL_WORLD_SIZE", world)
+    local_world = _env_int("LOCAL_WORLD_SIZE", _env_int("SLURM_NTASKS_PER_NODE", world))
     dev = pick_device(device, local_rank)
     if world <= 1:
         return DistContext(device=dev)
@@ -197,6 +211,9 @@ def init_distributed(device: str = "auto", timeout_s: float = 1800.0) -> DistCon
     backend = "nccl" if dev.type == "cuda" else "gloo"
     if dev.type == "cuda":
         torch.cuda.set_device(dev)
+        # Collectives block until done or timed out and then raise here, inside
+        # ``_run``, instead of failing later at some unrelated synchronisation point.
+        os.environ.setdefault("TORCH_NCCL_BLOCKING_WAIT", "1")
     ctx = DistContext(rank, world, local_rank, local_world, dev, backend)
     ctx._run(
         "the rendezvous",

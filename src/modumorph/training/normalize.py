@@ -45,6 +45,7 @@ class RunningMeanStd:
         self.mean = np.zeros(shape, dtype=np.float64)
         self.var = np.ones(shape, dtype=np.float64)
         self.count = np.full(count_shape if count_shape is not None else shape, 1e-4)
+        self.track_delta = False  # set for distributed runs (see merge_rounds)
         self._start_delta()
 
     def _start_delta(self) -> None:
@@ -56,7 +57,8 @@ class RunningMeanStd:
         self.mean, self.var, self.count = merge_moments(
             self.mean, self.var, self.count, mean, var, count
         )
-        self._delta = merge_moments(*self._delta, mean, var, count)
+        if self.track_delta:
+            self._delta = merge_moments(*self._delta, mean, var, count)
 
     def delta_state(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Moments of the data merged since the last :meth:`merge_rounds`."""
@@ -84,6 +86,8 @@ def sync_statistics(rms: RunningMeanStd, dist, what: str) -> None:
     """Collective: every rank ends with the statistics of all ranks' data (bit-identical)."""
     if dist is None or not dist.enabled:
         return
+    if not rms.track_delta:
+        raise RuntimeError("sync_statistics: set rms.track_delta before the data comes in")
     rms.merge_rounds(dist.gather(rms.delta_state(), what))
 
 

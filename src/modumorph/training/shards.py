@@ -53,15 +53,16 @@ def shard_robots(costs: Sequence[float], world_size: int) -> list[list[int]]:
 
 
 class ShardSampler:
-    """The vector env's sampler on one rank: local ids ``0..len(shard)-1`` of ``shard``.
+    """The vector env's sampler on rank ``dist.rank``: local ids ``0..n-1`` of its shard.
 
     ``base`` is the suite-wide sampler (global robot ids); its own generator is not used,
-    draws come from this rank's ``rng``.
+    draws come from this rank's ``rng``. ``shards`` are every rank's shards.
     """
 
-    def __init__(self, base, shard: Sequence[int], dist: DistContext, rng=None):
+    def __init__(self, base, shards: Sequence[Sequence[int]], dist: DistContext, rng=None):
         self.base = base
-        self.shard = np.asarray(shard, dtype=np.int64)
+        self.shards = [np.asarray(s, dtype=np.int64) for s in shards]
+        self.shard = self.shards[dist.rank]
         if self.shard.size == 0:
             raise ConfigError("shard sampler: the shard is empty")
         self.num_robots = int(self.shard.size)
@@ -102,8 +103,14 @@ class ShardSampler:
         self._refresh()
 
     def probabilities(self) -> np.ndarray:
-        """Suite-wide probabilities (what the logs show), not this shard's."""
-        return self.base.probabilities()
+        """The suite-wide distribution that all ranks' draws follow together: every rank
+        steps as many envs, so robot i of shard r is drawn with ``p_i / P(r) / K``. It equals
+        the base sampler's ``p`` when the shards carry equal probability mass."""
+        p = self.base.probabilities()
+        out = np.zeros_like(p)
+        for shard in self.shards:
+            out[shard] += p[shard] / p[shard].sum() / len(self.shards)
+        return out
 
     def reseed(self, seed) -> None:
         self.rng = np.random.default_rng(seed)

@@ -62,26 +62,54 @@ class TrainResult:
 
 
 class _Stop:
-    """Turns SIGTERM into the same clean stop as Ctrl-C."""
+    """Turns SIGTERM into the same clean stop as Ctrl-C.
 
-    def __init__(self):
+    Alone, a signal stops the run at once (the last completed update is saved). With
+    several ranks (``cooperative``) a first SIGINT or SIGTERM only raises ``requested``; the
+    ranks agree on it at the end of the iteration and all stop there together, so no rank
+    is left waiting in a collective. A second signal stops at once.
+    """
+
+    def __init__(self, cooperative: bool = False):
         self.requested = False
-        self._old = None
+        self.cooperative = cooperative
+        self._old: dict = {}
 
     def __enter__(self):
         def handler(signum, frame):
+            if self.cooperative and not self.requested:
+                self.requested = True
+                return
             self.requested = True
             raise KeyboardInterrupt
 
+        signals = (signal.SIGTERM, signal.SIGINT) if self.cooperative else (signal.SIGTERM,)
         try:
-            self._old = signal.signal(signal.SIGTERM, handler)
+            for sig in signals:
+                self._old[sig] = signal.signal(sig, handler)
         except ValueError:  # not the main thread
-            self._old = None
+            self._old = {}
         return self
 
     def __exit__(self, *exc):
-        if self._old is not None:
-            signal.signal(signal.SIGTERM, self._old)
+        for sig, old in self._old.items():
+            signal.signal(sig, old)
+
+
+def learner_device(cfg: TrainConfig) -> str:
+    """The device setting to use: bitwise-exact (deterministic) runs stay on the CPU."""
+    if not cfg.deterministic:
+        return cfg.device
+    if cfg.device not in ("auto", "cpu"):
+        raise ConfigError(f"deterministic: bitwise resume needs device=cpu, got {cfg.device!r}")
+    return "cpu"
+
+
+def check_layout(cfg: TrainConfig, world_size: int) -> PPOConfig:
+    """This rank's PPO config, or a clear error before anything is written."""
+    if world_size > 1 and cfg.deterministic:
+        raise ConfigError("deterministic: exact resume is for single-process runs only")
+    return local_ppo(cfg.ppo, world_size, cfg.global_batch)
 
 
 def local_ppo(ppo: PPOConfig, world_size: int, global_batch: bool) -> PPOConfig:
@@ -109,12 +137,12 @@ class Trainer:
         dist: DistContext | None = None,
     ):
         """``run`` is the run directory on rank 0 and None on the other ranks."""
-        self.dist = dist if dist is not None else DistContext(device=pick_device(cfg.device, 0))
-        if self.dist.enabled and cfg.deterministic:
-            raise ConfigError("deterministic: exact resume is for single-process runs only")
+        if dist is None:
+            dist = DistContext(device=pick_device(learner_device(cfg), 0))
+        self.dist = dist
         self.cfg, self.suite, self.run, self.progress = cfg, suite, run, progress
         self.device = self.dist.device
-        self.ppo = ppo = local_ppo(cfg.ppo, self.dist.world_size, cfg.global_batch)
+        self.ppo = ppo = check_layout(cfg, self.dist.world_size)
         self.global_batch_size = ppo.batch_size * self.dist.world_size
         if cfg.torch_threads > 0:
             torch.set_num_threads(cfg.torch_threads)
@@ -139,7 +167,11 @@ class Trainer:
         )
         self.obs_norm = ObsNormalizer(cfg.num_tokens, cfg.policy.obs_dim, clip=ppo.obs_clip)
         self.reward_scaler = RewardScaler(ppo.num_envs, ppo.gamma, clip=ppo.reward_clip)
+        for rms in (self.obs_norm.rms, self.reward_scaler.rms):
+            rms.track_delta = self.dist.enabled  # merged across ranks every iteration
         self.shard, local_suite, sampler = self._shard(suite)
+        # Policies see suite-wide robot ids (node-wise parameters are rows per robot).
+        self._global_ids = torch.as_tensor(self.shard, dtype=torch.long, device=self.device)
         env_cfg = EnvConfig(num_tokens=cfg.num_tokens)
         make_env, num_robots = suite_env_factory(local_suite, cfg.task, env_cfg)
         self.envs = MultiRobotVectorEnv(
@@ -156,6 +188,7 @@ class Trainer:
         self.episode_lengths: list[int] = []
         self._robot_iter: dict[int, list[tuple[float, int]]] = {}
         self._staging: dict[tuple, torch.Tensor] = {}
+        self._stop = _Stop()
         self._reset_seed: int | None = self.seed  # seed of the next env reset (None: go on)
 
     @property
@@ -170,12 +203,12 @@ class Trainer:
         if not self.dist.enabled:
             return np.arange(len(suite)), suite, self.cfg.sampler
         costs = [robot_cost(load_morphology(p, require_metadata=False).dof) for p in suite.paths]
-        shard = shard_robots(costs, self.dist.world_size)[self.dist.rank]
+        shards = shard_robots(costs, self.dist.world_size)
+        shard = shards[self.dist.rank]
         local = Suite(root=suite.root, names=tuple(suite.names[i] for i in shard))
         base = make_sampler(self.cfg.sampler, len(suite))
-        sampler = ShardSampler(
-            base, shard, self.dist, np.random.SeedSequence(self.seed, spawn_key=(1,))
-        )
+        rng = np.random.SeedSequence(self.seed, spawn_key=(1,))
+        sampler = ShardSampler(base, shards, self.dist, rng)
         return np.asarray(shard), local, sampler
 
     # -- state ----------------------------------------------------------------------------------
@@ -195,6 +228,11 @@ class Trainer:
             "generator": self.generator.get_state(),
             "episode_returns": list(self.episode_returns[-1000:]),
             "world_size": self.dist.world_size,
+            **(
+                {"cuda_rng": torch.cuda.get_rng_state(self.device)}
+                if self.device.type == "cuda"
+                else {}
+            ),
         }
 
     def load_state_dict(self, state: dict) -> None:
@@ -218,6 +256,8 @@ class Trainer:
         same_layout = int(state.get("world_size", 1)) == 1 and not self.dist.enabled
         if same_layout and len(self.reward_scaler.returns) == self.ppo.num_envs:
             torch.set_rng_state(state["torch_rng"])
+            if self.device.type == "cuda" and "cuda_rng" in state:
+                torch.cuda.set_rng_state(state["cuda_rng"], self.device)
             self.generator.set_state(state["generator"])
             self._reset_seed = None  # the env streams go on from the constructor's seed
         else:  # per-rank streams of another layout: fresh ones for this rank and iteration
@@ -265,8 +305,11 @@ class Trainer:
             seed, self._reset_seed = self._reset_seed, None
         obs, info = self.envs.reset(seed=seed)
         self.reward_scaler.returns[:] = 0.0
-        robot_ids = torch.as_tensor(info["robot_id"], device=self.device)
-        return self._torch_obs(obs, update=True), robot_ids
+        return self._torch_obs(obs, update=True), self._robot_ids(info["robot_id"])
+
+    def _robot_ids(self, local: np.ndarray) -> torch.Tensor:
+        """Suite-wide ids of the vector env's (shard-local) robot ids."""
+        return self._global_ids[torch.as_tensor(local, dtype=torch.long, device=self.device)]
 
     # -- one iteration --------------------------------------------------------------------------
     def _collect(self, obs, robot_ids):
@@ -309,7 +352,7 @@ class Trainer:
             rewards[t] = self.reward_scaler(reward.astype(np.float64), terminated | truncated)
             self._record_episodes(infos)
             obs = self._torch_obs(next_obs, update=True)
-            robot_ids = torch.as_tensor(infos["robot_id"], device=dev)
+            robot_ids = self._robot_ids(infos["robot_id"])
             t_sim += t2 - t1
             t_inf += t1 - t0 + (time.perf_counter() - t2)
         self.policy.eval()  # bootstrap values without dropout noise
@@ -338,7 +381,7 @@ class Trainer:
         idx = np.flatnonzero(rows)
         final = {k: v[idx] for k, v in infos["final_obs"].items()}
         tobs = self._torch_obs(final, update=False)
-        finished_robot = torch.as_tensor(infos["episode"]["robot_id"][idx], device=self.device)
+        finished_robot = self._robot_ids(infos["episode"]["robot_id"][idx])
         out = np.zeros(len(rows), np.float32)
         training = self.policy.training
         self.policy.eval()  # bootstrap values without dropout noise
@@ -380,18 +423,19 @@ class Trainer:
         interrupted = False
         bar = _progress(total, self.iteration, enabled=self.progress and self.dist.is_main)
         curve: list[float] = []
-        # The state after the last completed update; an interruption saves this, never a
-        # half-collected or half-updated state.
-        snapshot = copy.deepcopy(self.state_dict())
+        # The state after the last completed update; an interruption or a failure saves this,
+        # never a half-collected or half-updated state. Only rank 0 writes, so only it keeps one.
+        snapshot = self._snapshot()
         obs = robot_ids = None
+        self._stop = _Stop(cooperative=self.dist.enabled)
         try:
-            with _Stop():
+            with self._stop:
                 while self.iteration < total:
                     boundary = cfg.deterministic and self.iteration % cfg.checkpoint_every == 0
                     if obs is None or boundary:
                         obs, robot_ids = self._reset_envs()
                     row = self._iteration(obs, robot_ids, total)
-                    snapshot = copy.deepcopy(self.state_dict())
+                    snapshot = self._snapshot()
                     obs, robot_ids = row.pop("_obs"), row.pop("_robot_ids")
                     curve.append(row["mean_return"])
                     if bar is not None:
@@ -401,6 +445,8 @@ class Trainer:
                         )
                     if self.iteration % cfg.checkpoint_every == 0 or self.iteration == total:
                         self.save()
+                    if row.pop("_stop"):  # a rank was asked to stop: all stop here
+                        raise KeyboardInterrupt
         except KeyboardInterrupt:
             interrupted = True
             self._save_snapshot(snapshot)
@@ -412,6 +458,9 @@ class Trainer:
                     f"{path} (continue with: modumorph train --resume {self.run.path})"
                 ) from None
             raise
+        except Exception:
+            self._save_snapshot(snapshot)  # whatever failed, the completed work is kept
+            raise
         finally:
             if bar is not None:
                 bar.close()
@@ -419,6 +468,11 @@ class Trainer:
             if self.run is not None:
                 self.run.logger.close()
         return TrainResult(self.iteration, self.env_steps, interrupted, curve)
+
+    def _snapshot(self) -> dict:
+        if self.run is None:
+            return {"iteration": self.iteration, "env_steps": self.env_steps}
+        return copy.deepcopy(self.state_dict())
 
     def _save_snapshot(self, snapshot: dict) -> Path | None:
         self.iteration, self.env_steps = snapshot["iteration"], snapshot["env_steps"]
@@ -468,7 +522,7 @@ class Trainer:
                 returns.numel(), float(returns.sum()), float((returns**2).sum()),
                 float((returns - values).sum()), float(((returns - values) ** 2).sum()),
                 stats.policy_loss, stats.value_loss, stats.entropy, stats.clip_fraction,
-                stats.grad_norm,
+                stats.grad_norm, float(self._stop.requested),
             ]), "the update statistics",
         )  # fmt: skip
         n = moments[0]
@@ -499,7 +553,7 @@ class Trainer:
         # Keep the episode history bounded (the checkpoint stores the last 1000 returns).
         del self.episode_returns[: max(0, len(self.episode_returns) - 1000)]
         del self.episode_lengths[: max(0, len(self.episode_lengths) - 1000)]
-        row["_obs"], row["_robot_ids"] = obs, robot_ids
+        row["_obs"], row["_robot_ids"], row["_stop"] = obs, robot_ids, bool(moments[10] > 0)
         return row
 
 
