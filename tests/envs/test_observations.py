@@ -91,7 +91,7 @@ def test_writer_is_bitwise_the_reference_formula(f1_path, f3_path, share_memory)
         morph, model, data = _scene(path)
         obs = LimbObservation(morph, model, 12)
         writer = ProprioWriter(obs, data, share_memory=share_memory)
-        assert writer._copied is not share_memory
+        assert writer.copied is not share_memory
         out = np.full((12, F.PROPRIO_DIM), np.nan, dtype=np.float32)  # stale values
         rng = np.random.default_rng(1)
         for _ in range(60):  # the writer reads the live MjData after every step

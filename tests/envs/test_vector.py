@@ -402,32 +402,60 @@ def test_real_unimal_env_in_workers(alarm):
 
 
 class _PlainStep(gym.Wrapper):
-    """A wrapper that changes nothing but hides ``step_into``: the generic worker path."""
+    """A wrapper that changes nothing but hides ``step_into`` and the batched step: the
+    generic worker path."""
 
 
-def _short_episode_factory():
+def _blow_up_sometimes(robot_id: int, paths, task, config):
+    """A real UNIMAL env whose physics is made to blow up at every 9th step."""
+    from modumorph.envs.unimal_env import UnimalEnv
+
+    class Unstable(UnimalEnv):
+        def step_state(self, action):
+            if self._steps % 9 == 8:
+                self.data.qvel[:] = 1e12  # MuJoCo flags this state and resets it
+            return super().step_state(action)
+
+    return Unstable(paths[robot_id], task, robot_id=robot_id, config=config)
+
+
+def _short_episode_factory(task: str = "ft", unstable: bool = False):
     _real_env_or_skip()
     from modumorph.envs.factory import make_unimal_env
     from modumorph.envs.unimal_env import EnvConfig
 
     paths = tuple(str(p) for p in sorted(REAL_ROBOTS.glob("*.xml"))[:3])
     config = EnvConfig(max_episode_steps=15)  # many resets in a short run
-    return functools.partial(make_unimal_env, paths=paths, task="ft", config=config), 3
+    make = _blow_up_sometimes if unstable else make_unimal_env
+    return functools.partial(make, paths=paths, task=task, config=config), 3
 
 
-def test_unimal_step_into_path_matches_the_generic_step_path(alarm):
-    factory, num_robots = _short_episode_factory()
+@pytest.mark.parametrize(
+    ("task", "unstable"), [("ft", False), ("vt", False), ("ft", True)], ids=["ft", "vt", "unstable"]
+)
+def test_unimal_batched_and_step_into_paths_match_the_generic_step_path(alarm, task, unstable):
+    factory, num_robots = _short_episode_factory(task, unstable)
     generic = MultiRobotVectorEnv(lambda r: _PlainStep(factory(r)), num_robots, 4, in_process=True)
     expected = _trace(generic, 40)
     generic.close()
-    for workers in (0, 2):
-        fast = MultiRobotVectorEnv(factory, num_robots, 4, num_workers=workers)
-        assert callable(getattr(type(factory(0)), "step_into", None))
+    # batched (every env a UNIMAL env), in-process and in workers; step_into per env
+    # (one env of the worker is wrapped, which turns the batch off for that worker)
+    mixed = functools.partial(_wrap_robot, factory=factory, robot=1)
+    for make, workers in ((factory, 0), (factory, 2), (mixed, 0)):
+        fast = MultiRobotVectorEnv(make, num_robots, 4, num_workers=workers)
         got = _trace(fast, 40)
+        if workers == 0:
+            core = fast._cores[0]
+            assert (len(core.batched) == 4) == (make is factory)
         fast.close()
         assert len(got) == len(expected)
         for a, b in zip(expected, got, strict=True):
             np.testing.assert_array_equal(a, b)
+
+
+def _wrap_robot(robot_id: int, factory, robot: int):
+    env = factory(robot_id)
+    return _PlainStep(env) if robot_id == robot else env
 
 
 def test_views_instead_of_copies_are_read_only():

@@ -83,22 +83,74 @@ class LimbObservation:
         return action[self.ctrl_token, self.ctrl_slot]
 
 
+class _Staging:
+    """Column layout of the float64 staging rows the proprioceptive values are computed in.
+
+    One row per env, the same columns for every robot (padded to S tokens and 2 S joints),
+    so that the arithmetic for many envs is one numpy call per operation on a 2-D array.
+    The first ``out`` columns are the output values: pos, vel (v, then v + w x r), w,
+    quat (3, 3, 3, 4 per token) and q (qpos, then normalised), qvel (one per joint); then
+    scratch: r (xpos, minus com: r[:, P2] then r[:, P1]), com, wr (w[:, P1] then w[:, P2],
+    times r: the two cross-product terms), x0 (torso x).
+    """
+
+    def __init__(self, num_tokens: int):
+        S, J = num_tokens, F.JOINT_SLOTS * num_tokens
+        sizes = {"pos": 3 * S, "vel": 3 * S, "w": 3 * S, "quat": 4 * S, "q": J, "qvel": J}
+        sizes |= {"r": 6 * S, "com": 6 * S, "wr": 6 * S, "x0": 1}
+        self.columns, start = {}, 0
+        for name, size in sizes.items():
+            self.columns[name] = slice(start, start + size)
+            start += size
+        self.width = start
+        self.out = self.columns["qvel"].stop
+        self.num_tokens, self.num_joints = S, J
+
+    def views(self, g: np.ndarray) -> dict[str, np.ndarray]:
+        """Named column blocks of the staging array ``g`` (rows, width), made once."""
+        S, c = self.num_tokens, self.columns
+        v = {name: g[:, cols] for name, cols in c.items()}
+        v["m1"], v["m2"] = v["wr"][:, : 3 * S], v["wr"][:, 3 * S :]
+        v["x"] = v["pos"][:, ::3]  # the x of every token
+        return v
+
+
+def _compute(v: dict[str, np.ndarray], lo: np.ndarray, scale: np.ndarray, x32: np.ndarray):
+    """The arithmetic on gathered staging rows (views from :meth:`_Staging.views`).
+
+    Same operations, order and precision as the plain formula: r = xpos - com; v + w x r
+    with w x r = w[:, P1] * r[:, P2] - w[:, P2] * r[:, P1]; (qpos - lo) * scale; and x
+    relative to the torso from the float32 x, as the reference computed it in place:
+    float64(float32(x)) - x0, cast to float32 by the final scatter.
+    """
+    np.subtract(v["r"], v["com"], out=v["r"])
+    np.multiply(v["wr"], v["r"], out=v["wr"])
+    np.add(v["vel"], v["m1"], out=v["vel"])
+    np.subtract(v["vel"], v["m2"], out=v["vel"])
+    np.subtract(v["q"], lo, out=v["q"])
+    np.multiply(v["q"], scale, out=v["q"])
+    np.copyto(x32, v["x"])
+    np.subtract(x32, v["x0"], out=v["x"])
+
+
 class ProprioWriter:
     """Writes the proprioceptive observation of one ``MjData`` into a given (S, 52) array.
 
     An env steps one ``MjData`` for its whole life, so everything but the values is laid
     out once here. The cost of this per-step code is the number of numpy calls (about a
-    microsecond each, whatever the size of these small arrays), so a write is ten calls:
+    microsecond each, whatever the size of these small arrays, more when the caches are
+    cold after other envs' physics), so a write is:
 
-    1. one ``take`` gathers every MjData value needed, in the order used below, from a
-       flat float64 view of MjData's buffer (``_arena``) into the staging vector ``g``;
-    2. five whole-block ufuncs on ``g`` compute ``v + w x r`` and the joint normalisation;
-    3. two calls make x relative to the torso, the template (static features and zero
-       padding) is copied into ``out`` unless it already holds it, and one scatter writes
-       every dynamic value (cast to float32).
+    1. one ``take`` gathers every MjData value needed from a flat float64 view of MjData's
+       buffer (``arena``) into a staging row (layout: :class:`_Staging`); tokens and joints
+       beyond the robot's repeat the torso's and the first joint's values, so padding
+       computes nothing the real rows do not;
+    2. eight ufuncs on the row (:func:`_compute`);
+    3. the template (static features and zero padding) is copied into ``out`` unless it
+       already holds it, and one scatter writes every real dynamic value as float32.
 
-    The arithmetic is the same, in the same order and precision, as the plain formula
-    (``tests/envs/test_observations.py`` checks bitwise equality against it).
+    :class:`ProprioBatch` does 2 and 3 once for the rows of many envs. The result is
+    bitwise the plain formula's (``tests/envs/test_observations.py``).
     """
 
     _SOURCES = ("xpos", "cvel", "xquat", "subtree_com", "qpos", "qvel")
@@ -106,70 +158,141 @@ class ProprioWriter:
     def __init__(self, obs: LimbObservation, data: mujoco.MjData, share_memory: bool = True):
         """``share_memory=False`` reads a private copy of the MjData arrays refreshed at
         each write (what happens anyway if MjData's layout does not allow a view)."""
-        self._data = data
-        self._template = obs._template
-        self._n = n = obs.n
-        self._arena, offset = _arena(data, self._SOURCES, share_memory)
-        self._copied = self._arena.flags.owndata  # a private copy, refreshed per write
-        b = np.asarray(obs.body_ids, dtype=np.int64)[:, None]
+        self.data = data
+        self.template = obs._template
+        self.staging = staging = _staging(obs.num_tokens)
+        self.arena, offset = _arena(data, self._SOURCES, share_memory)
+        self.copied = self.arena.flags.owndata  # a private copy, refreshed per write
+        S, J, n, k = staging.num_tokens, staging.num_joints, obs.n, len(obs.qpos_adr)
+        bodies = np.full(S, obs.body_ids[0], dtype=np.int64)
+        bodies[:n] = obs.body_ids
+        b = bodies[:, None]
         xyz, p1, p2 = np.arange(3), np.array([1, 2, 0]), np.array([2, 0, 1])
-        # w x r = w[:, P1] * r[:, P2] - w[:, P2] * r[:, P1]; r = xpos - subtree com.
-        xpos = offset["xpos"] + 3 * b
-        cvel = offset["cvel"] + 6 * b
+        xpos, cvel = offset["xpos"] + 3 * b, offset["cvel"] + 6 * b
         com = offset["subtree_com"] + 3 * obs.root_com + np.zeros_like(b)
-        k = len(obs.qpos_adr)
-        blocks = {  # staging block -> arena indices gathered into it
+        qpos_adr, dof_adr = _pad(obs.qpos_adr, J, 0), _pad(obs.dof_adr, J, 0)
+        src = {
             "pos": xpos + xyz,
-            "vel": cvel + 3 + xyz,  # v, then v + w x r in place
+            "vel": cvel + 3 + xyz,
             "w": cvel + xyz,
             "quat": offset["xquat"] + 4 * b + np.arange(4),
-            "q": offset["qpos"] + obs.qpos_adr,  # qpos, then normalised in place
-            "qvel": offset["qvel"] + obs.dof_adr,
-            "r": np.concatenate([xpos + p2, xpos + p1]),  # minus com: r[:, P2], r[:, P1]
-            "com": np.concatenate([com + p2, com + p1]),
-            "wr": np.concatenate([cvel + p1, cvel + p2]),  # times r: the two cross terms
-            "x0": xpos[0, :1],  # torso x, what x is made relative to
+            "q": offset["qpos"] + qpos_adr,
+            "qvel": offset["qvel"] + dof_adr,
+            "r": np.concatenate([xpos + p2, xpos + p1], axis=1),
+            "com": np.concatenate([com + p2, com + p1], axis=1),
+            "wr": np.concatenate([cvel + p1, cvel + p2], axis=1),
+            "x0": xpos[0, :1],
         }
-        self._src = np.concatenate([v.reshape(-1) for v in blocks.values()])
-        self._g = np.empty(len(self._src))
-        start, view = 0, {}
-        for name, idx in blocks.items():
-            view[name] = self._g[start : start + idx.size]
-            start += idx.size
-        self._v = view
-        self._m1, self._m2 = view["wr"][: 3 * n], view["wr"][3 * n :]
-        self._x = view["pos"][::3]  # the x of every body
-        self._x32 = np.empty(n, dtype=np.float32)
-        self._dyn = self._g[: 13 * n + 2 * k]  # pos, vel, w, quat, q, qvel: the output values
+        self.src = np.empty(staging.width, dtype=np.intp)
+        for name, cols in staging.columns.items():
+            # Row-major per token within each block, except r, com, wr: [P2 | P1] halves.
+            idx = src[name]
+            if name in ("r", "com", "wr"):
+                idx = np.concatenate([idx[:, :3].reshape(-1), idx[:, 3:].reshape(-1)])
+            self.src[cols] = idx.reshape(-1)
+        self.lo = _pad(obs.q_lo, J, obs.q_lo[0] if k else 0.0)
+        self.scale = _pad(obs.q_scale, J, obs.q_scale[0] if k else 1.0)
+        # Which staging columns are real output values, and where they go in (S, 52).
         tokens = np.arange(n)[:, None] * F.PROPRIO_DIM
-        columns = (F.XPOS, F.XVELP, F.XVELR, F.XQUAT)  # the order of the blocks of g
-        self._dst = np.concatenate(
-            [(tokens + np.arange(c.start, c.stop)).reshape(-1) for c in columns]
+        c = staging.columns
+        self.valid = np.concatenate(
+            [c[name].start + np.arange(n * width) for name, width in _TOKEN_BLOCKS]
+            + [c["q"].start + np.arange(k), c["qvel"].start + np.arange(k)]
+        )
+        self.dst = np.concatenate(
+            [(tokens + np.arange(col.start, col.stop)).reshape(-1) for col in _TOKEN_COLUMNS]
             + [obs._qpos_flat, obs._qvel_flat]
         )
-        self._q_lo, self._q_scale = obs.q_lo, obs.q_scale
+        self._g = np.empty((1, staging.width))
+        self._views = staging.views(self._g)
+        self._x32 = np.empty((1, S), dtype=np.float32)
+
+    def gather(self, row: np.ndarray) -> None:
+        """Read the current MjData values into one staging row."""
+        if self.copied:
+            _refresh(self.arena, self.data, self._SOURCES)
+        np.take(self.arena, self.src, out=row)
 
     def write(self, out: np.ndarray, statics: bool = True) -> None:
         """Fill the (S, 52) float32 ``out``: every entry, or with ``statics=False`` only
         the dynamic ones (``out`` then already holds this robot's static columns and
         zero padding from an earlier write)."""
-        if self._copied:
-            _refresh(self._arena, self._data, self._SOURCES)
-        v = self._v
-        np.take(self._arena, self._src, out=self._g)
-        np.subtract(v["r"], v["com"], out=v["r"])
-        np.multiply(v["wr"], v["r"], out=v["wr"])
-        np.add(v["vel"], self._m1, out=v["vel"])
-        np.subtract(v["vel"], self._m2, out=v["vel"])
-        np.subtract(v["q"], self._q_lo, out=v["q"])
-        np.multiply(v["q"], self._q_scale, out=v["q"])
-        # Only x is relative to the torso (reference behaviour), taken from the float32
-        # value as the reference did: x - x0 in float64 from float32(x), then float32.
-        np.copyto(self._x32, self._x)
-        np.subtract(self._x32, v["x0"], out=self._x)
+        self.gather(self._g[0])
+        _compute(self._views, self.lo, self.scale, self._x32)
         if statics:
-            np.copyto(out, self._template)
-        np.put(out, self._dst, self._dyn)
+            np.copyto(out, self.template)
+        np.put(out, self.dst, self._g[0, self.valid])
+
+
+_TOKEN_BLOCKS = (("pos", 3), ("vel", 3), ("w", 3), ("quat", 4))
+_TOKEN_COLUMNS = (F.XPOS, F.XVELP, F.XVELR, F.XQUAT)  # where those blocks go in the 52
+
+
+class ProprioBatch:
+    """The proprioceptive observations of several envs written with one set of numpy calls.
+
+    Slot ``i`` of the batch is row ``i`` of the (E, S, 52) array given to :meth:`write`;
+    :meth:`bind` attaches an env's :class:`ProprioWriter` to a slot (at each reset). A
+    write is one ``take`` per env and then as many calls for all envs as one env's write
+    (:class:`ProprioWriter`): in a vector env worker this is most of what the observation
+    costs, since each env's own writes run with caches cold from the physics of the others.
+    The rows must already hold their envs' static entries (a full write at reset).
+    """
+
+    def __init__(self, num_slots: int, num_tokens: int):
+        self.staging = staging = _staging(num_tokens)
+        self.writers: list[ProprioWriter | None] = [None] * num_slots
+        self._g = np.zeros((num_slots, staging.width))
+        self._views = staging.views(self._g)
+        self._lo = np.zeros((num_slots, staging.num_joints))
+        self._scale = np.ones((num_slots, staging.num_joints))
+        self._x32 = np.empty((num_slots, num_tokens), dtype=np.float32)
+        self._maps: tuple[np.ndarray, np.ndarray] | None = None  # (staging, out) indices
+
+    def bind(self, slot: int, writer: ProprioWriter) -> None:
+        if writer.staging is not self.staging:
+            raise ValueError("ProprioBatch.bind: the writer has a different token count")
+        self.writers[slot] = writer
+        self._lo[slot], self._scale[slot] = writer.lo, writer.scale
+        self._maps = None
+
+    def write(self, out: np.ndarray) -> None:
+        """Write every bound slot's dynamic entries into the C-contiguous (E, S, 52) ``out``."""
+        g, maps = self._g, self._maps
+        for row, writer in zip(g, self.writers, strict=True):
+            if writer is not None:
+                writer.gather(row)
+        _compute(self._views, self._lo, self._scale, self._x32)
+        if maps is None:
+            maps = self._maps = self._build_maps(out.shape)
+        np.put(out, maps[1], g.reshape(-1)[maps[0]])
+
+    def _build_maps(self, shape: tuple[int, ...]) -> tuple[np.ndarray, np.ndarray]:
+        width, row = self.staging.width, int(np.prod(shape[1:]))
+        src, dst = [], []
+        for slot, writer in enumerate(self.writers):
+            if writer is not None:
+                src.append(slot * width + writer.valid)
+                dst.append(slot * row + writer.dst)
+        if not src:
+            return np.zeros(0, np.intp), np.zeros(0, np.intp)
+        return np.concatenate(src), np.concatenate(dst)
+
+
+_STAGINGS: dict[int, _Staging] = {}
+
+
+def _staging(num_tokens: int) -> _Staging:
+    """One shared layout per token count (a batch needs its writers' to be the same)."""
+    if num_tokens not in _STAGINGS:
+        _STAGINGS[num_tokens] = _Staging(num_tokens)
+    return _STAGINGS[num_tokens]
+
+
+def _pad(values: np.ndarray, size: int, fill) -> np.ndarray:
+    out = np.full(size, fill, dtype=np.asarray(values).dtype if len(values) else type(fill))
+    out[: len(values)] = values
+    return out
 
 
 def _arena(

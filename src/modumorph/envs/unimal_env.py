@@ -23,7 +23,7 @@ import mujoco
 import numpy as np
 from gymnasium import spaces
 
-from modumorph.envs.observations import LimbObservation
+from modumorph.envs.observations import LimbObservation, ProprioWriter
 from modumorph.envs.tasks import Task, TaskConfig, make_task
 from modumorph.robots import features as F
 from modumorph.robots.morphology import Morphology, load_morphology
@@ -187,6 +187,16 @@ class UnimalEnv(gym.Env):
         step). A vector env's worker writes the full observation at reset and only the
         changing entries at every step, which is fewer numpy calls and less memory traffic.
         """
+        reward, terminated, truncated, info, unstable = self.step_state(action)
+        self.write_obs(out, safe=unstable, statics=statics)
+        return reward, terminated, truncated, info
+
+    def step_state(self, action) -> tuple[float, bool, bool, dict[str, Any], bool]:
+        """:meth:`step` without the observation: ``(reward, terminated, truncated, info,
+        unstable)``. The caller then writes the observation with :meth:`write_obs`
+        (``safe=unstable``), or the proprioceptive part of many envs at once with a
+        :class:`~modumorph.envs.observations.ProprioBatch` of their
+        :attr:`proprio_writer` followed by ``write_obs(..., proprio=False)``."""
         m, d = self.model, self.data
         self._apply_action(action)
         before = self._torso_xpos.tolist()
@@ -198,22 +208,31 @@ class UnimalEnv(gym.Env):
         warnings = self._warning_count()
         if warnings != self._warnings_seen or not math.isfinite(np.add.reduce(self._qpos)):
             self._warnings_seen = warnings
-            self.write_obs(out, safe=True, statics=statics)
             info = self._info({"unstable": True, "termination": "unstable"})
-            return 0.0, True, truncated, info
+            return 0.0, True, truncated, info, True
         reward, terminated, task_info = self.task.step(m, d, before, self.dt)
         if terminated and task_info["termination"] == "fall":
             terminated = self.config.terminate_on_fall
-        self.write_obs(out, statics=statics)
-        return reward, terminated, truncated, self._info(task_info)
+        return reward, terminated, truncated, self._info(task_info), False
+
+    @property
+    def proprio_writer(self) -> ProprioWriter:
+        """The writer of this env's proprioceptive observation (bound to :attr:`data`)."""
+        return self._proprio
 
     def write_obs(
-        self, out: dict[str, np.ndarray], safe: bool = False, statics: bool = True
+        self,
+        out: dict[str, np.ndarray],
+        safe: bool = False,
+        statics: bool = True,
+        proprio: bool = True,
     ) -> None:
         """Write the current observation into ``out``: every entry, or with
         ``statics=False`` only those that change (see :meth:`step_into`); ``safe``
-        replaces non-finite values (after unstable physics) by 0."""
-        self._proprio.write(out["proprioceptive"], statics)
+        replaces non-finite values (after unstable physics) by 0; ``proprio=False``
+        skips the proprioceptive values (written already, e.g. by a ``ProprioBatch``)."""
+        if proprio:
+            self._proprio.write(out["proprioceptive"], statics)
         if statics:
             for key, arr in self._static_obs.items():
                 np.copyto(out[key], arr)

@@ -47,6 +47,7 @@ import numpy as np
 from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space
 
+from modumorph.envs.observations import ProprioBatch
 from modumorph.envs.sampling import RobotSampler, make_sampler
 from modumorph.errors import ConfigError, ModumorphError
 
@@ -292,6 +293,13 @@ class _EnvSlots:
         self.pool = pool
         self.active: dict[int, tuple[int, gym.Env]] = {}  # slot -> (robot, env)
         self.steppers: dict[int, Callable[[np.ndarray, dict], tuple]] = {}
+        # Envs whose proprioceptive observations are written together (see _batchable).
+        self.batched: dict[int, gym.Env] = {}
+        proprio = self.obs.get("proprioceptive")
+        self.batch = None
+        if proprio is not None and proprio.dtype == np.float32 and proprio.ndim == 3:
+            self.batch = ProprioBatch(len(self.slots), proprio.shape[1])
+            self.proprio_rows = proprio[self.span]
 
     def reset(self, items: Sequence[tuple[int, int, int]]) -> int:
         """Reset ``(slot, robot, seed)`` items (old envs go back to the pool first);
@@ -304,6 +312,7 @@ class _EnvSlots:
             env = self.pool.take(robot, slot)
             self.active[slot] = (robot, env)
             self.steppers[slot] = _stepper(env)
+            self._bind_batch(slot, env)
             try:
                 obs, info = env.reset(seed=seed)
                 reported = info.get("robot_id", robot)
@@ -327,18 +336,27 @@ class _EnvSlots:
                 self.pool.give(robot, self.pool.build(robot, self.slots[0]))
         return self.pool.built
 
+    def _bind_batch(self, slot: int, env: gym.Env) -> None:
+        if self.batch is None:
+            return
+        index = slot - self.span.start
+        if _batchable(env, self.batch.staging.num_tokens):
+            self.batched[slot] = env
+            self.batch.bind(index, env.proprio_writer)
+        else:
+            self.batched.pop(slot, None)
+            self.batch.writers[index] = None
+
     def step(self) -> tuple[list[tuple[int, dict[str, bool | int | float]]], int]:
         """Step every slot with its action row; returns the finished slots' info scalars
         and the number of envs built so far."""
+        if len(self.batched) == len(self.slots):
+            results = self._step_batched()
+        else:
+            results = self._step_each()
         finished = []
         rewards, terminations, truncations = [], [], []
-        action, rows, steppers = self.action, self.rows, self.steppers
-        for slot in self.slots:
-            try:
-                reward, terminated, truncated, info = steppers[slot](action[slot], rows[slot])
-            except Exception as exc:
-                robot = self.active[slot][0]
-                raise _EnvFailure(slot, robot, "step", _one_line(exc)) from exc
+        for slot, (reward, terminated, truncated, info) in zip(self.slots, results, strict=True):
             rewards.append(reward)
             terminations.append(terminated)
             truncations.append(truncated)
@@ -350,12 +368,55 @@ class _EnvSlots:
         self.truncated[self.span] = truncations
         return finished, self.pool.built
 
+    def _step_each(self) -> list[tuple]:
+        """Every env steps and writes its own observation rows."""
+        results = []
+        action, rows, steppers = self.action, self.rows, self.steppers
+        for slot in self.slots:
+            try:
+                results.append(steppers[slot](action[slot], rows[slot]))
+            except Exception as exc:
+                raise _EnvFailure(slot, self.active[slot][0], "step", _one_line(exc)) from exc
+        return results
+
+    def _step_batched(self) -> list[tuple]:
+        """Every env steps its physics, then one :class:`ProprioBatch` write fills all the
+        proprioceptive rows, then each env writes the rest of its observation (height map,
+        unstable-state clean-up). The rows hold every static entry since the reset."""
+        states = []
+        action, envs = self.action, self.batched
+        for slot in self.slots:
+            try:
+                states.append(envs[slot].step_state(action[slot]))
+            except Exception as exc:
+                raise _EnvFailure(slot, self.active[slot][0], "step", _one_line(exc)) from exc
+        self.batch.write(self.proprio_rows)
+        for slot, state in zip(self.slots, states, strict=True):
+            try:
+                envs[slot].write_obs(self.rows[slot], safe=state[4], statics=False, proprio=False)
+            except Exception as exc:
+                raise _EnvFailure(slot, self.active[slot][0], "step", _one_line(exc)) from exc
+        return [state[:4] for state in states]
+
     def close(self) -> None:
         for _, env in self.active.values():
             _close_quietly(env)
         self.active.clear()
         self.steppers.clear()
+        self.batched.clear()
         self.pool.close()
+
+
+def _batchable(env: gym.Env, num_tokens: int) -> bool:
+    """Whether ``env``'s class offers the batched step (``step_state``, ``proprio_writer``
+    and ``write_obs``, as ``UnimalEnv``) for this token count; looked up on the class so
+    that a wrapper is never bypassed."""
+    cls = type(env)
+    if not all(callable(getattr(cls, name, None)) for name in ("step_state", "write_obs")):
+        return False
+    if not isinstance(getattr(cls, "proprio_writer", None), property):
+        return False
+    return env.proprio_writer.staging.num_tokens == num_tokens
 
 
 def _stepper(env: gym.Env) -> Callable[[np.ndarray, dict[str, np.ndarray]], tuple]:
