@@ -254,14 +254,17 @@ def test_options_robot_ids_and_reset_seed_are_reproducible():
     envs.close()
 
 
-def _trace(envs: MultiRobotVectorEnv, steps: int) -> list[np.ndarray]:
+def _trace(envs: MultiRobotVectorEnv, steps: int, nan_every: int = 0) -> list[np.ndarray]:
+    """Everything returned over ``steps`` random steps (with a NaN action entry in env 1,
+    used or not by its robot, at every ``nan_every``-th step)."""
     rng = np.random.default_rng(0)
     obs, info = envs.reset(seed=11)
     out = [*obs.values(), info["robot_id"]]
-    for _ in range(steps):
-        obs, reward, terminated, truncated, info = envs.step(
-            rng.uniform(-1, 1, (envs.num_envs, S, 2))
-        )
+    for t in range(steps):
+        action = rng.uniform(-1, 1, (envs.num_envs, S, 2))
+        if nan_every and t % nan_every == 0:
+            action[1, 1 + t % 3, t % 2] = np.nan  # a limb's joint slot, or an unused one
+        obs, reward, terminated, truncated, info = envs.step(action)
         out += [
             *obs.values(),
             reward,
@@ -411,10 +414,10 @@ def _blow_up_sometimes(robot_id: int, paths, task, config):
     from modumorph.envs.unimal_env import UnimalEnv
 
     class Unstable(UnimalEnv):
-        def step_state(self, action):
+        def step_state(self, action, *args):
             if self._steps % 9 == 8:
                 self.data.qvel[:] = 1e12  # MuJoCo flags this state and resets it
-            return super().step_state(action)
+            return super().step_state(action, *args)
 
     return Unstable(paths[robot_id], task, robot_id=robot_id, config=config)
 
@@ -436,14 +439,14 @@ def _short_episode_factory(task: str = "ft", unstable: bool = False):
 def test_unimal_batched_and_step_into_paths_match_the_generic_step_path(alarm, task, unstable):
     factory, num_robots = _short_episode_factory(task, unstable)
     generic = MultiRobotVectorEnv(lambda r: _PlainStep(factory(r)), num_robots, 4, in_process=True)
-    expected = _trace(generic, 40)
+    expected = _trace(generic, 40, nan_every=3)
     generic.close()
     # batched (every env a UNIMAL env), in-process and in workers; step_into per env
     # (one env of the worker is wrapped, which turns the batch off for that worker)
     mixed = functools.partial(_wrap_robot, factory=factory, robot=1)
     for make, workers in ((factory, 0), (factory, 2), (mixed, 0)):
         fast = MultiRobotVectorEnv(make, num_robots, 4, num_workers=workers)
-        got = _trace(fast, 40)
+        got = _trace(fast, 40, nan_every=3)
         if workers == 0:
             core = fast._cores[0]
             assert (len(core.batched) == 4) == (make is factory)

@@ -211,7 +211,7 @@ class ProprioWriter:
         """Read the current MjData values into one staging row."""
         if self.copied:
             _refresh(self.arena, self.data, self._SOURCES)
-        np.take(self.arena, self.src, out=row)
+        self.arena.take(self.src, out=row)
 
     def write(self, out: np.ndarray, statics: bool = True) -> None:
         """Fill the (S, 52) float32 ``out``: every entry, or with ``statics=False`` only

@@ -191,14 +191,18 @@ class UnimalEnv(gym.Env):
         self.write_obs(out, safe=unstable, statics=statics)
         return reward, terminated, truncated, info
 
-    def step_state(self, action) -> tuple[float, bool, bool, dict[str, Any], bool]:
+    def step_state(
+        self, action, finite: bool = False
+    ) -> tuple[float, bool, bool, dict[str, Any], bool]:
         """:meth:`step` without the observation: ``(reward, terminated, truncated, info,
         unstable)``. The caller then writes the observation with :meth:`write_obs`
         (``safe=unstable``), or the proprioceptive part of many envs at once with a
         :class:`~modumorph.envs.observations.ProprioBatch` of their
-        :attr:`proprio_writer` followed by ``write_obs(..., proprio=False)``."""
+        :attr:`proprio_writer` followed by ``write_obs(..., proprio=False)``.
+        ``finite=True`` says the caller checked that every action entry is finite (one
+        check for many envs), which skips the env's own check."""
         m, d = self.model, self.data
-        self._apply_action(action)
+        self._apply_action(action, finite)
         before = self._torso_xpos.tolist()
         mujoco.mj_step(m, d, nstep=self.config.frame_skip)
         self._steps += 1
@@ -277,14 +281,17 @@ class UnimalEnv(gym.Env):
     def _new_obs(self) -> dict[str, np.ndarray]:
         return {key: np.empty(shape, dtype) for key, shape, dtype in self._obs_layout}
 
-    def _apply_action(self, action) -> None:
+    def _apply_action(self, action, finite: bool = False) -> None:
         """Controls from the (S, 2) action: real joint slots only, non-finite values
-        clipped (a NaN control would poison the state)."""
+        clipped (a NaN control would poison the state) unless ``finite`` says there are
+        none."""
         b = self.obs_builder
-        flat = np.asarray(action).reshape(self._action_shape).reshape(-1)
+        action = np.asarray(action)
+        if action.shape != self._action_shape:
+            action = action.reshape(self._action_shape)  # raises if the size differs
         ctrl = self._ctrl
-        ctrl[:] = flat[b.ctrl_flat]  # float64, as data.ctrl
-        if not math.isfinite(np.add.reduce(ctrl)):
+        ctrl[:] = action.reshape(-1)[b.ctrl_flat]  # float64, as data.ctrl
+        if not finite and not math.isfinite(np.add.reduce(ctrl)):
             np.nan_to_num(ctrl, copy=False, nan=0.0, posinf=1.0, neginf=-1.0)
         if ctrl is not self._ctrl_view:
             self._ctrl_view[b.ctrl_ids] = ctrl

@@ -30,6 +30,7 @@ multi-process runs with the same seed are identical.
 
 from __future__ import annotations
 
+import math
 import multiprocessing as mp
 import os
 import pickle
@@ -290,6 +291,7 @@ class _EnvSlots:
         self.truncated = buffers["truncated"]
         # The slots are consecutive env indices: one slice covers them in the (N,) buffers.
         self.span = slice(self.slots[0], self.slots[-1] + 1)
+        self.action_rows = self.action[self.span]
         self.pool = pool
         self.active: dict[int, tuple[int, gym.Env]] = {}  # slot -> (robot, env)
         self.steppers: dict[int, Callable[[np.ndarray, dict], tuple]] = {}
@@ -385,9 +387,12 @@ class _EnvSlots:
         unstable-state clean-up). The rows hold every static entry since the reset."""
         states = []
         action, envs = self.action, self.batched
+        # One finiteness check for all action rows (a finite sum has no NaN or inf); if it
+        # fails, each env checks and cleans its own controls.
+        finite = math.isfinite(np.add.reduce(self.action_rows, axis=None))
         for slot in self.slots:
             try:
-                states.append(envs[slot].step_state(action[slot]))
+                states.append(envs[slot].step_state(action[slot], finite))
             except Exception as exc:
                 raise _EnvFailure(slot, self.active[slot][0], "step", _one_line(exc)) from exc
         self.batch.write(self.proprio_rows)
