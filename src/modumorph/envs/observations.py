@@ -233,10 +233,11 @@ class ProprioBatch:
 
     Slot ``i`` of the batch is row ``i`` of the (E, S, 52) array given to :meth:`write`;
     :meth:`bind` attaches an env's :class:`ProprioWriter` to a slot (at each reset). A
-    write is one ``take`` per env and then as many calls for all envs as one env's write
-    (:class:`ProprioWriter`): in a vector env worker this is most of what the observation
-    costs, since each env's own writes run with caches cold from the physics of the others.
-    The rows must already hold their envs' static entries (a full write at reset).
+    write is one ``take`` per env (:meth:`gather`, right after that env's physics step) and
+    then as many calls for all envs as one env's write (:meth:`finish`): in a vector env
+    worker the per-env numpy calls were most of what the observation cost, each of them
+    running with caches cold from the physics of the other envs. The rows must already
+    hold their envs' static entries (a full write at reset).
     """
 
     def __init__(self, num_slots: int, num_tokens: int):
@@ -256,12 +257,22 @@ class ProprioBatch:
         self._lo[slot], self._scale[slot] = writer.lo, writer.scale
         self._maps = None
 
+    def gather(self, slot: int) -> None:
+        """Read slot ``slot``'s current MjData values; best right after its physics step,
+        while they are still in cache (a vector env worker steps 16 envs in between)."""
+        self.writers[slot].gather(self._g[slot])
+
     def write(self, out: np.ndarray) -> None:
-        """Write every bound slot's dynamic entries into the C-contiguous (E, S, 52) ``out``."""
-        g, maps = self._g, self._maps
-        for row, writer in zip(g, self.writers, strict=True):
+        """Gather every bound slot, then :meth:`finish`."""
+        for slot, writer in enumerate(self.writers):
             if writer is not None:
-                writer.gather(row)
+                self.gather(slot)
+        self.finish(out)
+
+    def finish(self, out: np.ndarray) -> None:
+        """Write the dynamic entries of every bound slot, from the values gathered last,
+        into the C-contiguous (E, S, 52) ``out``."""
+        g, maps = self._g, self._maps
         _compute(self._views, self._lo, self._scale, self._x32)
         if maps is None:
             maps = self._maps = self._build_maps(out.shape)

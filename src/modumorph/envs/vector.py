@@ -386,16 +386,17 @@ class _EnvSlots:
         proprioceptive rows, then each env writes the rest of its observation (height map,
         unstable-state clean-up). The rows hold every static entry since the reset."""
         states = []
-        action, envs = self.action, self.batched
+        action, envs, batch, start = self.action, self.batched, self.batch, self.span.start
         # One finiteness check for all action rows (a finite sum has no NaN or inf); if it
         # fails, each env checks and cleans its own controls.
         finite = math.isfinite(np.add.reduce(self.action_rows, axis=None))
         for slot in self.slots:
             try:
                 states.append(envs[slot].step_state(action[slot], finite))
+                batch.gather(slot - start)  # while its MjData is in cache
             except Exception as exc:
                 raise _EnvFailure(slot, self.active[slot][0], "step", _one_line(exc)) from exc
-        self.batch.write(self.proprio_rows)
+        batch.finish(self.proprio_rows)
         for slot, state in zip(self.slots, states, strict=True):
             try:
                 envs[slot].write_obs(self.rows[slot], safe=state[4], statics=False, proprio=False)
