@@ -7,8 +7,8 @@ Why it looks like this (reference facts 5 and 9):
   that the learner rewrote one iteration late. Here N envs run in W workers (default: one per
   CPU), each worker steps its envs in series, and observations, rewards, flags and actions
   live in **shared memory** preallocated as ``(N, ...)`` arrays. The pipes carry only tiny
-  control messages (``"step"``, a list of ``(env, robot, seed)`` resets, finished-episode
-  info scalars).
+  control messages (one raw byte per step each way unless an episode ended, a list of
+  ``(env, robot, seed)`` resets, finished-episode info scalars).
 * The robot of every new episode is drawn in the calling process by a
   :class:`~modumorph.envs.sampling.RobotSampler` at the step where the previous episode
   ended, and sent with the reset: no file, no lag.
