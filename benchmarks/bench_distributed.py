@@ -47,8 +47,11 @@ def run_layout(ranks: int, iterations: int, out: Path, bf16: str | None) -> dict
         cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone",
                "--nproc-per-node", str(ranks), "-m", "modumorph", *args,
                "workers=1", "global_batch=true"]  # fmt: skip
+    # Neither layout inherits a thread limit: one rank uses torch's default (all cores), each
+    # of K ranks sets cores / K itself (torchrun would otherwise export OMP_NUM_THREADS=1).
+    env = {k: v for k, v in os.environ.items() if k != "OMP_NUM_THREADS"}
     start = time.perf_counter()
-    proc = subprocess.run(cmd, capture_output=True, text=True)
+    proc = subprocess.run(cmd, capture_output=True, text=True, env=env)
     wall = time.perf_counter() - start
     if proc.returncode != 0:
         raise SystemExit(f"{' '.join(cmd)} failed:\n{proc.stderr[-2000:]}")
@@ -77,7 +80,6 @@ def main(argv=None) -> int:
     p.add_argument("--bf16", choices=["on", "off"], default=None)
     p.add_argument("--json", action="store_true")
     a = p.parse_args(argv)
-    os.environ.setdefault("OMP_NUM_THREADS", "1")  # torchrun's default; the ranks set their own
     results: dict[str, list[dict]] = {"1x2": [], "2x1": []}
     with tempfile.TemporaryDirectory() as tmp:
         for r in range(a.rounds):
