@@ -11,8 +11,11 @@ workers: 2
 sampler: balanced
 checkpoint_every: 5
 deterministic: false
-bf16: false
+bf16: true
 torch_threads: 0
+device: auto
+global_batch: false
+dist_timeout_s: 1800.0
 ppo:
   num_envs: 16
   rollout_steps: 256
@@ -36,6 +39,7 @@ ppo:
   kl_early_stop: true
   kl_estimator: log_ratio
   bootstrap_truncated: true
+  consistent_dropout: true
   obs_clip: 10.0
   reward_clip: 10.0
 policy:
