@@ -266,3 +266,29 @@ def test_a_signal_to_one_rank_stops_all_ranks_at_the_same_iteration(suite, tmp_p
     state = torch.load(run / "checkpoint.pt", weights_only=True)
     assert state["iteration"] == r0["iteration"]  # rank 0 saved the iteration all stopped at
     assert "interrupted at iteration" in outs[0][0]
+
+
+def test_layout_and_device_errors_are_one_line_config_errors(suite, tmp_path, capsys):
+    from modumorph.errors import ConfigError
+    from modumorph.training.trainer import check_layout, learner_device
+
+    cfg = resolve_train_config("smoke", {"global_batch": True, "ppo": {"num_envs": 3}})
+    with pytest.raises(ConfigError, match="num_envs=3 is not divisible by the 2 ranks"):
+        check_layout(cfg, 2)
+    assert check_layout(cfg, 1).num_envs == 3  # one rank: the sizes as configured
+    even = resolve_train_config("smoke", {"global_batch": True, "ppo": {"num_envs": 4}})
+    assert (check_layout(even, 2).num_envs, check_layout(even, 2).minibatch_size) == (2, 32)
+    with pytest.raises(ConfigError, match="single-process runs only"):
+        check_layout(resolve_train_config("smoke", {"deterministic": True}), 2)
+    assert learner_device(resolve_train_config("smoke", {"deterministic": True})) == "cpu"
+    with pytest.raises(ConfigError, match="needs device=cpu"):
+        learner_device(resolve_train_config("smoke", {"deterministic": True, "device": "cuda"}))
+    if not torch.cuda.is_available():
+        args = [*TINY, "--robots", str(suite), "--out", str(tmp_path / "r"), "device=cuda"]
+        assert main(args) == 2
+        err = capsys.readouterr().err
+        assert "CUDA is not available" in err and "Traceback" not in err
+        assert not (tmp_path / "r").exists()  # nothing written before the check
+    assert main([*TINY, "--robots", str(suite), "--out", str(tmp_path / "t"),
+                 "dist_timeout_s=0"]) == 2  # fmt: skip
+    assert "dist_timeout_s: expected seconds > 0" in capsys.readouterr().err
