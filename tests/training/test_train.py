@@ -157,3 +157,26 @@ def test_single_robot_budget_and_mlp_default(tiny_suite, capsys):
     assert "method: mlp" in out and "total_steps: 1000000" in out
     assert main([*args[:-1], "--single-robot", "sr-10m", "--dry-run"]) == 0
     assert "total_steps: 10000000" in capsys.readouterr().out
+
+
+def test_resume_after_a_kill_logs_each_iteration_once(tiny_suite, tmp_path, monkeypatch):
+    """Rows logged after the last checkpoint are redone on resume, not duplicated."""
+    cfg = _cfg(tiny_suite, checkpoint_every=2)  # 4 iterations, checkpoints at 2 and 4
+    out = tmp_path / "run"
+    real_iteration = Trainer._iteration
+
+    def killed_in_fourth(self, obs, robot_ids, total):
+        if self.iteration == 3:  # iteration 3 is logged, its checkpoint never written
+            raise SystemExit("killed")  # like SIGKILL: no handler saves anything
+        return real_iteration(self, obs, robot_ids, total)
+
+    monkeypatch.setattr(Trainer, "_iteration", killed_in_fourth)
+    with pytest.raises(SystemExit):
+        Trainer(cfg, open_suite(tiny_suite), RunDir.create(out, cfg), False).train()
+    assert len((out / "metrics.csv").read_text().splitlines()) == 1 + 3
+    monkeypatch.setattr(Trainer, "_iteration", real_iteration)
+    assert main(["train", "--resume", str(out), "--no-progress", "--no-eval"]) == 0
+    rows = (out / "metrics.csv").read_text().splitlines()[1:]
+    assert [int(r.split(",")[0]) for r in rows] == [1, 2, 3, 4]
+    records = [json.loads(x) for x in (out / "metrics.jsonl").read_text().splitlines()]
+    assert [r["iteration"] for r in records] == [1, 2, 3, 4]

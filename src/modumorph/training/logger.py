@@ -13,6 +13,14 @@ from pathlib import Path
 
 import numpy as np
 
+from modumorph.fileio import write_text_atomic
+
+
+def _iteration_of_csv(line: str) -> int:
+    """The first column (``iteration``) of a metrics.csv row; unreadable rows count as 0."""
+    first = line.split(",", 1)[0].strip()
+    return int(first) if first.isdigit() else 0
+
 
 def _plain(value):
     if isinstance(value, np.ndarray):
@@ -42,6 +50,25 @@ class MetricsLogger:
             self._tb = SummaryWriter(log_dir=str(run_dir / "tb"))
         except ImportError:  # tensorboard is optional
             self._tb = None
+
+    def truncate_after(self, iteration: int) -> int:
+        """Drop the rows of iterations after ``iteration`` (logged after the checkpoint a run
+        resumes from, then lost with the process): a resumed run logs them again, once.
+        Returns how many rows were dropped. TensorBoard events are append-only and stay."""
+        dropped = 0
+        if self.csv_path.is_file():
+            lines = self.csv_path.read_text().splitlines(keepends=True)
+            header, rows = lines[:1], lines[1:]
+            keep = [r for r in rows if _iteration_of_csv(r) <= iteration]
+            dropped = len(rows) - len(keep)
+            if dropped:
+                write_text_atomic(self.csv_path, "".join(header + keep))
+        if self.jsonl_path.is_file():
+            lines = self.jsonl_path.read_text().splitlines(keepends=True)
+            keep = [r for r in lines if json.loads(r).get("iteration", 0) <= iteration]
+            if len(keep) != len(lines):
+                write_text_atomic(self.jsonl_path, "".join(keep))
+        return dropped
 
     def log(self, row: dict, extras: dict | None = None) -> None:
         scalars = {k: v for k, v in row.items() if isinstance(v, int | float | str)}

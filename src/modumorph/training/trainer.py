@@ -599,4 +599,6 @@ def train(
         except BaseException:
             trainer.envs.close()  # a checkpoint that does not fit must not leave workers behind
             raise
+        if run is not None and run.logger is not None:
+            run.logger.truncate_after(trainer.iteration)  # rows past the checkpoint are redone
     return trainer.train()
