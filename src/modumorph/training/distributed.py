@@ -29,16 +29,11 @@ import torch.distributed as dist
 
 from modumorph.errors import ConfigError, ModumorphError
 
-__all__ = ["DistContext", "RankLostError", "init_distributed", "launched_distributed", "rank_seed"]
+__all__ = ["DistContext", "RankLostError", "init_distributed", "rank_seed"]
 
 
 class RankLostError(ModumorphError):
     """A collective failed or timed out: another rank died or cannot be reached."""
-
-
-def launched_distributed() -> bool:
-    """True when this process was started as one of several ranks (``WORLD_SIZE`` > 1)."""
-    return int(os.environ.get("WORLD_SIZE", "1")) > 1
 
 
 def rank_seed(seed: int, rank: int, iteration: int = 0) -> int:

@@ -84,7 +84,6 @@ def ppo_update(
     autocast = (
         torch.autocast(device.type, dtype=torch.bfloat16) if bf16 else contextlib.nullcontext()
     )
-    distributed = dist is not None and dist.enabled
     policy.train()
     for epoch in range(cfg.epochs):
         perm = torch.randperm(n, generator=generator).to(device)
@@ -99,7 +98,7 @@ def ppo_update(
                 )
             log_ratio = log_prob.float() - batch["log_probs"][idx]
             kl = approx_kl(log_ratio.detach(), cfg.kl_estimator)
-            if distributed:
+            if dist is not None:  # identity for a single process
                 kl = dist.mean(kl, "the KL early-stopping decision")
             if cfg.kl_early_stop and cfg.kl_threshold is not None and kl > cfg.kl_threshold:
                 stats.early_stop_epoch, stats.early_stop_minibatch = epoch, k
@@ -123,7 +122,7 @@ def ppo_update(
             loss = cfg.value_coef * value_loss + policy_loss - cfg.entropy_coef * ent
             optimizer.zero_grad(set_to_none=True)
             loss.backward()
-            if distributed:
+            if dist is not None:
                 dist.average_gradients(params)
             grad_norm = torch.nn.utils.clip_grad_norm_(params, cfg.max_grad_norm)
             optimizer.step()

@@ -71,10 +71,6 @@ class ShardSampler:
         self._pending: list[tuple[np.ndarray, np.ndarray]] = []
         self._refresh()
 
-    @property
-    def iteration(self) -> int:
-        return self.base.iteration
-
     def _refresh(self) -> None:
         p = self.base.probabilities()[self.shard]
         self._p = p / p.sum()

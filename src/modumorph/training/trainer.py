@@ -105,6 +105,11 @@ def learner_device(cfg: TrainConfig) -> str:
     return "cpu"
 
 
+def single_process(cfg: TrainConfig) -> DistContext:
+    """The context of a run without a process group, on the learner device of ``cfg``."""
+    return DistContext(device=pick_device(learner_device(cfg), 0))
+
+
 def check_layout(cfg: TrainConfig, world_size: int) -> PPOConfig:
     """This rank's PPO config, or a clear error before anything is written."""
     if world_size > 1 and cfg.deterministic:
@@ -137,9 +142,7 @@ class Trainer:
         dist: DistContext | None = None,
     ):
         """``run`` is the run directory on rank 0 and None on the other ranks."""
-        if dist is None:
-            dist = DistContext(device=pick_device(learner_device(cfg), 0))
-        self.dist = dist
+        self.dist = dist if dist is not None else single_process(cfg)
         self.cfg, self.suite, self.run, self.progress = cfg, suite, run, progress
         self.device = self.dist.device
         self.ppo = ppo = check_layout(cfg, self.dist.world_size)
@@ -579,7 +582,7 @@ def train(
     Distributed: every rank calls this; ``run`` is None except on rank 0, which reads the
     checkpoint and sends it to the others.
     """
-    dist = dist if dist is not None else DistContext(device=pick_device(cfg.device, 0))
+    dist = dist if dist is not None else single_process(cfg)
     state, problem = None, None
     if resume and dist.is_main:
         try:
