@@ -19,6 +19,7 @@ import numpy as np
 import pytest
 
 from modumorph.envs.sampling import BalancedSampler, UniformSampler
+from modumorph.envs.unimal_env import action_space, observation_space
 from modumorph.envs.vector import MultiRobotVectorEnv
 from modumorph.errors import ConfigError, ModumorphError
 
@@ -41,15 +42,8 @@ class DummyEnv(gym.Env):
         self.robot_id = robot_id
         self.crash_robot = crash_robot
         self.hard = hard
-        self.observation_space = gym.spaces.Dict(
-            {
-                "proprioceptive": gym.spaces.Box(-np.inf, np.inf, (S, 52), np.float32),
-                "context": gym.spaces.Box(-1.0, 1.0, (S, 35), np.float32),
-                "limb_mask": gym.spaces.MultiBinary(S),
-                "action_mask": gym.spaces.MultiBinary((S, 2)),
-            }
-        )
-        self.action_space = gym.spaces.Box(-1.0, 1.0, (S, 2), np.float32)
+        self.observation_space = observation_space(S)
+        self.action_space = action_space(S)
         self.t = 0
         self.u = 0.0
 

@@ -13,6 +13,8 @@ import gymnasium as gym
 import numpy as np
 import torch
 
+from modumorph.envs.unimal_env import action_space, observation_space
+
 S = 12  # tokens
 
 
@@ -27,15 +29,8 @@ class DummyEnv(gym.Env):
 
     def __init__(self, robot_id: int, length: int = 4, jitter: float = 0.0):
         self.robot_id, self.length, self.jitter = robot_id, length, jitter
-        self.observation_space = gym.spaces.Dict(
-            {
-                "proprioceptive": gym.spaces.Box(-np.inf, np.inf, (S, 52), np.float32),
-                "context": gym.spaces.Box(-1.0, 1.0, (S, 35), np.float32),
-                "limb_mask": gym.spaces.MultiBinary(S),
-                "action_mask": gym.spaces.MultiBinary((S, 2)),
-            }
-        )
-        self.action_space = gym.spaces.Box(-1.0, 1.0, (S, 2), np.float32)
+        self.observation_space = observation_space(S)
+        self.action_space = action_space(S)
         self.t, self.u = 0, 0.0
 
     def _obs(self) -> dict[str, np.ndarray]:

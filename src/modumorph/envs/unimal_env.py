@@ -43,6 +43,25 @@ class EnvConfig:
     render_height: int = 240
 
 
+def observation_space(num_tokens: int, height_map: bool = False) -> spaces.Dict:
+    """The observation contract (``docs/contracts.md``) for ``num_tokens`` padded tokens."""
+    S = num_tokens
+    obs_spaces = {
+        "proprioceptive": spaces.Box(-np.inf, np.inf, (S, F.PROPRIO_DIM), np.float32),
+        "context": spaces.Box(-np.inf, np.inf, (S, F.CONTEXT_DIM), np.float32),
+        "limb_mask": spaces.MultiBinary(S),
+        "action_mask": spaces.MultiBinary((S, F.JOINT_SLOTS)),
+    }
+    if height_map:
+        obs_spaces["height_map"] = spaces.Box(-np.inf, np.inf, (1410,), np.float32)
+    return spaces.Dict(obs_spaces)
+
+
+def action_space(num_tokens: int) -> spaces.Box:
+    """One (per-joint-slot) torque command in [-1, 1] for each of ``num_tokens`` tokens."""
+    return spaces.Box(-1.0, 1.0, (num_tokens, F.JOINT_SLOTS), np.float32)
+
+
 def build_model(
     morph: Morphology, task: Task, timestep: float, textures: bool = True
 ) -> mujoco.MjModel:
@@ -132,17 +151,8 @@ class UnimalEnv(gym.Env):
             else np.zeros(len(self.obs_builder.ctrl_ids))
         )
 
-        S = cfg.num_tokens
-        obs_spaces = {
-            "proprioceptive": spaces.Box(-np.inf, np.inf, (S, F.PROPRIO_DIM), np.float32),
-            "context": spaces.Box(-np.inf, np.inf, (S, F.CONTEXT_DIM), np.float32),
-            "limb_mask": spaces.MultiBinary(S),
-            "action_mask": spaces.MultiBinary((S, F.JOINT_SLOTS)),
-        }
-        if self.task.uses_height_map:
-            obs_spaces["height_map"] = spaces.Box(-np.inf, np.inf, (1410,), np.float32)
-        self.observation_space = spaces.Dict(obs_spaces)
-        self.action_space = spaces.Box(-1.0, 1.0, (S, F.JOINT_SLOTS), np.float32)
+        self.observation_space = observation_space(cfg.num_tokens, self.task.uses_height_map)
+        self.action_space = action_space(cfg.num_tokens)
         self._action_shape = self.action_space.shape
         self._obs_layout = tuple(
             (key, sub.shape, sub.dtype) for key, sub in self.observation_space.spaces.items()
