@@ -48,7 +48,14 @@ def _install(mode: str, out: str, rank: int) -> None:
                     "shard": [self.suite.names[i] for i in self.shard],
                     "probabilities": torch.from_numpy(self.envs.sampler.probabilities()),
                     "iteration": self.iteration,
-                },
+                    "layout": [
+                        self.dist.rank,
+                        self.dist.world_size,
+                        self.dist.local_rank,
+                        self.dist.local_world_size,
+                        torch.get_num_threads(),
+                    ],
+                },  # fmt: skip
                 f"{out}/rank{rank}.pt",
             )
             return result

@@ -146,6 +146,45 @@ def test_two_ranks_stay_identical_and_shard_without_overlap(suite, tmp_path):
     assert any(not torch.equal(v, initial.state_dict()[k]) for k, v in r0["params"].items())
 
 
+def test_two_nodes_of_two_ranks_form_one_group_with_the_multi_node_command(suite, tmp_path):
+    """The multi-node command of the docs (c10d rendezvous), as two "nodes" on this machine:
+    global ranks 0-3, local ranks 0-1 on each node, one model, shards over all four ranks."""
+    run, port = tmp_path / "run", _free_port()
+    args = [*TINY, "--robots", str(suite), "--out", str(run), "total_steps=1024",
+            "dist_timeout_s=60"]  # fmt: skip
+    agents = []
+    for node in range(2):
+        cmd = [sys.executable, "-m", "torch.distributed.run", "--nnodes", "2",
+               "--nproc-per-node", "2", "--node-rank", str(node), "--rdzv-backend", "c10d",
+               "--rdzv-endpoint", f"127.0.0.1:{port}", "--rdzv-id", "modumorph-test",
+               str(DRIVER), "dump", str(tmp_path), *args]  # fmt: skip
+        agents.append(subprocess.Popen(cmd, env=_env(), stdout=subprocess.PIPE,
+                                       stderr=subprocess.PIPE, text=True))  # fmt: skip
+    try:
+        outs = [a.communicate(timeout=240) for a in agents]
+    finally:
+        for a in agents:
+            a.kill()
+    assert [a.returncode for a in agents] == [0, 0], "\n".join(o[1][-2000:] for o in outs)
+    ranks = [_load(tmp_path / f"rank{r}.pt") for r in range(4)]
+    layouts = sorted(tuple(r["layout"][:4]) for r in ranks)
+    assert layouts == [(0, 4, 0, 2), (1, 4, 1, 2), (2, 4, 0, 2), (3, 4, 1, 2)]
+    assert all(r["layout"][4] == max(1, len(os.sched_getaffinity(0)) // 2) for r in ranks)
+    assert [r["iteration"] for r in ranks] == [2] * 4  # 1024 / (4 ranks x 2 envs x 64 steps)
+    for other in ranks[1:]:
+        for key in ranks[0]["params"]:
+            assert torch.equal(ranks[0]["params"][key], other["params"][key]), key
+        for key in ranks[0]["obs_norm"]:
+            assert torch.equal(ranks[0]["obs_norm"][key], other["obs_norm"][key]), key
+    shards = [r["shard"] for r in ranks]
+    assert all(shards) and sorted(sum(shards, [])) == sorted(
+        p.stem for p in (suite / "xml").glob("*.xml")
+    )  # disjoint (the sorted union has no repeats) and complete
+    rows = (run / "metrics.csv").read_text().splitlines()
+    assert len(rows) == 1 + 2 and rows[-1].split(",")[1] == "1024"
+    assert sum("on 4 ranks (gloo)" in o[0] for o in outs) == 1  # rank 0 alone reports
+
+
 def test_two_ranks_match_one_rank_with_twice_the_batch_on_the_first_update(suite, tmp_path):
     args = [*TINY, "--robots", str(suite), "--out", str(tmp_path / "run"), "total_steps=256",
             "ppo.minibatch_size=128", "ppo.epochs=2", "dist_timeout_s=60"]  # fmt: skip
