@@ -55,7 +55,7 @@ def _install(mode: str, out: str, rank: int) -> None:
                         self.dist.local_world_size,
                         torch.get_num_threads(),
                     ],
-                },  # fmt: skip
+                },
                 f"{out}/rank{rank}.pt",
             )
             return result
