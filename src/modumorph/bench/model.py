@@ -11,8 +11,10 @@ What is timed:
 * ``rollout``: ``policy.act`` (actor + critic + sampling) under ``torch.no_grad`` for 32 envs
   holding 32 distinct robots, with the per-robot cache warm (the steady state of a rollout:
   the same robots step after step), ``rollout-cold`` (cache emptied before every call, so only
-  per-batch deduplication helps) and ``rollout-nocache`` (plain per-sample computation, as the
-  reference does).
+  per-batch deduplication helps), ``rollout-nocache`` (plain per-sample computation, as the
+  reference does) and ``rollout-slots`` (the trainer's fast path, ``policy.rollout_stepper()``,
+  which keeps each env slot's per-robot work between steps; ``benchmarks/bench_inference.py``
+  times it against the memo path with robots changing at episode ends).
 * ``export-bN`` vs ``actor-nocache-bN``: the exported one-robot module against the uncached actor
   forward on the same N observations of that robot.
 * ``update-fp32`` / ``update-bf16``: forward + backward of actor and critic with a PPO-style
@@ -149,10 +151,17 @@ def run(
             with torch.no_grad():
                 pol.act(obs, env_ids, cache=False)
 
+        stepper = pol.rollout_stepper()
+
+        def slots(stepper=stepper):
+            with torch.no_grad():
+                stepper.act(obs, env_ids)
+
         jobs += [
             (name, "rollout", warm),
             (name, "rollout-cold", cold),
             (name, "rollout-nocache", plain),
+            (name, "rollout-slots", slots),
         ]
     log(f"rollout: {len(jobs)} jobs x {rollout_repeats}")
     timer.run(jobs, rollout_repeats, warmup=2)

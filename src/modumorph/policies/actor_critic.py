@@ -25,6 +25,7 @@ from .config import PolicyConfig
 from .controller import TokenController
 from .grouping import RobotGroups
 from .mlp import MLPController
+from .modulation import Modulation, RobotEntries
 
 Obs = dict[str, Tensor]
 _LOG_SQRT_2PI = 0.5 * math.log(2 * math.pi)
@@ -40,6 +41,8 @@ class PolicyInput:
     height_map: Tensor | None
     groups: RobotGroups | None
     dropout_seeds: Tensor | None = None  # (B,) per-sample dropout masks (seeded_dropout)
+    # Per-network (actor, critic) modulation already indexed like ``groups`` (RolloutStepper).
+    modulation: tuple[Modulation, Modulation] | None = None
 
 
 class ActorCritic(nn.Module):
@@ -55,13 +58,11 @@ class ActorCritic(nn.Module):
         self.log_std = nn.Parameter(log_std, requires_grad=cfg.learn_std)
 
     # -- inputs ---------------------------------------------------------------------------------
-    def prepare(
-        self, obs: Obs, robot_ids: Tensor | None = None, cache: bool | None = None
-    ) -> PolicyInput:
-        """Check shapes, convert masks to bool and group the batch by robot.
-
-        ``cache`` overrides ``cfg.per_robot_cache`` (False gives the plain per-sample path).
-        """
+    def check(self, obs: Obs) -> tuple[Tensor, Tensor, Tensor, Tensor | None, Tensor | None]:
+        """Checked, converted parts of ``obs``: proprio (float), limb and action masks (bool),
+        height map (float, when the config has an encoder for it) and context (float, when
+        some per-robot part reads it). The "every sample has a real limb" check is left to
+        the caller (a rollout checks only the samples whose robot changed)."""
         cfg = self.cfg
         for key in ("proprioceptive", "limb_mask", "action_mask"):
             if key not in obs:
@@ -85,8 +86,6 @@ class ActorCritic(nn.Module):
                 f"observation 'action_mask': expected ({b}, {cfg.num_tokens}, "
                 f"{cfg.slots_per_token}), got {tuple(action_mask.shape)}"
             )
-        if not bool(limb_mask.any(1).all()):
-            raise ModumorphError("observation 'limb_mask': every sample needs a real limb")
         height_map = None
         if cfg.height_map is not None:
             if "height_map" not in obs:
@@ -95,42 +94,67 @@ class ActorCritic(nn.Module):
                     "needs obs['height_map'] (B, 1410)"
                 )
             height_map = obs["height_map"].float()
+        context = None
+        if cfg.architecture == "transformer" and cfg.per_robot and cfg.needs_context:
+            if "context" not in obs:
+                raise ModumorphError(f"observation: {cfg.method} needs obs['context']")
+            context = obs["context"].float()
+            if context.shape != (b, cfg.num_tokens, cfg.context_dim):
+                raise ModumorphError(
+                    f"observation 'context': expected ({b}, "
+                    f"{cfg.num_tokens}, {cfg.context_dim}), got "
+                    f"{tuple(context.shape)}"
+                )
+        return proprio.float(), limb_mask, action_mask, height_map, context
+
+    def robot_ids_of(self, robot_ids: Tensor | None, proprio: Tensor) -> Tensor | None:
+        """``robot_ids`` as a (B,) long tensor on the observations' device (None stays None)."""
+        if robot_ids is None:
+            return None
+        b = proprio.shape[0]
+        return torch.as_tensor(robot_ids, device=proprio.device).long().reshape(b)
+
+    def prepare(
+        self, obs: Obs, robot_ids: Tensor | None = None, cache: bool | None = None
+    ) -> PolicyInput:
+        """Check shapes, convert masks to bool and group the batch by robot.
+
+        ``cache`` overrides ``cfg.per_robot_cache`` (False gives the plain per-sample path).
+        """
+        cfg = self.cfg
+        proprio, limb_mask, action_mask, height_map, context = self.check(obs)
+        if not bool(limb_mask.any(1).all()):
+            raise ModumorphError("observation 'limb_mask': every sample needs a real limb")
         groups = None
         if cfg.architecture == "transformer" and cfg.per_robot:
-            context = None
-            if cfg.needs_context:
-                if "context" not in obs:
-                    raise ModumorphError(f"observation: {cfg.method} needs obs['context']")
-                context = obs["context"].float()
-                if context.shape != (b, cfg.num_tokens, cfg.context_dim):
-                    raise ModumorphError(
-                        f"observation 'context': expected ({b}, "
-                        f"{cfg.num_tokens}, {cfg.context_dim}), got "
-                        f"{tuple(context.shape)}"
-                    )
-            if robot_ids is not None:
-                robot_ids = torch.as_tensor(robot_ids, device=proprio.device).long().reshape(b)
+            robot_ids = self.robot_ids_of(robot_ids, proprio)
             use_cache = cfg.per_robot_cache if cache is None else cache
             if robot_ids is None and context is None:
                 raise ModumorphError(f"{cfg.method}: node-wise parameters need robot_ids")
             groups = RobotGroups.build(limb_mask, context, robot_ids, use_cache)
-        return PolicyInput(proprio.float(), limb_mask, action_mask, height_map, groups)
+        return PolicyInput(proprio, limb_mask, action_mask, height_map, groups)
 
-    def _extra(self, inp: PolicyInput) -> dict:
-        if inp.dropout_seeds is None or self.cfg.architecture != "transformer":
+    def _extra(self, inp: PolicyInput, network: int) -> dict:
+        if self.cfg.architecture != "transformer":
             return {}
-        return {"dropout_seeds": inp.dropout_seeds}
+        extra = {}
+        if inp.dropout_seeds is not None:
+            extra["dropout_seeds"] = inp.dropout_seeds
+        if inp.modulation is not None:
+            extra["modulation"] = inp.modulation[network]
+        return extra
 
     # -- network outputs ------------------------------------------------------------------------
     def action_mean(self, inp: PolicyInput, record: list[Tensor] | None = None) -> Tensor:
         """Actor means (B, S, 2), fp32."""
         return self.actor(
-            inp.proprio, inp.limb_mask, inp.groups, inp.height_map, record, **self._extra(inp)
+            inp.proprio, inp.limb_mask, inp.groups, inp.height_map, record, **self._extra(inp, 0)
         ).float()
 
     def value_of(self, inp: PolicyInput) -> Tensor:
         """Mean over real limbs of the critic's per-limb values, (B,)."""
-        v = self.critic(inp.proprio, inp.limb_mask, inp.groups, inp.height_map, **self._extra(inp))[
+        extra = self._extra(inp, 1)
+        v = self.critic(inp.proprio, inp.limb_mask, inp.groups, inp.height_map, **extra)[
             ..., 0
         ].float()
         m = inp.limb_mask.float()
@@ -162,6 +186,12 @@ class ActorCritic(nn.Module):
         :mod:`.seeded_dropout` (train mode with embedding dropout only)."""
         inp = self.prepare(obs, robot_ids, cache)
         inp.dropout_seeds = dropout_seeds
+        return self.act_on(inp, deterministic)
+
+    def act_on(
+        self, inp: PolicyInput, deterministic: bool = False
+    ) -> tuple[Tensor, Tensor, Tensor]:
+        """:meth:`act` on a prepared input (shared by :class:`RolloutStepper`)."""
         mean = self.action_mean(inp)
         if deterministic:
             action = mean
@@ -216,3 +246,187 @@ class ActorCritic(nn.Module):
             if memo is not None:
                 memo.clear()
                 net._params = None
+
+    def rollout_stepper(self) -> RolloutStepper:
+        """A fresh :class:`RolloutStepper` over this policy (one per rollout)."""
+        return RolloutStepper(self)
+
+
+class RolloutStepper:
+    """:meth:`ActorCritic.act` / :meth:`~ActorCritic.value` for the N env slots of a rollout,
+    keeping each slot's per-robot work from step to step.
+
+    Why: a rollout calls the policy T times on the same N envs, and a slot's robot changes
+    only when its episode ends. The per-batch path deduplicates the batch, looks every robot
+    up in the memo and gathers its attention and generated weights again at every step; here
+    they are computed once per slot and kept (N-leading tensors, indexed by the batch row),
+    and only the slots whose robot changed are recomputed, in place.
+
+    Never stale: a slot is recomputed when its robot id, context or limb mask differs from the
+    stored one, and every slot when any parameter or the autocast state changes (the memo's
+    signature) or the batch size changes. Outputs equal the plain per-sample path
+    (``cache=False``) to float tolerance. Gradients must be off (rollouts only).
+    """
+
+    def __init__(self, policy: ActorCritic):
+        self.policy = policy
+        cfg = policy.cfg
+        self.per_robot = cfg.architecture == "transformer" and cfg.per_robot
+        self._signature: object = None
+        self._key: tuple[Tensor | None, Tensor, Tensor | None] | None = None
+        self._groups: RobotGroups | None = None
+        self._mods: tuple[Modulation, Modulation] | None = None
+        self._template: tuple[Modulation, Modulation] | None = None  # structure of _mods
+        self._robots = RobotEntries()
+
+    def prepare(self, obs: Obs, robot_ids: Tensor | None = None) -> PolicyInput:
+        """The checked input, with the slots' stored modulation refreshed where stale."""
+        if torch.is_grad_enabled():
+            raise ModumorphError("RolloutStepper: call it with gradients off (no_grad)")
+        policy = self.policy
+        proprio, limb_mask, action_mask, height_map, context = policy.check(obs)
+        if not self.per_robot:
+            return policy.prepare(obs, robot_ids)
+        ids = policy.robot_ids_of(robot_ids, proprio)
+        if ids is None and context is None:
+            raise ModumorphError(f"{policy.cfg.method}: node-wise parameters need robot_ids")
+        dev = limb_mask.device
+        signature = (policy.actor._signature(dev), policy.critic._signature(dev))
+        if (
+            self._mods is None
+            or signature != self._signature
+            or not self._same_kind(ids, limb_mask)
+        ):
+            self._refresh(None, signature, ids, limb_mask, context)
+        else:
+            rows = self._changed(ids, limb_mask, context)
+            if rows is not None:
+                self._refresh(rows, signature, ids, limb_mask, context)
+        return PolicyInput(
+            proprio, limb_mask, action_mask, height_map, self._groups, modulation=self._mods
+        )
+
+    def act(
+        self,
+        obs: Obs,
+        robot_ids: Tensor | None = None,
+        deterministic: bool = False,
+        dropout_seeds: Tensor | None = None,
+    ) -> tuple[Tensor, Tensor, Tensor]:
+        """Same as :meth:`ActorCritic.act` (same random draws)."""
+        inp = self.prepare(obs, robot_ids)
+        inp.dropout_seeds = dropout_seeds
+        return self.policy.act_on(inp, deterministic)
+
+    def value(
+        self, obs: Obs, robot_ids: Tensor | None = None, dropout_seeds: Tensor | None = None
+    ) -> Tensor:
+        """Same as :meth:`ActorCritic.value`."""
+        inp = self.prepare(obs, robot_ids)
+        inp.dropout_seeds = dropout_seeds
+        return self.policy.value_of(inp)
+
+    def _same_kind(self, ids: Tensor | None, limb_mask: Tensor) -> bool:
+        """Whether the stored key has this batch size and, like this call, ids or none."""
+        assert self._key is not None
+        old_ids, old_mask, _ = self._key
+        return old_mask.shape == limb_mask.shape and (old_ids is None) == (ids is None)
+
+    def _changed(
+        self, ids: Tensor | None, limb_mask: Tensor, context: Tensor | None
+    ) -> Tensor | None:
+        """Rows whose robot id, limb mask or context differs from the stored key; None if
+        none (one ``torch.equal`` per key part in the common case of no change)."""
+        assert self._key is not None
+        old_ids, old_mask, old_context = self._key
+        if (
+            torch.equal(old_mask, limb_mask)
+            and (ids is None or torch.equal(old_ids, ids))
+            and (context is None or torch.equal(old_context, context))
+        ):
+            return None
+        changed = (old_mask != limb_mask).any(1)
+        if ids is not None:
+            changed |= old_ids != ids
+        if context is not None:
+            changed |= (old_context != context).flatten(1).any(1)
+        return torch.nonzero(changed).flatten()
+
+    def _refresh(
+        self,
+        rows: Tensor | None,
+        signature: object,
+        ids: Tensor | None,
+        limb_mask: Tensor,
+        context: Tensor | None,
+    ) -> None:
+        """Refill ``rows`` (None: every slot, from scratch) and store the new key. A robot
+        already computed in this rollout (same id, context and limb mask, same parameters) is
+        copied; the others are computed together in one batch."""
+        if signature != self._signature:
+            self._robots.clear()
+        self._signature = signature
+        dev = limb_mask.device
+        rows_l = list(range(limb_mask.shape[0])) if rows is None else rows.tolist()
+        ids_l = [None] * len(rows_l) if ids is None else ids[rows_l].tolist()
+        ctx_l = [None] * len(rows_l) if context is None else list(context[rows_l])
+        sources = [
+            self._robots.get(i, m, c)
+            for i, m, c in zip(ids_l, limb_mask[rows_l], ctx_l, strict=True)
+        ]
+        miss = [k for k, src in enumerate(sources) if src is None]
+        with torch.inference_mode():  # stored tensors are inference tensors, updated in place
+            if miss:
+                self._compute([rows_l[k] for k in miss], ids, limb_mask, context, miss, sources)
+            assert self._template is not None
+            if rows is None or self._mods is None:
+                flat = [torch.cat(col) for col in zip(*sources, strict=True)]
+                n0 = len(self._template[0].flat())
+                self._mods = (
+                    self._template[0].rebuild(flat[:n0]),
+                    self._template[1].rebuild(flat[n0:]),
+                )
+            else:
+                stored = self._mods[0].flat() + self._mods[1].flat()
+                for j, dst in enumerate(stored):
+                    src = sources[0][j] if len(sources) == 1 else torch.cat([s[j] for s in sources])
+                    dst.index_copy_(0, rows, src)
+            # Clones: the observation tensors may be views of env buffers reused next step.
+            self._key = tuple(None if t is None else t.clone() for t in (ids, limb_mask, context))
+        n = limb_mask.shape[0]
+        self._groups = RobotGroups(
+            torch.arange(n, device=dev), None, self._key[1], self._key[0], identity=True
+        )
+
+    def _compute(
+        self,
+        rows: list[int],
+        ids: Tensor | None,
+        limb_mask: Tensor,
+        context: Tensor | None,
+        at: list[int],
+        sources: list[list[Tensor] | None],
+    ) -> None:
+        """Both networks' modulation of the slots ``rows``, into ``sources[at[j]]`` (one
+        flat list of (1, ...) tensors per slot, actor first) and the robot store."""
+        r = torch.tensor(rows, device=limb_mask.device)
+        sub_mask = limb_mask[r]
+        if not bool(sub_mask.any(1).all()):
+            raise ModumorphError("observation 'limb_mask': every sample needs a real limb")
+        sub_context = None if context is None else context[r]
+        sub_ids = None if ids is None else ids[r]
+        sub = RobotGroups.build(sub_mask, sub_context, sub_ids, cache=False)
+        new = (
+            self.policy.actor.compute_modulation(sub),
+            self.policy.critic.compute_modulation(sub),
+        )
+        self._template = new
+        flat = new[0].flat() + new[1].flat()
+        for j, k in enumerate(at):
+            sources[k] = [t[j : j + 1] for t in flat]
+            self._robots.put(
+                None if sub_ids is None else int(sub_ids[j]),
+                sub_mask[j],
+                None if sub_context is None else sub_context[j],
+                sources[k],
+            )

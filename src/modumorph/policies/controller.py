@@ -94,7 +94,11 @@ class TokenController(nn.Module):
         or moved; ``_version`` is PyTorch's in-place counter."""
         if self._params is None:
             self._params = tuple(self.parameters())
-        params = tuple((p.data_ptr(), p._version) for p in self._params)
+        # Two flat tuples (not one of pairs): this runs at every rollout step.
+        params = (
+            tuple([p.data_ptr() for p in self._params]),
+            tuple([p._version for p in self._params]),
+        )
         dt = (
             torch.get_autocast_dtype(device.type)
             if torch.is_autocast_enabled(device.type)
@@ -124,20 +128,24 @@ class TokenController(nn.Module):
         height_map: Tensor | None = None,
         record: list[Tensor] | None = None,
         dropout_seeds: Tensor | None = None,
+        modulation: Modulation | None = None,
     ) -> Tensor:
         """``proprio`` (B, S, 52), ``limb_mask`` (B, S) bool -> (B, S, out_dim).
 
         ``dropout_seeds`` (B,) makes the embedding-dropout mask a function of the sample
         (see :mod:`.seeded_dropout`); without it dropout draws fresh masks as usual.
+        ``modulation``, when given, is this network's per-robot part already indexed like
+        ``groups`` (a rollout's per-env-slot store, see ``RolloutStepper``): it is used as is.
         """
         cfg = self.cfg
-        mod = None
+        mod = modulation
         if cfg.per_robot:
             if groups is None:
                 raise ModumorphError(
                     f"{cfg.method}: this controller needs robot groups (context and/or robot_ids)"
                 )
-            mod, groups = self.modulation(groups)
+            if mod is None:
+                mod, groups = self.modulation(groups)
         if self.embed is not None:
             x = self.embed(proprio)
         else:

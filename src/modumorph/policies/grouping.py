@@ -125,13 +125,13 @@ def grouped_linear(x: Tensor, weight: Tensor, bias: Tensor, groups: RobotGroups)
 
     ``x`` (B, S, i); ``weight`` (U, S, i, o) in (in, out) layout; ``bias`` (U, S, o).
     """
-    if groups.identity:  # plain per-sample path (reference behaviour)
-        return torch.einsum("bsi,bsio->bso", x, weight) + bias
     b, s, i = x.shape
     o = weight.shape[-1]
+    if groups.identity:  # plain per-sample path (reference behaviour), one fused op
+        return _per_sample(x, weight, bias)
     if b <= groups.num_present:  # one sample per robot: a plain gather is no larger
         w = weight.index_select(0, groups.inverse)
-        return torch.einsum("bsi,bsio->bso", x, w) + bias.index_select(0, groups.inverse)
+        return _per_sample(x, w, bias.index_select(0, groups.inverse))
     plan = groups.plan
     c, k = plan.chunk_size, plan.chunk_robot.numel()
     x_pad = torch.cat([x, x.new_zeros(1, s, i)], dim=0).index_select(0, plan.gather)
@@ -141,3 +141,14 @@ def grouped_linear(x: Tensor, weight: Tensor, bias: Tensor, groups: RobotGroups)
     y = torch.baddbmm(bb, x_chunks, w)
     y = y.view(k, s, c, o).transpose(1, 2).reshape(k * c, s, o)
     return y.index_select(0, plan.position)
+
+
+def _per_sample(x: Tensor, weight: Tensor, bias: Tensor) -> Tensor:
+    """``x`` (B, S, i) through its own ``weight`` (B, S, i, o) and ``bias`` (B, S, o): one
+    ``baddbmm`` over B*S (1 x i) rows (an einsum plus an add cost two ops and a parse)."""
+    b, s, i = x.shape
+    o = weight.shape[-1]
+    y = torch.baddbmm(
+        bias.reshape(b * s, 1, o), x.reshape(b * s, 1, i), weight.reshape(b * s, i, o)
+    )
+    return y.view(b, s, o)

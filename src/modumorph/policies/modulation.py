@@ -281,3 +281,42 @@ class RobotMemo:
                 self.context = torch.cat([self.context, sub.context[a]])
             for k, j in enumerate(append):
                 self.slots[ids[rows[j]]] = n0 + k
+
+
+class RobotEntries:
+    """Per-robot results of one rollout by robot id (``RolloutStepper``): a robot that comes
+    back, in another env slot or a later episode, is copied instead of recomputed.
+
+    An entry is used only when the context and limb mask given equal the stored ones, so a
+    reused id never gives another body's results; the owner empties the store whenever the
+    parameters change. Emptied past ``max_robots`` entries (at paper size an entry is ~0.7 MB
+    for both networks).
+    """
+
+    def __init__(self, max_robots: int = 1024):
+        self.max_robots = max_robots
+        self.entries: dict[int, tuple[Tensor, Tensor | None, list[Tensor]]] = {}
+
+    def clear(self) -> None:
+        self.entries.clear()
+
+    def get(
+        self, robot_id: int | None, mask: Tensor, context: Tensor | None
+    ) -> list[Tensor] | None:
+        entry = None if robot_id is None else self.entries.get(robot_id)
+        if entry is None or not torch.equal(entry[0], mask):
+            return None
+        if (entry[1] is None) != (context is None):
+            return None
+        if context is not None and not torch.equal(entry[1], context):
+            return None
+        return entry[2]
+
+    def put(
+        self, robot_id: int | None, mask: Tensor, context: Tensor | None, tensors: list[Tensor]
+    ) -> None:
+        if robot_id is None:
+            return
+        if len(self.entries) >= self.max_robots:
+            self.entries.clear()
+        self.entries[robot_id] = (mask, context, tensors)

@@ -335,6 +335,8 @@ class Trainer:
         # start-up dominates) and leaves the other cores to the env workers.
         update_threads = torch.get_num_threads()
         torch.set_num_threads(1)
+        # Keeps each env slot's per-robot work (FA attention, HN weights) between steps.
+        stepper = self.policy.rollout_stepper()
         for t in range(T):
             t0 = time.perf_counter()
             step_seeds = None
@@ -342,7 +344,7 @@ class Trainer:
                 step_seeds = torch.randint(0, 2**31 - 1, (N,), generator=self.generator).to(dev)
                 seeds[t] = step_seeds
             with torch.inference_mode():
-                action, log_prob, value = self.policy.act(obs, robot_ids, dropout_seeds=step_seeds)
+                action, log_prob, value = stepper.act(obs, robot_ids, dropout_seeds=step_seeds)
             t1 = time.perf_counter()
             next_obs, reward, terminated, truncated, infos = self.envs.step(action.cpu().numpy())
             t2 = time.perf_counter()
@@ -360,7 +362,7 @@ class Trainer:
             t_inf += t1 - t0 + (time.perf_counter() - t2)
         self.policy.eval()  # bootstrap values without dropout noise
         with torch.inference_mode():
-            last_values = self.policy.value(obs, robot_ids).cpu().numpy()
+            last_values = stepper.value(obs, robot_ids).cpu().numpy()
         torch.set_num_threads(update_threads)
         adv, ret = compute_gae(
             rewards, values.cpu().numpy(), term, trunc, final_values, last_values,
