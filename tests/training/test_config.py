@@ -54,3 +54,27 @@ def test_cpu_preset_uses_bf16_only_where_native():
     assert resolve_train_config("cpu").bf16 == cpu_supports_bf16()
     assert resolve_train_config("cpu", {"bf16": False}).bf16 is False
     assert resolve_train_config("paper").bf16 is False  # fp32 stays the reference
+
+
+def test_bf16_follows_the_learner_device(monkeypatch):
+    """On a GPU the preset asks the GPU, not the host CPU; a GPU without bf16 is refused
+    before training instead of failing inside the first update."""
+    import torch
+
+    from modumorph.training.config import cpu_supports_bf16, learner_supports_bf16
+    from modumorph.training.trainer import check_bf16
+
+    assert learner_supports_bf16("cpu") == cpu_supports_bf16()
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: True)
+    monkeypatch.setattr(torch.cuda, "is_bf16_supported", lambda: False)  # e.g. a V100
+    monkeypatch.setattr(torch.cuda, "get_device_name", lambda device=None: "Tesla V100")
+    assert resolve_train_config("cpu").bf16 is False  # auto: the learner goes to the GPU
+    assert resolve_train_config("cpu", {"device": "cpu"}).bf16 == cpu_supports_bf16()
+    assert resolve_train_config("cpu", {"deterministic": True}).bf16 == cpu_supports_bf16()
+    gpu = torch.device("cuda", 0)
+    with pytest.raises(ConfigError, match="Tesla V100 has no bfloat16; set bf16=false"):
+        check_bf16(resolve_train_config("cpu", {"bf16": True}), gpu)
+    check_bf16(resolve_train_config("cpu", {"bf16": False}), gpu)
+    check_bf16(resolve_train_config("cpu", {"bf16": True}), torch.device("cpu"))
+    monkeypatch.setattr(torch.cuda, "is_bf16_supported", lambda: True)  # e.g. an H100
+    assert resolve_train_config("cpu").bf16 is True

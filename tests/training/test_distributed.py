@@ -116,6 +116,84 @@ def test_rank_seeds_differ_and_are_stable():
     assert len(seeds) == 12 and rank_seed(1409, 1, 2) == rank_seed(1409, 1, 2)
 
 
+def test_each_rank_gets_its_own_gpu_or_a_clear_error(monkeypatch):
+    """The rank -> GPU rule, on a pretend 8-GPU node (the mapping is plain logic)."""
+    from modumorph.errors import ConfigError
+    from modumorph.training.distributed import pick_device
+
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: True)
+    monkeypatch.setattr(torch.cuda, "device_count", lambda: 8)
+    assert pick_device("cuda", 3, world_size=16, local_world_size=8) == torch.device("cuda", 3)
+    assert pick_device("auto", 5, world_size=8, local_world_size=8) == torch.device("cuda", 5)
+    assert pick_device("cuda:2", 0) == torch.device("cuda", 2)  # one process: any GPU
+    assert pick_device("cpu", 3, world_size=4, local_world_size=4) == torch.device("cpu")
+    with pytest.raises(ConfigError, match="would put every rank on one GPU"):
+        pick_device("cuda:1", 0, world_size=4, local_world_size=4)
+    with pytest.raises(ConfigError, match="16 ranks on this node but 8 GPUs"):
+        pick_device("cuda", 9, world_size=16, local_world_size=16)
+    with pytest.raises(ConfigError, match="cuda:9 requested but there are 8 GPUs"):
+        pick_device("cuda:9", 0)
+    with pytest.raises(ConfigError, match="expected auto, cpu, cuda"):
+        pick_device("tpu", 0)
+    # One visible GPU per process (SLURM's per-task binding): every rank takes its cuda:0.
+    monkeypatch.setattr(torch.cuda, "device_count", lambda: 1)
+    assert pick_device("cuda", 3, world_size=4, local_world_size=4) == torch.device("cuda", 0)
+
+
+def test_backend_errors_become_one_line_errors_that_name_the_cause():
+    from modumorph.errors import ModumorphError
+    from modumorph.training.distributed import RankLostError
+
+    ctx = DistContext(rank=1, world_size=2, backend="nccl")
+
+    def refuse():
+        raise dist.DistBackendError(
+            "NCCL error in: ProcessGroupNCCL.cpp:1970, invalid usage (run with NCCL_DEBUG=WARN"
+            " for details), NCCL version 2.21.5\nncclInvalidUsage: This usually reflects "
+            "invalid usage of NCCL library.\nLast error:\nDuplicate GPU detected : rank 1 "
+            "and rank 0 both on CUDA device 1a000"
+        )
+
+    with pytest.raises(ModumorphError, match="one GPU per rank") as info:
+        ctx._run("the parameter broadcast", refuse)
+    assert not isinstance(info.value, RankLostError) and "invalid usage" in str(info.value)
+
+    def drop():
+        raise RuntimeError("[../gloo/transport/tcp/pair.cc:534] Connection closed by peer")
+
+    with pytest.raises(RankLostError, match="lost the group during the KL.*closed by peer"):
+        ctx._run("the KL early-stopping decision", drop)
+    assert ctx.broken  # close() will not wait for the lost peer
+
+    def bug():
+        raise RuntimeError("mat1 and mat2 shapes cannot be multiplied")
+
+    with pytest.raises(RuntimeError, match="shapes cannot be multiplied"):
+        DistContext(world_size=2)._run("x", bug)  # not a lost rank: the real error
+
+
+def test_a_collective_that_never_completes_times_out_or_yields_to_a_signal():
+    class Never:
+        def is_completed(self):
+            return False
+
+    from modumorph.training.distributed import RankLostError
+
+    ctx = DistContext(rank=0, world_size=2, timeout_s=0.3)
+    start = time.monotonic()
+    with pytest.raises(RankLostError, match="no answer within dist_timeout_s=0.3 s"):
+        ctx._wait("the advantage statistics", Never())
+    assert 0.3 <= time.monotonic() - start < 2
+    stop = {"now": False}
+    ctx = DistContext(rank=0, world_size=2, timeout_s=60, signal_grace_s=0.2,
+                      interrupted=lambda: stop["now"])  # fmt: skip
+    stop["now"] = True
+    start = time.monotonic()
+    with pytest.raises(RankLostError, match="asked to stop and still waiting after 0.2 s"):
+        ctx._wait("the episode statistics gather", Never())
+    assert time.monotonic() - start < 2
+
+
 # -- launched runs ----------------------------------------------------------------------------
 
 
@@ -247,6 +325,38 @@ def test_a_stalled_rank_times_out_instead_of_hanging(suite, tmp_path):
         for p in procs:
             p.kill()
             p.communicate()
+
+
+def test_a_signal_while_waiting_on_a_stalled_rank_saves_within_the_grace_period(suite, tmp_path):
+    """torchrun's SIGTERM after a peer died (or a pre-emption) reaches a rank that waits in a
+    collective: it gives up after the grace period and saves, long before the timeout."""
+    import signal
+
+    run = tmp_path / "run"
+    args = [*TINY, "--robots", str(suite), "--out", str(run), "total_steps=100000",
+            "checkpoint_every=1000", "dist_timeout_s=600"]  # fmt: skip
+    procs = _by_hand("stall:2", tmp_path, args)
+    try:
+        deadline = time.monotonic() + 90
+        while (
+            not (run / "metrics.csv").is_file()
+            or len((run / "metrics.csv").read_text().splitlines()) < 3
+        ):
+            assert time.monotonic() < deadline and procs[0].poll() is None
+            time.sleep(0.2)
+        time.sleep(1.0)  # rank 0 is now waiting for rank 1, which never comes
+        procs[0].send_signal(signal.SIGTERM)
+        start = time.monotonic()
+        _, err0 = procs[0].communicate(timeout=60)
+        assert time.monotonic() - start < 30  # grace 10 s, not dist_timeout_s=600
+    finally:
+        for p in procs:
+            p.kill()
+            p.communicate()
+    assert procs[0].returncode == 2, err0[-2000:]
+    assert "asked to stop and still waiting" in err0 and "Traceback" not in err0
+    assert "the state after iteration 2 is saved" in err0
+    assert torch.load(run / "checkpoint.pt", weights_only=True)["iteration"] == 2
 
 
 def test_a_one_rank_checkpoint_resumes_on_two_ranks(suite, tmp_path, monkeypatch):

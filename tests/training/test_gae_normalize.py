@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+import torch
 
 from modumorph.training.gae import compute_gae
 from modumorph.training.normalize import ObsNormalizer, RewardScaler
@@ -62,3 +63,22 @@ def test_reward_scaler_divides_by_return_std_and_resets_on_done():
     a = scaler(np.array([2.0, 3.0]), np.array([False, False]))
     b = other(np.array([2.0, 3.0]), np.array([False, False]))
     np.testing.assert_array_equal(a, b)
+
+
+def test_host_copy_is_a_deep_copy_on_the_cpu_and_checkpoints_round_trip(tmp_path):
+    """The failure snapshot must not share storage with the live state (it is taken after
+    every update and saved only if a later one fails)."""
+    from modumorph.training.checkpoint import host_copy, load_checkpoint, save_checkpoint
+
+    live = {"w": torch.ones(3), "stats": {"mean": np.zeros(2)}, "hist": [torch.arange(2)],
+            "pair": (1, "a"), "step": 5}  # fmt: skip
+    snap = host_copy(live)
+    live["w"].add_(1)
+    live["stats"]["mean"][:] = 7
+    live["hist"][0].add_(1)
+    assert torch.equal(snap["w"], torch.ones(3)) and snap["w"].device.type == "cpu"
+    assert snap["stats"]["mean"].tolist() == [0, 0] and snap["hist"][0].tolist() == [0, 1]
+    assert snap["pair"] == (1, "a") and snap["step"] == 5
+    save_checkpoint(snap, tmp_path / "c.pt")
+    back = load_checkpoint(tmp_path / "c.pt")
+    assert torch.equal(back["w"], snap["w"]) and back["stats"]["mean"].tolist() == [0, 0]

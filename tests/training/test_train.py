@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 from pathlib import Path
 
@@ -180,3 +181,44 @@ def test_resume_after_a_kill_logs_each_iteration_once(tiny_suite, tmp_path, monk
     assert [int(r.split(",")[0]) for r in rows] == [1, 2, 3, 4]
     records = [json.loads(x) for x in (out / "metrics.jsonl").read_text().splitlines()]
     assert [r["iteration"] for r in records] == [1, 2, 3, 4]
+
+
+def test_resume_takes_only_the_overrides_that_do_not_change_the_run(
+    tiny_suite, tmp_path, monkeypatch, capsys
+):
+    """Where and how fast a run goes may change on resume (a GPU run continued on a CPU
+    machine, more workers); what it trains may not."""
+    cfg = _cfg(tiny_suite, checkpoint_every=1)
+    out = tmp_path / "run"
+    real_iteration = Trainer._iteration
+
+    def killed_in_second(self, obs, robot_ids, total):
+        if self.iteration == 1:
+            raise SystemExit("killed")
+        return real_iteration(self, obs, robot_ids, total)
+
+    monkeypatch.setattr(Trainer, "_iteration", killed_in_second)
+    with pytest.raises(SystemExit):
+        Trainer(cfg, open_suite(tiny_suite), RunDir.create(out, cfg), False).train()
+    monkeypatch.setattr(Trainer, "_iteration", real_iteration)
+    resume = ["train", "--resume", str(out), "--no-progress", "--no-eval"]
+    for extra, named in ((["ppo.lr=1.0"], "ppo"), (["--task", "incline"], "task")):
+        assert main([*resume, *extra]) == 2
+        err = capsys.readouterr().err
+        assert f"(got {named})" in err and "device=..." in err and "Traceback" not in err
+    assert main([*resume, "dist_timeout_s=-1"]) == 2
+    assert "dist_timeout_s: expected seconds > 0" in capsys.readouterr().err
+    seen = []
+    real_init = Trainer.__init__
+
+    def spy(self, cfg, *args, **kwargs):
+        seen.append(cfg)
+        real_init(self, cfg, *args, **kwargs)
+
+    monkeypatch.setattr(Trainer, "__init__", spy)
+    assert main([*resume, "device=cpu", "dist_timeout_s=99", "torch_threads=1"]) == 0
+    assert (seen[0].device, seen[0].dist_timeout_s, seen[0].torch_threads) == ("cpu", 99, 1)
+    assert dataclasses.replace(seen[0], device=cfg.device, dist_timeout_s=cfg.dist_timeout_s,
+                               torch_threads=cfg.torch_threads) == cfg  # fmt: skip
+    rows = (out / "metrics.csv").read_text().splitlines()[1:]
+    assert [int(r.split(",")[0]) for r in rows] == list(range(1, cfg.iterations + 1))

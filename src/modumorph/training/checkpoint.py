@@ -9,6 +9,7 @@ so an untrusted file cannot run code; everything stored is tensors and plain con
 
 from __future__ import annotations
 
+import copy
 import os
 from pathlib import Path
 from typing import Any
@@ -21,7 +22,23 @@ from modumorph.errors import ModumorphError
 FORMAT_VERSION = 1
 
 
+def host_copy(obj: Any) -> Any:
+    """A deep copy with every tensor copied to the CPU (``copy.deepcopy`` would keep a GPU
+    tensor on its GPU)."""
+    if isinstance(obj, torch.Tensor):
+        return obj.detach().to("cpu", copy=True)
+    if isinstance(obj, np.ndarray):
+        return obj.copy()
+    if isinstance(obj, dict):
+        return {k: host_copy(v) for k, v in obj.items()}
+    if isinstance(obj, list | tuple):
+        return type(obj)(host_copy(v) for v in obj)
+    return copy.deepcopy(obj)
+
+
 def _to_storable(obj: Any) -> Any:
+    if isinstance(obj, torch.Tensor):
+        return obj.detach().cpu()  # a checkpoint loads anywhere, with or without a GPU
     if isinstance(obj, np.ndarray):
         return {"__ndarray__": torch.from_numpy(np.ascontiguousarray(obj))}
     if isinstance(obj, dict):

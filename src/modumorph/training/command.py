@@ -3,15 +3,16 @@
 from __future__ import annotations
 
 import os
+import sys
 from pathlib import Path
 
 import numpy as np
 
-from modumorph.config import load_yaml, parse_overrides
+from modumorph.config import load_yaml, parse_overrides, to_dict
 from modumorph.errors import ModumorphError
 from modumorph.robots.morphology import load_morphology
 from modumorph.robots.suites import Suite, resolve_suite
-from modumorph.training.config import TrainConfig, resolve_train_config
+from modumorph.training.config import TrainConfig, config_from_saved, merge, resolve_train_config
 from modumorph.training.run_dir import RunDir
 
 # Single-robot budgets of the paper: SR-fair = the per-robot share of the multi-robot budget
@@ -54,13 +55,31 @@ def training_suite(spec: str, num_tokens: int) -> Suite:
     return suite
 
 
+# What may change when a run is resumed: where and how fast it runs, never what it trains.
+RESUME_OVERRIDES = ("device", "workers", "torch_threads", "dist_timeout_s")
+
+
+def _resumed_config(args) -> TrainConfig:
+    """The saved config of ``--resume``, with the overrides that do not change the run."""
+    layer = parse_overrides(args.overrides)
+    changed = sorted(set(layer) - set(RESUME_OVERRIDES)) + sorted(_flag_layer(args))
+    if args.config or changed:
+        allowed = ", ".join(f"{key}=..." for key in RESUME_OVERRIDES)
+        got = f" (got {', '.join(changed)})" if changed else " (got --config)"
+        raise ModumorphError(
+            f"--resume continues a run with its saved config; only {allowed} may be given{got}"
+        )
+    _, cfg = RunDir.open(args.resume, with_logger=False)
+    if layer:
+        cfg = config_from_saved(merge(to_dict(cfg), layer))
+    return cfg
+
+
 def run_train(args) -> int:
     """The command. Under ``torchrun`` every rank runs it; rank 0 alone writes and prints."""
     main_rank = int(os.environ.get("RANK", "0")) == 0
     if args.resume:
-        if args.overrides or args.config:
-            raise ModumorphError("--resume continues a run with its saved config; no overrides")
-        _, cfg = RunDir.open(args.resume, with_logger=False)
+        cfg = _resumed_config(args)
     else:
         layers = []
         if args.config:
@@ -83,7 +102,7 @@ def run_train(args) -> int:
     suite = training_suite(cfg.robots, cfg.num_tokens)
     if args.single_robot and len(suite) != 1:
         raise ModumorphError(f"--single-robot needs one robot, the suite has {len(suite)}")
-    from modumorph.training.distributed import init_distributed
+    from modumorph.training.distributed import RankLostError, init_distributed
     from modumorph.training.trainer import check_layout, learner_device, train
 
     dist = init_distributed(learner_device(cfg), cfg.dist_timeout_s)
@@ -97,6 +116,14 @@ def run_train(args) -> int:
                   f"({max(1, cfg.total_steps // batch)} iterations of {batch})")  # fmt: skip
         result = train(cfg, run, suite, resume=bool(args.resume),
                        progress=not args.no_progress, dist=dist)  # fmt: skip
+    except RankLostError as exc:
+        if not dist.broken:
+            raise
+        # The state is saved and the workers are closed; the backend's threads still wait
+        # on the lost peer and would hold the process at exit, so leave without them.
+        print(f"modumorph: error: {exc}", file=sys.stderr, flush=True)
+        sys.stdout.flush()
+        os._exit(2)
     finally:
         dist.close()
     if result.interrupted:

@@ -168,6 +168,17 @@ def cpu_supports_bf16() -> bool:
     return "avx512_bf16" in flags or "amx_bf16" in flags
 
 
+def learner_supports_bf16(device: str = "auto") -> bool:
+    """Native bfloat16 on the device the update will run on: the GPU's own answer when the
+    learner goes to CUDA (``device`` cuda[:N], or auto with a GPU), else the CPU's flags."""
+    import torch
+
+    on_gpu = device.startswith("cuda") or (device == "auto" and torch.cuda.is_available())
+    if on_gpu:
+        return torch.cuda.is_available() and torch.cuda.is_bf16_supported()
+    return cpu_supports_bf16()
+
+
 def merge(base: dict, extra: dict) -> dict:
     """Deep merge of nested dicts (extra wins)."""
     out = dict(base)
@@ -191,7 +202,9 @@ def resolve_train_config(preset: str = "paper", *layers: dict) -> TrainConfig:
         if key not in names:
             raise unknown_key_error(key, names)
     if preset == "cpu" and "bf16" not in {k for layer in layers for k in layer}:
-        raw["bf16"] = cpu_supports_bf16()  # the CPU preset uses bf16 where it is native
+        # The CPU preset uses bf16 where the learner's device has it natively.
+        device = "cpu" if raw.get("deterministic") else str(raw.get("device", "auto"))
+        raw["bf16"] = learner_supports_bf16(device)  # deterministic runs learn on the CPU
     policy_overrides = dict(raw.pop("policy", {}) or {})
     ppo_raw = dict(raw.pop("ppo", {}) or {})
     top = from_dict(TrainConfig, raw)

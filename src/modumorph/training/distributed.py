@@ -14,13 +14,23 @@ setting the same variables) provides: ``RANK``, ``WORLD_SIZE``, ``LOCAL_RANK``,
 on CPUs. Every collective has a timeout, and a failing collective (a rank that died, a
 network that broke) is turned into :class:`RankLostError`, a one-line error, instead of a
 hang or a traceback from inside the backend.
+
+Collectives are started asynchronously and waited for from Python, not inside the backend,
+for three reasons: the deadline (``dist_timeout_s``) is the same on gloo and NCCL; a signal
+(torchrun's SIGTERM when another rank died, SLURM's pre-emption) is handled while waiting,
+so a rank stuck on a dead peer saves its state within ``signal_grace_s`` instead of being
+killed with it; and a stuck NCCL kernel never blocks the Python thread, so the host-side
+snapshot can still be written.
 """
 
 from __future__ import annotations
 
 import datetime
 import os
-from dataclasses import dataclass
+import pickle
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
@@ -28,6 +38,10 @@ import torch
 import torch.distributed as dist
 
 from modumorph.errors import ConfigError, ModumorphError
+
+# The process group's own timeout is a backstop behind ours: NCCL's watchdog tears the
+# process down when it fires, so it must come after our deadline and the snapshot save.
+_BACKSTOP_S = 300.0
 
 __all__ = ["DistContext", "RankLostError", "init_distributed", "rank_seed"]
 
@@ -47,7 +61,8 @@ class DistContext:
     """Where this process stands in the group, and the collectives the trainer uses.
 
     A single-process run has ``world_size == 1`` and every method is the identity, so the
-    trainer has one code path.
+    trainer has one code path. ``interrupted`` (set by the trainer) says whether a stop
+    signal has arrived; a collective still waiting ``signal_grace_s`` after that gives up.
     """
 
     rank: int = 0
@@ -56,6 +71,10 @@ class DistContext:
     local_world_size: int = 1
     device: torch.device = torch.device("cpu")
     backend: str | None = None
+    timeout_s: float = 1800.0
+    signal_grace_s: float = 10.0
+    interrupted: Callable[[], bool] | None = field(default=None, repr=False)
+    broken: bool = False  # a collective failed: the group cannot be torn down politely
 
     @property
     def is_main(self) -> bool:
@@ -65,25 +84,57 @@ class DistContext:
     def enabled(self) -> bool:
         return self.world_size > 1
 
-    # -- collectives ----------------------------------------------------------------------------
+    # -- running and waiting ----------------------------------------------------------------
     def _run(self, what: str, fn, *args, **kwargs):
         try:
             return fn(*args, **kwargs)
         except RuntimeError as exc:
             if not _is_comm_failure(exc):
                 raise  # a real bug or an out-of-memory error, not a lost rank
-            first = (str(exc).strip().splitlines() or [type(exc).__name__])[0][:160]
-            raise RankLostError(
-                f"distributed: rank {self.rank} of {self.world_size} lost the group during "
-                f"{what} (another rank died or cannot be reached: {first})"
-            ) from None
+            detail = _error_detail(exc)
+            if _is_setup_error(detail):
+                raise ModumorphError(
+                    f"distributed: the {self.backend} backend refused {what} on rank "
+                    f"{self.rank} ({detail}); one GPU per rank is needed"
+                ) from None
+            raise self._lost(what, detail) from None
 
+    def _lost(self, what: str, reason: str) -> RankLostError:
+        self.broken = True
+        return RankLostError(
+            f"distributed: rank {self.rank} of {self.world_size} lost the group during "
+            f"{what} (another rank died or cannot be reached: {reason})"
+        )
+
+    def _collective(self, what: str, fn, *args, **kwargs) -> None:
+        """Start ``fn`` asynchronously and wait for it (see the module docstring)."""
+        self._wait(what, self._run(what, fn, *args, async_op=True, **kwargs))
+
+    def _wait(self, what: str, work) -> None:
+        start = time.monotonic()
+        noticed: float | None = None  # when a stop signal was first seen in this wait
+        pause = 0.0
+        while not self._run(what, work.is_completed):
+            now = time.monotonic()
+            if now - start > self.timeout_s:
+                raise self._lost(what, f"no answer within dist_timeout_s={self.timeout_s:g} s")
+            if self.interrupted is not None and self.interrupted():
+                noticed = now if noticed is None else noticed
+                if now - noticed > self.signal_grace_s:
+                    raise self._lost(
+                        what, f"asked to stop and still waiting after {self.signal_grace_s:g} s"
+                    )
+            time.sleep(pause)
+            pause = min(2 * pause + 2e-5, 1e-3)
+        self._run(what, work.wait)
+
+    # -- collectives ----------------------------------------------------------------------------
     def mean(self, tensor: torch.Tensor, what: str = "all_reduce") -> torch.Tensor:
         """The mean of ``tensor`` over ranks (a new tensor on the tensor's device)."""
         if not self.enabled:
             return tensor
         out = tensor.detach().to(self.device, torch.float32, copy=True)
-        self._run(what, dist.all_reduce, out, op=dist.ReduceOp.SUM)
+        self._collective(what, dist.all_reduce, out, op=dist.ReduceOp.SUM)
         return (out / self.world_size).to(tensor.device)
 
     def sum_array(self, values: np.ndarray, what: str) -> np.ndarray:
@@ -91,7 +142,7 @@ class DistContext:
         if not self.enabled:
             return np.asarray(values, dtype=np.float64)
         t = torch.as_tensor(np.asarray(values, dtype=np.float64), device=self.device)
-        self._run(what, dist.all_reduce, t, op=dist.ReduceOp.SUM)
+        self._collective(what, dist.all_reduce, t, op=dist.ReduceOp.SUM)
         return t.cpu().numpy()
 
     def average_gradients(self, params: list[torch.nn.Parameter]) -> None:
@@ -104,7 +155,7 @@ class DistContext:
             return
         grads = [p.grad if p.grad is not None else torch.zeros_like(p) for p in params]
         flat = torch.cat([g.reshape(-1) for g in grads])
-        self._run("the gradient all-reduce", dist.all_reduce, flat, op=dist.ReduceOp.SUM)
+        self._collective("the gradient all-reduce", dist.all_reduce, flat, op=dist.ReduceOp.SUM)
         flat /= self.world_size
         offset = 0
         for p in params:
@@ -113,35 +164,84 @@ class DistContext:
             offset += n
 
     def gather(self, obj: Any, what: str) -> list[Any]:
-        """Every rank's ``obj`` (small picklable data), in rank order, on every rank."""
+        """Every rank's ``obj`` (small picklable data from our own ranks), in rank order."""
         if not self.enabled:
             return [obj]
-        out: list[Any] = [None] * self.world_size
-        self._run(what, dist.all_gather_object, out, obj)
-        return out
+        data = self._bytes(pickle.dumps(obj))
+        size = torch.tensor([data.numel()], dtype=torch.int64, device=self.device)
+        sizes = [torch.zeros_like(size) for _ in range(self.world_size)]
+        self._collective(what, dist.all_gather, sizes, size)
+        lengths = [int(n) for n in torch.cat(sizes).cpu()]
+        padded = torch.zeros(max(lengths), dtype=torch.uint8, device=self.device)
+        padded[: data.numel()] = data
+        parts = [torch.empty_like(padded) for _ in range(self.world_size)]
+        self._collective(what, dist.all_gather, parts, padded)
+        return [_unpickle(part[:n]) for part, n in zip(parts, lengths, strict=True)]
 
     def broadcast(self, obj: Any, what: str) -> Any:
         """Rank 0's ``obj`` on every rank."""
         if not self.enabled:
             return obj
-        box = [obj if self.is_main else None]
-        self._run(what, dist.broadcast_object_list, box, src=0)
-        return box[0]
+        data = self._bytes(pickle.dumps(obj) if self.is_main else b"")
+        size = torch.tensor([data.numel()], dtype=torch.int64, device=self.device)
+        self._collective(what, dist.broadcast, size, src=0)
+        if not self.is_main:
+            data = torch.empty(int(size.cpu()), dtype=torch.uint8, device=self.device)
+        self._collective(what, dist.broadcast, data, src=0)
+        return obj if self.is_main else _unpickle(data)
 
     def broadcast_module(self, module: torch.nn.Module) -> None:
         """Make every rank's parameters and buffers rank 0's (start of a run, after resume)."""
         if not self.enabled:
             return
+        what = "the parameter broadcast"
         with torch.no_grad():
-            for t in list(module.parameters()) + list(module.buffers()):
-                self._run("the parameter broadcast", dist.broadcast, t.data, src=0)
+            tensors = list(module.parameters()) + list(module.buffers())
+            works = [self._run(what, dist.broadcast, t.data, src=0, async_op=True)
+                     for t in tensors]  # fmt: skip
+            for work in works:
+                self._wait(what, work)
+
+    def _bytes(self, payload: bytes) -> torch.Tensor:
+        return torch.frombuffer(bytearray(payload) or bytearray(1), dtype=torch.uint8)[
+            : len(payload)
+        ].to(self.device)
 
     def close(self) -> None:
-        if self.enabled and dist.is_initialized():
-            try:
-                dist.destroy_process_group()
-            except (RuntimeError, dist.DistError):
-                pass  # the group is already broken; the process exits anyway
+        """Leave the group. After a failed collective the backend may still be waiting on
+        the lost peer in its own threads; nothing can release those, so the process must
+        end with ``os._exit`` (``modumorph train`` does, after saving and reporting)."""
+        if not (self.enabled and dist.is_initialized()) or self.broken:
+            return
+        try:
+            dist.destroy_process_group()
+        except (RuntimeError, dist.DistError):
+            pass  # the group is already broken; the process exits anyway
+
+
+def _unpickle(data: torch.Tensor) -> Any:
+    return pickle.loads(data.cpu().numpy().tobytes())
+
+
+def _error_detail(exc: BaseException) -> str:
+    """The backend's first line and, for NCCL, its "Last error" line (where the cause is)."""
+    lines = [line.strip() for line in str(exc).strip().splitlines() if line.strip()]
+    if not lines:
+        return type(exc).__name__
+    detail = lines[0][:200]
+    last = [line for line in lines[1:] if line.lower().startswith("last error")]
+    if last:
+        detail += f" / {last[0][:200]}"
+    return detail
+
+
+_SETUP_WORDS = ("invalid usage", "duplicate gpu", "invalid argument", "unhandled cuda error")
+
+
+def _is_setup_error(detail: str) -> bool:
+    """NCCL's words for a layout it refuses (two ranks on one GPU, ...), not a lost peer."""
+    text = detail.lower()
+    return any(word in text for word in _SETUP_WORDS)
 
 
 _COMM_WORDS = ("gloo", "nccl", "connection", "timed out", "timeout", "socket", "peer", "closed")
@@ -156,18 +256,43 @@ def _is_comm_failure(exc: RuntimeError) -> bool:
     return any(word in text for word in _COMM_WORDS)
 
 
-def pick_device(requested: str, local_rank: int) -> torch.device:
-    """``auto``: this rank's GPU when CUDA is present, else the CPU."""
+def pick_device(
+    requested: str, local_rank: int, world_size: int = 1, local_world_size: int = 1
+) -> torch.device:
+    """``auto``: this rank's GPU (``cuda:LOCAL_RANK``) when CUDA is present, else the CPU.
+
+    Several ranks must not share a GPU (NCCL refuses it), so with several ranks the GPU is
+    always the local rank's, and a node with more ranks than GPUs is an error. One visible
+    GPU per process (SLURM's per-task binding) is the exception: every rank takes cuda:0.
+    """
     if requested == "auto":
         requested = "cuda" if torch.cuda.is_available() else "cpu"
     if requested == "cpu":
         return torch.device("cpu")
-    if requested.startswith("cuda"):
-        if not torch.cuda.is_available():
-            raise ConfigError(f"device: '{requested}' requested but CUDA is not available")
-        index = local_rank if requested == "cuda" else torch.device(requested).index
-        return torch.device("cuda", index % torch.cuda.device_count())
-    raise ConfigError(f"device: expected auto, cpu, cuda or cuda:N, got {requested!r}")
+    if not requested.startswith("cuda"):
+        raise ConfigError(f"device: expected auto, cpu, cuda or cuda:N, got {requested!r}")
+    if not torch.cuda.is_available():
+        raise ConfigError(f"device: '{requested}' requested but CUDA is not available")
+    count = torch.cuda.device_count()
+    if requested != "cuda":
+        try:
+            index = torch.device(requested).index
+        except RuntimeError:
+            raise ConfigError(f"device: expected cuda or cuda:N, got {requested!r}") from None
+        if world_size > 1:
+            raise ConfigError(
+                f"device: {requested} would put every rank on one GPU; in a distributed run "
+                "use device=cuda (or auto), each rank takes cuda:LOCAL_RANK"
+            )
+        if index is None or not 0 <= index < count:
+            raise ConfigError(f"device: {requested} requested but there are {count} GPUs")
+        return torch.device("cuda", index)
+    if count > 1 and local_world_size > count:
+        raise ConfigError(
+            f"device: {local_world_size} ranks on this node but {count} GPUs; start at most "
+            f"one rank per GPU (--nproc-per-node {count}) or train on CPUs with device=cpu"
+        )
+    return torch.device("cuda", local_rank % count)
 
 
 def _env_int(name: str, default: int) -> int:
@@ -191,11 +316,13 @@ def init_distributed(device: str = "auto", timeout_s: float = 1800.0) -> DistCon
     """
     world = _env_int("WORLD_SIZE", 1)
     rank = _env_int("RANK", 0)
-    local_rank = _env_int("LOCAL_RANK", 0)
+    local_rank = _env_int("LOCAL_RANK", _env_int("SLURM_LOCALID", 0))
     local_world = _env_int("LOCAL_WORLD_SIZE", _env_int("SLURM_NTASKS_PER_NODE", world))
-    dev = pick_device(device, local_rank)
+    dev = pick_device(device, local_rank, world, local_world)
+    if dev.type == "cuda":
+        torch.cuda.set_device(dev)  # pinned memory and NCCL use the current device
     if world <= 1:
-        return DistContext(device=dev)
+        return DistContext(device=dev, timeout_s=timeout_s)
     if not 0 <= rank < world:
         raise ConfigError(f"environment variable RANK={rank}: expected 0 <= RANK < {world}")
     if "MASTER_ADDR" not in os.environ or "MASTER_PORT" not in os.environ:
@@ -204,18 +331,13 @@ def init_distributed(device: str = "auto", timeout_s: float = 1800.0) -> DistCon
             "(launch with torchrun, or set them as SLURM scripts do)"
         )
     backend = "nccl" if dev.type == "cuda" else "gloo"
-    if dev.type == "cuda":
-        torch.cuda.set_device(dev)
-        # Collectives block until done or timed out and then raise here, inside
-        # ``_run``, instead of failing later at some unrelated synchronisation point.
-        os.environ.setdefault("TORCH_NCCL_BLOCKING_WAIT", "1")
-    ctx = DistContext(rank, world, local_rank, local_world, dev, backend)
+    ctx = DistContext(rank, world, local_rank, local_world, dev, backend, timeout_s)
     ctx._run(
         "the rendezvous",
         dist.init_process_group,
         backend=backend,
         rank=rank,
         world_size=world,
-        timeout=datetime.timedelta(seconds=timeout_s),
+        timeout=datetime.timedelta(seconds=timeout_s + _BACKSTOP_S),
     )
     return ctx
