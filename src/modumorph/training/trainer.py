@@ -23,7 +23,6 @@ from the seed, the rank and the iteration).
 
 from __future__ import annotations
 
-import copy
 import dataclasses
 import os
 import signal
@@ -42,6 +41,7 @@ from modumorph.errors import ConfigError, ModumorphError
 from modumorph.policies.actor_critic import ActorCritic
 from modumorph.robots.morphology import load_morphology
 from modumorph.robots.suites import Suite
+from modumorph.training.checkpoint import host_copy
 from modumorph.training.config import PPOConfig, TrainConfig
 from modumorph.training.distributed import DistContext, RankLostError, pick_device, rank_seed
 from modumorph.training.gae import compute_gae
@@ -107,7 +107,18 @@ def learner_device(cfg: TrainConfig) -> str:
 
 def single_process(cfg: TrainConfig) -> DistContext:
     """The context of a run without a process group, on the learner device of ``cfg``."""
-    return DistContext(device=pick_device(learner_device(cfg), 0))
+    device = pick_device(learner_device(cfg), 0)
+    if device.type == "cuda":
+        torch.cuda.set_device(device)  # pinned buffers and caches go with the learner's GPU
+    return DistContext(device=device, timeout_s=cfg.dist_timeout_s)
+
+
+def check_bf16(cfg: TrainConfig, device: torch.device) -> None:
+    """bf16 autocast on a GPU without bfloat16 would fail inside the first update."""
+    if cfg.bf16 and device.type == "cuda" and not torch.cuda.is_bf16_supported():
+        raise ConfigError(
+            f"bf16: {torch.cuda.get_device_name(device)} has no bfloat16; set bf16=false"
+        )
 
 
 def check_layout(cfg: TrainConfig, world_size: int) -> PPOConfig:
@@ -145,6 +156,7 @@ class Trainer:
         self.dist = dist if dist is not None else single_process(cfg)
         self.cfg, self.suite, self.run, self.progress = cfg, suite, run, progress
         self.device = self.dist.device
+        check_bf16(cfg, self.device)
         self.ppo = ppo = check_layout(cfg, self.dist.world_size)
         self.global_batch_size = ppo.batch_size * self.dist.world_size
         if cfg.torch_threads > 0:
@@ -433,6 +445,8 @@ class Trainer:
         snapshot = self._snapshot()
         obs = robot_ids = None
         self._stop = _Stop(cooperative=self.dist.enabled)
+        # A collective still waiting some seconds after a stop signal gives up (a lost peer).
+        self.dist.interrupted = lambda: self._stop.requested
         try:
             with self._stop:
                 while self.iteration < total:
@@ -475,9 +489,11 @@ class Trainer:
         return TrainResult(self.iteration, self.env_steps, interrupted, curve)
 
     def _snapshot(self) -> dict:
+        """A host copy of the state: saving it after a failure touches no device, so it
+        works even when the GPU itself failed or a collective kernel is stuck on it."""
         if self.run is None:
             return {"iteration": self.iteration, "env_steps": self.env_steps}
-        return copy.deepcopy(self.state_dict())
+        return host_copy(self.state_dict())
 
     def _save_snapshot(self, snapshot: dict) -> Path | None:
         self.iteration, self.env_steps = snapshot["iteration"], snapshot["env_steps"]
