@@ -2,11 +2,14 @@
 
 from __future__ import annotations
 
+import random
+
 import pytest
 import torch
 
 from modumorph.errors import ModumorphError
 from modumorph.policies import make_policy
+from modumorph.policies.grouping import TokenLayout
 
 ATOL = 1e-5
 NODE_WISE = {"node_wise_embed": True, "node_wise_decoder": True, "num_robots": 8}
@@ -211,6 +214,11 @@ def test_checks_inputs_and_gradient_mode(robots, obs_of):
         missing = {k: v for k, v in obs_of(ids).items() if k != "context"}
         with pytest.raises(ModumorphError, match="context"):
             stepper.act(missing, ids)
+    plain = _policy("metamorph-star").rollout_stepper()  # nothing per robot, masks still
+    with torch.no_grad():
+        plain.act(obs_of(ids), ids)
+        with pytest.raises(ModumorphError, match="real limb"):
+            plain.act(bad, ids)
     node_wise = _policy("metamorph-star", **NODE_WISE).rollout_stepper()
     with torch.no_grad(), pytest.raises(ModumorphError, match="robot_ids"):
         node_wise.act(obs_of(ids), None)
@@ -243,3 +251,35 @@ def test_on_cuda_equals_plain_path(robots, obs_of, perturb):
             want = policy.act(obs, ids, deterministic=True, cache=False)
             assert all(x.device.type == "cuda" for x in got)
             _same(got, want, atol=1e-4)
+
+
+def test_token_layout_stays_dense_and_moves_few_rows():
+    """Replaying the layout's moves and writes on a fake store gives every real token its row."""
+    rng = random.Random(0)
+    s, n = 12, 16
+    for _ in range(300):
+        real = [sorted(rng.sample(range(s), rng.randint(1, s))) for _ in range(n)]
+        layout = TokenLayout(s)
+        layout.reset(real)
+        store = layout.owner + [None] * (s * n - len(layout.owner))  # row -> its token's data
+        for _ in range(5):
+            changed = {
+                b: sorted(rng.sample(range(s), rng.randint(1, s)))
+                for b in rng.sample(range(n), rng.randint(1, 4))
+            }
+            src, dst, written = layout.replace(changed)
+            assert not set(src) & set(dst) and not set(src) & set(written)
+            old = list(store)
+            for a, b in zip(src, dst, strict=True):
+                store[b] = old[a]
+            tokens = [(b, t) for b, slots in changed.items() for t in slots]
+            for row, token in zip(written, tokens, strict=True):
+                store[row] = token
+            for b, slots in changed.items():
+                real[b] = slots
+            used = len(layout.owner)
+            assert store[:used] == layout.owner
+            assert sorted(layout.owner) == sorted((b, t) for b in range(n) for t in real[b])
+            assert len(src) <= sum(len(v) for v in changed.values()) + s * len(changed)
+    index = layout.tokens(n, torch.device("cpu")).index
+    assert sorted(index.tolist()) == sorted(b * s + t for b in range(n) for t in real[b])

@@ -19,7 +19,7 @@ from torch import Tensor, nn
 from modumorph.errors import ModumorphError
 
 from .config import PolicyConfig
-from .grouping import RobotGroups, gather_robots, grouped_linear
+from .grouping import RobotGroups, Tokens, gather_robots, grouped_linear, token_linear
 from .modulation import ContextEncoder, HyperNetwork, Modulation, NodeWiseParams, RobotMemo
 from .seeded_dropout import seeded_keep_mask
 from .transformer import Encoder, init_output_layer, make_mlp
@@ -129,6 +129,7 @@ class TokenController(nn.Module):
         record: list[Tensor] | None = None,
         dropout_seeds: Tensor | None = None,
         modulation: Modulation | None = None,
+        tokens: Tokens | None = None,
     ) -> Tensor:
         """``proprio`` (B, S, 52), ``limb_mask`` (B, S) bool -> (B, S, out_dim).
 
@@ -136,6 +137,9 @@ class TokenController(nn.Module):
         (see :mod:`.seeded_dropout`); without it dropout draws fresh masks as usual.
         ``modulation``, when given, is this network's per-robot part already indexed like
         ``groups`` (a rollout's per-env-slot store, see ``RolloutStepper``): it is used as is.
+        ``tokens`` (the real tokens of ``limb_mask``) computes the real tokens alone; the
+        padded ones come out 0, and the per-token parameters of ``modulation`` are then given
+        per real token, (R, ...).
         """
         cfg = self.cfg
         mod = modulation
@@ -146,39 +150,64 @@ class TokenController(nn.Module):
                 )
             if mod is None:
                 mod, groups = self.modulation(groups)
+        if tokens is not None:
+            proprio = tokens.pack(proprio)
         if self.embed is not None:
             x = self.embed(proprio)
         else:
             assert mod is not None and mod.embed is not None
-            x = grouped_linear(proprio, mod.embed[0], mod.embed[1], groups)
+            x = self._per_token(proprio, mod.embed, groups, tokens)
         if cfg.embed_scale:
             x = x * math.sqrt(cfg.d_model)
         if self.pos is not None:
-            x = x + self.pos
-        if self.dropout is not None and self.training and dropout_seeds is not None:
-            x = x * seeded_keep_mask(
-                dropout_seeds, tuple(x.shape[1:]), self.dropout.p, self.dropout_salt
-            ).to(x.dtype)
-        elif self.dropout is not None:
-            x = self.dropout(x)
+            x = x + (self.pos if tokens is None else self.pos.index_select(0, tokens.slot))
+        x = self._embed_dropout(x, limb_mask, dropout_seeds, tokens)
         attention = None
         if mod is not None and mod.attention is not None:
             attention = [gather_robots(a, groups) for a in mod.attention]
-        x = self.encoder(x, limb_mask, attention, record)
+        x = self.encoder(x, limb_mask, attention, record, tokens)
         if self.height_map is not None:
             if height_map is None:
                 raise ModumorphError(
                     f"{cfg.method}: obs['height_map'] (B, "
                     f"{cfg.height_map.input_dim}) is required for this task"
                 )
-            hm = self.height_map(height_map)
-            x = torch.cat([x, hm.unsqueeze(1).expand(-1, x.shape[1], -1).to(x.dtype)], dim=-1)
+            hm = self.height_map(height_map).to(x.dtype)
+            if tokens is None:
+                hm = hm.unsqueeze(1).expand(-1, x.shape[1], -1)
+            else:
+                hm = hm.index_select(0, tokens.sample)
+            x = torch.cat([x, hm], dim=-1)
         if self.decoder is not None:
-            return self.decoder(x)
-        assert mod is not None and mod.decoder is not None
-        n = len(mod.decoder)
-        for j, (w, b) in enumerate(mod.decoder):
-            x = grouped_linear(x, w, b, groups)
-            if j < n - 1:
-                x = torch.relu(x)
-        return x
+            x = self.decoder(x)
+        else:
+            assert mod is not None and mod.decoder is not None
+            n = len(mod.decoder)
+            for j, layer in enumerate(mod.decoder):
+                x = self._per_token(x, layer, groups, tokens)
+                if j < n - 1:
+                    x = torch.relu(x)
+        return x if tokens is None else tokens.unpack(x)
+
+    @staticmethod
+    def _per_token(
+        x: Tensor, layer: tuple[Tensor, Tensor], groups: RobotGroups, tokens: Tokens | None
+    ) -> Tensor:
+        if tokens is None:
+            return grouped_linear(x, layer[0], layer[1], groups)
+        return token_linear(x, layer[0], layer[1])
+
+    def _embed_dropout(
+        self, x: Tensor, limb_mask: Tensor, seeds: Tensor | None, tokens: Tokens | None
+    ) -> Tensor:
+        """Embedding dropout; on real tokens alone the mask is drawn for the padded shape and
+        packed, so that it is the one the padded computation would draw."""
+        if self.dropout is None or not self.training:
+            return x
+        shape = (*limb_mask.shape, x.shape[-1])
+        if seeds is not None:
+            keep = seeded_keep_mask(seeds, shape[1:], self.dropout.p, self.dropout_salt)
+            return x * (keep if tokens is None else tokens.pack(keep)).to(x.dtype)
+        if tokens is None:
+            return self.dropout(x)
+        return x * tokens.pack(self.dropout(x.new_ones(shape)))

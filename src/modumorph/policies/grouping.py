@@ -152,3 +152,108 @@ def _per_sample(x: Tensor, weight: Tensor, bias: Tensor) -> Tensor:
         bias.reshape(b * s, 1, o), x.reshape(b * s, 1, i), weight.reshape(b * s, i, o)
     )
     return y.view(b, s, o)
+
+
+@dataclass
+class Tokens:
+    """The real (unpadded) tokens of a (B, S) batch, in row-major order.
+
+    Why: robots fill on average ~7 of the 12 token slots, and every per-token layer (embedding,
+    projections, feed-forward, decoder, LayerNorm) is row-wise, so a rollout computes them on
+    the R real tokens alone, (R, ...) instead of (B, S, ...). Only attention mixes tokens; it
+    runs on the padded layout with zeros in the padding, whose keys it masks out anyway.
+    """
+
+    index: Tensor  # (R,) flat position b * S + s of each real token
+    sample: Tensor  # (R,) its sample b
+    slot: Tensor  # (R,) its token slot s
+    batch: int
+    slots: int
+
+    @staticmethod
+    def of(limb_mask: Tensor) -> Tokens:
+        b, s = limb_mask.shape
+        return Tokens.at(torch.nonzero(limb_mask.reshape(-1)).flatten(), b, s)
+
+    @staticmethod
+    def at(index: Tensor, batch: int, slots: int) -> Tokens:
+        """Real tokens at the flat positions ``index``, in that (any) order."""
+        sample = torch.div(index, slots, rounding_mode="floor")
+        return Tokens(index, sample, index % slots, batch, slots)
+
+    def pack(self, t: Tensor) -> Tensor:
+        """(B, S, ...) -> (R, ...)."""
+        return t.reshape(self.batch * self.slots, *t.shape[2:]).index_select(0, self.index)
+
+    def unpack(self, t: Tensor) -> Tensor:
+        """(R, ...) -> (B, S, ...) with zeros on the padded tokens."""
+        out = t.new_zeros(self.batch * self.slots, *t.shape[1:])
+        return out.index_copy(0, self.index, t).view(self.batch, self.slots, *t.shape[1:])
+
+
+def token_linear(x: Tensor, weight: Tensor, bias: Tensor) -> Tensor:
+    """``x`` (R, i) of real tokens through their own ``weight`` (R, i, o) and ``bias`` (R, o)."""
+    return torch.baddbmm(bias.unsqueeze(1), x.unsqueeze(1), weight).squeeze(1)
+
+
+class TokenLayout:
+    """Which packed row holds which real token, for per-token tensors kept across a rollout.
+
+    Why: when one env slot changes robot, re-packing every slot's tokens would copy all the
+    per-token parameters (~3 MB for the small model). Here the slot's new tokens reuse its old
+    rows, more go at the end, and rows left over are filled with the last rows, so only the
+    changed slot's rows and a few moved ones are written. Rows stay dense (0..R-1).
+    """
+
+    def __init__(self, slots: int):
+        self.slots = slots
+        self.owner: list[tuple[int, int]] = []  # packed row -> (sample, token slot)
+        self.rows_of: dict[int, list[int]] = {}  # sample -> its packed rows, in token order
+
+    def reset(self, real: list[list[int]]) -> None:
+        """Row-major layout of samples whose real token slots are ``real[b]``."""
+        self.owner = [(b, s) for b, slots in enumerate(real) for s in slots]
+        self.rows_of = {}
+        for row, (b, _) in enumerate(self.owner):
+            self.rows_of.setdefault(b, []).append(row)
+
+    def replace(self, real: dict[int, list[int]]) -> tuple[list[int], list[int], list[int]]:
+        """New real token slots for the samples in ``real``; returns the rows to move
+        (``src`` -> ``dst``, old tokens of other samples) and the rows that receive the new
+        tokens, in the order of ``real`` and of its slots."""
+        holes = sorted(r for b in real for r in self.rows_of.pop(b))
+        written: list[int] = []
+        for b, slots in real.items():
+            rows = self.rows_of[b] = []
+            for s in slots:
+                if len(written) < len(holes):
+                    row = holes[len(written)]
+                    self.owner[row] = (b, s)
+                else:
+                    row = len(self.owner)
+                    self.owner.append((b, s))
+                written.append(row)
+                rows.append(row)
+        left = holes[len(written) :]
+        src: list[int] = []
+        dst: list[int] = []
+        free = set(left)
+        for hole in left:
+            while len(self.owner) - 1 in free:  # trailing holes just go
+                free.discard(len(self.owner) - 1)
+                self.owner.pop()
+            if hole not in free:
+                continue
+            last = len(self.owner) - 1
+            b, s = self.owner.pop()
+            self.owner[hole] = (b, s)
+            rows = self.rows_of[b]
+            rows[rows.index(last)] = hole
+            free.discard(hole)
+            src.append(last)
+            dst.append(hole)
+        return src, dst, written
+
+    def tokens(self, batch: int, device: torch.device) -> Tokens:
+        index = torch.tensor([b * self.slots + s for b, s in self.owner], device=device)
+        return Tokens.at(index, batch, self.slots)

@@ -16,6 +16,8 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
+from .grouping import Tokens
+
 
 class EncoderLayer(nn.Module):
     """``x <- x + Attn(LN1(x)); x <- x + FF(LN2(x))`` (pre-LN, no dropout).
@@ -45,11 +47,17 @@ class EncoderLayer(nn.Module):
         b, s, _ = t.shape
         return t.view(b, s, self.num_heads, -1).transpose(1, 2)
 
-    def _proj(self, x: Tensor, part: int) -> Tensor:
+    def _linear(self, x: Tensor, part: int) -> Tensor:
         d = self.d_model
         w = self.in_proj_weight[part * d : (part + 1) * d]
         b = self.in_proj_bias[part * d : (part + 1) * d]
-        return self._split_heads(F.linear(x, w, b))
+        return F.linear(x, w, b)
+
+    def _proj(self, x: Tensor, part: int, tokens: Tokens | None = None) -> Tensor:
+        """Query, key or value (B, H, S, d/H); from real tokens (R, d) alone with ``tokens``
+        (projected first, then laid out with zeros on the padding)."""
+        t = self._linear(x, part)
+        return self._split_heads(t if tokens is None else tokens.unpack(t))
 
     def fixed_attention_weights(self, context_embedding: Tensor, limb_mask: Tensor) -> Tensor:
         """Softmax attention (U, H, S, S) from a context embedding (U, S, d); padded keys get 0."""
@@ -67,12 +75,17 @@ class EncoderLayer(nn.Module):
         limb_mask: Tensor,
         attention: Tensor | None = None,
         record: list[Tensor] | None = None,
+        tokens: Tokens | None = None,
     ) -> Tensor:
-        """``x`` (B, S, d); ``limb_mask`` (B, S) bool, True = real; ``attention`` (B, H, S, S)."""
-        b, s, d = x.shape
+        """``x`` (B, S, d); ``limb_mask`` (B, S) bool, True = real; ``attention`` (B, H, S, S).
+
+        With ``tokens``, ``x`` is the real tokens alone, (R, d) (see :class:`Tokens`).
+        """
+        b, s = limb_mask.shape
+        d = self.d_model
         h = self.norm1(x)
         if attention is None:
-            q, k, v = (self._proj(h, i) for i in range(3))
+            q, k, v = (self._proj(h, i, tokens) for i in range(3))
             # PyTorch's fused CPU attention is good in fp32 but several times slower than the
             # explicit form under bf16 autocast (12 tokens are too few for its tiling).
             if record is None and not torch.is_autocast_enabled(x.device.type):
@@ -85,11 +98,12 @@ class EncoderLayer(nn.Module):
                     record.append(probs)
                 o = torch.matmul(probs.to(v.dtype), v)
         else:
-            v = self._proj(h, 2)
+            v = self._proj(h, 2, tokens)
             if record is not None:
                 record.append(attention)
             o = torch.matmul(attention.to(v.dtype), v)
-        x = x + self.out_proj(o.transpose(1, 2).reshape(b, s, d))
+        o = o.transpose(1, 2).reshape(b, s, d)
+        x = x + self.out_proj(o if tokens is None else tokens.pack(o))
         return x + self.linear2(F.relu(self.linear1(self.norm2(x))))
 
 
@@ -115,9 +129,10 @@ class Encoder(nn.Module):
         limb_mask: Tensor,
         attention: list[Tensor] | None = None,
         record: list[Tensor] | None = None,
+        tokens: Tokens | None = None,
     ) -> Tensor:
         for i, layer in enumerate(self.layers):
-            x = layer(x, limb_mask, None if attention is None else attention[i], record)
+            x = layer(x, limb_mask, None if attention is None else attention[i], record, tokens)
         return x
 
 
