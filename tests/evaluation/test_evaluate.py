@@ -182,6 +182,29 @@ def test_end_to_end_on_a_trained_run(trained, capsys):
     assert again.splitlines()[-5:] == out.splitlines()[-5:]
 
 
+def test_the_rollout_fast_path_evaluates_exactly_like_the_plain_path(trained):
+    """Evaluation steps through ``RolloutStepper`` when the policy has it; a policy without
+    it (exported, scripted) takes ``prepare``. Both give the same episodes."""
+    from modumorph.evaluation.zero_shot import suite_factory
+
+    run, suite = trained
+    loaded = load_run_policy(run)
+    protocol = make_protocol("paper", episodes=2, seed=3, episode_steps=60)
+    make_env, _ = suite_factory(open_suite(suite), "ft", protocol, 12)
+    names = open_suite(suite).names
+
+    class Plain:  # the same policy without the fast path
+        log_std = loaded.policy.log_std
+        prepare = loaded.policy.prepare
+        action_mean = loaded.policy.action_mean
+        eval = loaded.policy.eval
+
+    fast = zero_shot.rollout_robots(loaded.policy, loaded.obs_norm, make_env, names, protocol)
+    plain = zero_shot.rollout_robots(Plain(), loaded.obs_norm, make_env, names, protocol)
+    assert [r.returns for r in fast] == [r.returns for r in plain]
+    assert [r.lengths for r in fast] == [r.lengths for r in plain] != []
+
+
 # -- bad input --------------------------------------------------------------------------------
 
 

@@ -221,6 +221,10 @@ def rollout_robots(
     )  # fmt: skip
     policy.eval()
     _clear_cache(policy)  # robot ids of this suite are not those seen in training
+    # The rollout fast path (per-env-slot per-robot work) where the policy has it; the policy
+    # does not change during an evaluation, so one stepper serves every robot.
+    stepper = getattr(policy, "rollout_stepper", None)
+    prepare = stepper().prepare if stepper is not None else policy.prepare
     threads = torch.get_num_threads()
     # Batches are at most envs_per_robot x tokens rows: one thread is fastest (several threads
     # on small matrices mostly wait for each other) and leaves the cores to the simulators.
@@ -232,7 +236,7 @@ def rollout_robots(
             result = RobotResult(names[robot])
             for j in range(-(-protocol.episodes // block)):
                 count = min(block, protocol.episodes - j * block)
-                _run_block(policy, obs_norm, envs, robot, j, count, protocol, result)
+                _run_block(policy, prepare, obs_norm, envs, robot, j, count, protocol, result)
             out.append(result)
             if on_result is not None:
                 on_result(result)
@@ -243,7 +247,9 @@ def rollout_robots(
     return out
 
 
-def _run_block(policy, obs_norm, envs, robot: int, j: int, count: int, protocol, result) -> None:
+def _run_block(
+    policy, prepare, obs_norm, envs, robot: int, j: int, count: int, protocol, result
+) -> None:
     """First episode of ``count`` of the block's envs (the rest run but are not recorded)."""
     env_seed, noise_seed = block_seeds(protocol.seed, result.name, j)
     gen = torch.Generator().manual_seed(noise_seed)
@@ -257,7 +263,7 @@ def _run_block(policy, obs_norm, envs, robot: int, j: int, count: int, protocol,
     for _ in range(protocol.episode_steps + 1):
         if done.all():
             break
-        action = _act(policy, obs_norm, obs, info["robot_id"], protocol.deterministic, gen)
+        action = _act(policy, prepare, obs_norm, obs, info["robot_id"], protocol.deterministic, gen)
         obs, _, _, _, info = envs.step(action)
         if "_episode" in info:
             for i in np.flatnonzero(info["_episode"] & ~done):
@@ -277,14 +283,14 @@ def _run_block(policy, obs_norm, envs, robot: int, j: int, count: int, protocol,
     result.unstable += int(unstable[:count].sum())
 
 
-def _act(policy, obs_norm, obs, robot_ids, deterministic: bool, gen) -> np.ndarray:
+def _act(policy, prepare, obs_norm, obs, robot_ids, deterministic: bool, gen) -> np.ndarray:
     proprio = obs_norm.normalize(obs["proprioceptive"], obs["limb_mask"])
     tobs = {"proprioceptive": torch.from_numpy(proprio)}
     for key in OBS_KEYS:
         if key in obs:
             tobs[key] = torch.from_numpy(np.ascontiguousarray(obs[key]))
     with torch.inference_mode():
-        inp = policy.prepare(tobs, torch.as_tensor(robot_ids))
+        inp = prepare(tobs, torch.as_tensor(robot_ids))
         mean = policy.action_mean(inp).float()
         # Drawn even when deterministic, so both modes consume the generator identically.
         noise = torch.randn(mean.shape, generator=gen)

@@ -33,11 +33,13 @@ from .presets import (
     resolve_method,
     resolve_task,
 )
+from .rollout import RolloutStepper
 from .synthetic import SyntheticRobots, random_robots
 
 __all__ = [
     "ActorCritic",
     "PolicyInput",
+    "RolloutStepper",
     "PolicyConfig",
     "HeightMapConfig",
     "HEIGHT_MAP_DIM",
