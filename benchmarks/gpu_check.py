@@ -7,10 +7,10 @@ Usage (from the repository root)::
 No test depends on a GPU; this script checks, on the device given, what the CPU-only tests
 cannot, and prints one JSON object with ``"ok"`` true only when every check passed:
 
-1. ``update``: the same fixed PPO update on the CPU and on the device gives the same
-   parameters (fp32 within 1e-4; bf16 autocast within 5e-2) for ModuMorph, MetaMorph
-   (dropout replayed by seed) and the MLP: device placement, autocast device type, index
-   tensors, the seeded dropout kernel;
+1. ``update``: the same fixed PPO update on the CPU and on the device moves the parameters
+   the same way (relative difference of the parameter change: fp32 below 1e-3, bf16
+   autocast below 0.05) for ModuMorph, MetaMorph (dropout replayed by seed) and the MLP:
+   device placement, autocast device type, index tensors, the seeded dropout kernel;
 2. ``run``: a short training run with the learner on the device (env workers on the CPU,
    pinned staging buffers) has finite losses, writes a checkpoint that holds only CPU
    tensors, resumes from it, and the trained policy evaluates on the CPU;
@@ -51,10 +51,11 @@ METHODS = ("modumorph", "metamorph", "mlp")
 
 
 def fixed_update(method: str, device: torch.device, bf16: bool) -> dict[str, torch.Tensor]:
-    """One PPO update of a fresh policy on a synthetic batch, parameters after it."""
+    """One PPO update of a fresh policy on a synthetic batch: how far it moved each tensor."""
     cfg = resolve_train_config("smoke", {"method": method, "ppo": {"epochs": 1}})
     torch.manual_seed(0)
     policy = ActorCritic(cfg.policy)
+    before = {k: v.detach().clone() for k, v in policy.state_dict().items()}
     gen = torch.Generator().manual_seed(0)
     robots = random_robots(8, num_tokens=cfg.num_tokens, generator=gen)
     robot_ids = torch.randint(0, 8, (128,), generator=gen)
@@ -78,19 +79,22 @@ def fixed_update(method: str, device: torch.device, bf16: bool) -> dict[str, tor
     policy = policy.to(device)
     opt = torch.optim.Adam(policy.parameters(), lr=3e-4, eps=1e-5)
     ppo_update(policy, opt, batch, cfg.ppo, torch.Generator().manual_seed(1), bf16)
-    return {k: v.detach().cpu() for k, v in policy.state_dict().items()}
+    return {k: v.detach().cpu().float() - before[k].float() for k, v in policy.state_dict().items()}
 
 
 def check_updates(device: torch.device) -> dict:
+    """The device's update against the CPU's, relative to the size of the update itself (an
+    absolute tolerance would be loose: Adam moves each weight by about lr whatever the
+    gradient), NaN-safe."""
     out = {}
     for method in METHODS:
-        for bf16, tol in ((False, 1e-4), (True, 5e-2)):
-            cpu, dev = (
-                fixed_update(method, torch.device("cpu"), bf16),
-                fixed_update(method, device, bf16),
-            )
-            diff = max(float((cpu[k].float() - dev[k].float()).abs().max()) for k in cpu)
-            out[f"{method}{'_bf16' if bf16 else ''}"] = {"max_abs_diff": diff, "ok": diff < tol}
+        for bf16, tol in ((False, 1e-3), (True, 0.05)):
+            cpu, dev = (fixed_update(method, d, bf16) for d in (torch.device("cpu"), device))
+            cpu_flat = torch.cat([v.flatten() for v in cpu.values()])
+            dev_flat = torch.cat([dev[k].flatten() for k in cpu])
+            rel = float((dev_flat - cpu_flat).norm() / cpu_flat.norm().clamp_min(1e-12))
+            ok = math.isfinite(rel) and bool(torch.isfinite(dev_flat).all()) and rel < tol
+            out[f"{method}{'_bf16' if bf16 else ''}"] = {"relative_diff": rel, "ok": ok}
     return out
 
 
@@ -203,6 +207,15 @@ def check_speed(device: str, suite: Path, tmp: Path, iterations: int) -> dict:
     return {"cpu_preset": timing, "ratio_device_over_cpu": ratio}
 
 
+def guarded(check, *args) -> dict:
+    """A check's report, or its error: one failing check must not lose the others' figures
+    (device time is scarce)."""
+    try:
+        return check(*args)
+    except Exception as exc:  # report everything, then let the verdict say it failed
+        return {"error": f"{type(exc).__name__}: {str(exc)[:500]}", "ok": False}
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--device", default="cuda")
@@ -216,16 +229,18 @@ def main(argv=None) -> int:
     if dev.type == "cuda":
         report["gpu"] = torch.cuda.get_device_name(dev)
         report["gpu_bf16"] = torch.cuda.is_bf16_supported()
-    report["update"] = check_updates(dev)
+    report["update"] = guarded(check_updates, dev)
     with tempfile.TemporaryDirectory() as tmp_name:
         tmp = Path(tmp_name)
         suite = tmp / "suite"
         generate_suite(suite, count=8, seed=11)
-        report["run"] = check_run(a.device, suite, tmp, a.iterations)
-        report["collectives"] = check_collectives(dev, suite, tmp)
-        report["speed"] = check_speed(a.device, suite, tmp, a.iterations)
+        report["run"] = guarded(check_run, a.device, suite, tmp, a.iterations)
+        report["collectives"] = guarded(check_collectives, dev, suite, tmp)
+        report["speed"] = guarded(check_speed, a.device, suite, tmp, a.iterations)
+    updates = report["update"]
     report["ok"] = (
-        all(v["ok"] for v in report["update"].values())
+        "error" not in updates
+        and all(v["ok"] for v in updates.values())
         and report["run"]["ok"]
         and report["collectives"]["ok"]
     )

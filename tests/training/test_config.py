@@ -57,8 +57,9 @@ def test_cpu_preset_uses_bf16_only_where_native():
 
 
 def test_bf16_follows_the_learner_device(monkeypatch):
-    """On a GPU the preset asks the GPU, not the host CPU; a GPU without bf16 is refused
-    before training instead of failing inside the first update."""
+    """On a GPU the preset asks the GPU (native bf16 from compute capability 8, Ampere), not
+    the host CPU; a GPU where bf16 autocast cannot run is refused before training instead of
+    failing inside the first update."""
     import torch
 
     from modumorph.training.config import cpu_supports_bf16, learner_supports_bf16
@@ -66,15 +67,19 @@ def test_bf16_follows_the_learner_device(monkeypatch):
 
     assert learner_supports_bf16("cpu") == cpu_supports_bf16()
     monkeypatch.setattr(torch.cuda, "is_available", lambda: True)
-    monkeypatch.setattr(torch.cuda, "is_bf16_supported", lambda: False)  # e.g. a V100
-    monkeypatch.setattr(torch.cuda, "get_device_name", lambda device=None: "Tesla V100")
-    assert resolve_train_config("cpu").bf16 is False  # auto: the learner goes to the GPU
+    monkeypatch.setattr(torch.cuda, "device_count", lambda: 2)
+    capability = {0: (7, 0), 1: (9, 0)}  # a V100 (bf16 only emulated) and an H100
+    monkeypatch.setattr(torch.cuda, "get_device_capability", lambda i=None: capability[i])
+    assert resolve_train_config("cpu").bf16 is False  # auto: the learner goes to cuda:0
+    assert resolve_train_config("cpu", {"device": "cuda:1"}).bf16 is True
+    monkeypatch.setenv("LOCAL_RANK", "1")
+    assert resolve_train_config("cpu").bf16 is True  # this rank's GPU is the H100
     assert resolve_train_config("cpu", {"device": "cpu"}).bf16 == cpu_supports_bf16()
     assert resolve_train_config("cpu", {"deterministic": True}).bf16 == cpu_supports_bf16()
+    monkeypatch.setattr(torch.cuda, "is_bf16_supported", lambda: False)
+    monkeypatch.setattr(torch.cuda, "get_device_name", lambda device=None: "Tesla P4")
     gpu = torch.device("cuda", 0)
-    with pytest.raises(ConfigError, match="Tesla V100 has no bfloat16; set bf16=false"):
+    with pytest.raises(ConfigError, match="Tesla P4 has no bfloat16; set bf16=false"):
         check_bf16(resolve_train_config("cpu", {"bf16": True}), gpu)
     check_bf16(resolve_train_config("cpu", {"bf16": False}), gpu)
     check_bf16(resolve_train_config("cpu", {"bf16": True}), torch.device("cpu"))
-    monkeypatch.setattr(torch.cuda, "is_bf16_supported", lambda: True)  # e.g. an H100
-    assert resolve_train_config("cpu").bf16 is True

@@ -135,6 +135,8 @@ def test_each_rank_gets_its_own_gpu_or_a_clear_error(monkeypatch):
         pick_device("cuda:9", 0)
     with pytest.raises(ConfigError, match="expected auto, cpu, cuda"):
         pick_device("tpu", 0)
+    # Ranks per node unknown (srun without --ntasks-per-node): left to NCCL to refuse.
+    assert pick_device("cuda", 9, world_size=16, local_world_size=None) == torch.device("cuda", 1)
     # One visible GPU per process (SLURM's per-task binding): every rank takes its cuda:0.
     monkeypatch.setattr(torch.cuda, "device_count", lambda: 1)
     assert pick_device("cuda", 3, world_size=4, local_world_size=4) == torch.device("cuda", 0)
@@ -157,6 +159,12 @@ def test_backend_errors_become_one_line_errors_that_name_the_cause():
     with pytest.raises(ModumorphError, match="one GPU per rank") as info:
         ctx._run("the parameter broadcast", refuse)
     assert not isinstance(info.value, RankLostError) and "invalid usage" in str(info.value)
+    assert "Last error: Duplicate GPU detected : rank 1 and rank 0" in str(info.value)
+    assert ctx.broken  # close() will not wait on the failed collective
+    # Once collectives have worked, the same words mean a fault or a lost peer mid-run.
+    running = DistContext(rank=1, world_size=2, backend="nccl", ready=True)
+    with pytest.raises(RankLostError, match="lost the group"):
+        running._run("the gradient all-reduce", refuse)
 
     def drop():
         raise RuntimeError("[../gloo/transport/tcp/pair.cc:534] Connection closed by peer")
@@ -191,7 +199,27 @@ def test_a_collective_that_never_completes_times_out_or_yields_to_a_signal():
     start = time.monotonic()
     with pytest.raises(RankLostError, match="asked to stop and still waiting after 0.2 s"):
         ctx._wait("the episode statistics gather", Never())
-    assert time.monotonic() - start < 2
+    assert time.monotonic() - start < 2 and ctx.broken
+
+    class Interrupting(Never):  # a second Ctrl-C lands while waiting
+        def is_completed(self):
+            raise KeyboardInterrupt
+
+    ctx = DistContext(rank=0, world_size=2)
+    with pytest.raises(KeyboardInterrupt):
+        ctx._wait("x", Interrupting())
+    assert ctx.broken  # the work is still pending: no polite teardown
+
+    class Done:
+        def is_completed(self):
+            return True
+
+        def wait(self):
+            return True
+
+    ctx = DistContext(rank=0, world_size=2)
+    ctx._wait("x", Done())
+    assert ctx.ready and not ctx.broken
 
 
 # -- launched runs ----------------------------------------------------------------------------
@@ -345,8 +373,12 @@ def test_a_signal_while_waiting_on_a_stalled_rank_saves_within_the_grace_period(
             assert time.monotonic() < deadline and procs[0].poll() is None
             time.sleep(0.2)
         time.sleep(1.0)  # rank 0 is now waiting for rank 1, which never comes
+        assert not (run / "checkpoint.pt").exists()  # checkpoint_every=1000: none yet
         procs[0].send_signal(signal.SIGTERM)
         start = time.monotonic()
+        while not (run / "checkpoint.pt").exists():  # saved at once, not after the grace
+            assert time.monotonic() - start < 8 and procs[0].poll() is None
+            time.sleep(0.05)
         _, err0 = procs[0].communicate(timeout=60)
         assert time.monotonic() - start < 30  # grace 10 s, not dist_timeout_s=600
     finally:

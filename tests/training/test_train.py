@@ -222,3 +222,11 @@ def test_resume_takes_only_the_overrides_that_do_not_change_the_run(
                                torch_threads=cfg.torch_threads) == cfg  # fmt: skip
     rows = (out / "metrics.csv").read_text().splitlines()[1:]
     assert [int(r.split(",")[0]) for r in rows] == list(range(1, cfg.iterations + 1))
+
+
+def test_resume_keeps_the_thread_count_of_a_deterministic_run(tiny_suite, tmp_path, capsys):
+    cfg = _cfg(tiny_suite, deterministic=True, torch_threads=1)
+    RunDir.create(tmp_path / "det", cfg)
+    args = ["train", "--resume", str(tmp_path / "det"), "--no-progress", "--no-eval"]
+    assert main([*args, "torch_threads=2"]) == 2
+    assert "would break the bitwise resume" in capsys.readouterr().err

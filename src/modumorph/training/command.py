@@ -70,6 +70,12 @@ def _resumed_config(args) -> TrainConfig:
             f"--resume continues a run with its saved config; only {allowed} may be given{got}"
         )
     _, cfg = RunDir.open(args.resume, with_logger=False)
+    threads = layer.get("torch_threads", cfg.torch_threads)
+    if cfg.deterministic and threads != cfg.torch_threads:
+        raise ModumorphError(
+            f"--resume: torch_threads={threads} would break the bitwise resume of this "
+            f"deterministic run (it ran with torch_threads={cfg.torch_threads})"
+        )
     if layer:
         cfg = config_from_saved(merge(to_dict(cfg), layer))
     return cfg
@@ -102,7 +108,7 @@ def run_train(args) -> int:
     suite = training_suite(cfg.robots, cfg.num_tokens)
     if args.single_robot and len(suite) != 1:
         raise ModumorphError(f"--single-robot needs one robot, the suite has {len(suite)}")
-    from modumorph.training.distributed import RankLostError, init_distributed
+    from modumorph.training.distributed import init_distributed
     from modumorph.training.trainer import check_layout, learner_device, train
 
     dist = init_distributed(learner_device(cfg), cfg.dist_timeout_s)
@@ -116,20 +122,18 @@ def run_train(args) -> int:
                   f"({max(1, cfg.total_steps // batch)} iterations of {batch})")  # fmt: skip
         result = train(cfg, run, suite, resume=bool(args.resume),
                        progress=not args.no_progress, dist=dist)  # fmt: skip
-    except RankLostError as exc:
-        if not dist.broken:
-            raise
-        # The state is saved and the workers are closed; the backend's threads still wait
-        # on the lost peer and would hold the process at exit, so leave without them.
-        print(f"modumorph: error: {exc}", file=sys.stderr, flush=True)
-        sys.stdout.flush()
-        os._exit(2)
+    except BaseException as exc:
+        if dist.broken:
+            _leave_broken_group(exc)
+        raise
     finally:
-        dist.close()
+        dist.close()  # a no-op once the group is broken
     if result.interrupted:
         if dist.is_main:
             print(f"interrupted at iteration {result.iterations}; checkpoint saved in {run.path} "
                   f"(continue with: modumorph train --resume {run.path})")  # fmt: skip
+        if dist.broken:  # a second signal left a collective pending
+            _leave_broken_group(KeyboardInterrupt())
         return 130
     if not dist.is_main:
         return 0
@@ -141,6 +145,26 @@ def run_train(args) -> int:
     if cfg.eval_robots and not args.no_eval:
         _evaluate(cfg, run)
     return 0
+
+
+def _leave_broken_group(exc: BaseException) -> None:
+    """Report and end the process at once. The trainer has saved the state and closed the
+    env workers and the logs; the backend's threads still wait on a collective that will
+    not complete and would hold the process at exit, so leave without them."""
+    import traceback
+
+    if isinstance(exc, ModumorphError):
+        print(f"modumorph: error: {exc}", file=sys.stderr)
+        code = 2
+    elif isinstance(exc, KeyboardInterrupt):
+        print("modumorph: interrupted", file=sys.stderr)
+        code = 130
+    else:
+        traceback.print_exception(exc)
+        code = 1
+    sys.stdout.flush()
+    sys.stderr.flush()
+    os._exit(code)
 
 
 def _open_run(args, cfg: TrainConfig, dist) -> RunDir | None:

@@ -9,6 +9,7 @@ defaults to the paper's value for that method and task (``table:ES``).
 from __future__ import annotations
 
 import dataclasses
+import os
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -169,14 +170,26 @@ def cpu_supports_bf16() -> bool:
 
 
 def learner_supports_bf16(device: str = "auto") -> bool:
-    """Native bfloat16 on the device the update will run on: the GPU's own answer when the
-    learner goes to CUDA (``device`` cuda[:N], or auto with a GPU), else the CPU's flags."""
+    """Native bfloat16 on the device the update will run on: compute capability 8 or more
+    (Ampere and later; older GPUs only emulate it, slowly) when the learner goes to CUDA
+    (``device`` cuda[:N], or auto with a GPU: this rank's ``cuda:LOCAL_RANK``), else the
+    CPU's flags. Asks for the capability only, so no GPU context is created here."""
     import torch
 
     on_gpu = device.startswith("cuda") or (device == "auto" and torch.cuda.is_available())
-    if on_gpu:
-        return torch.cuda.is_available() and torch.cuda.is_bf16_supported()
-    return cpu_supports_bf16()
+    if not on_gpu:
+        return cpu_supports_bf16()
+    if not torch.cuda.is_available():
+        return False  # pick_device reports the missing GPU
+    try:
+        if device in ("auto", "cuda"):
+            local = os.environ.get("LOCAL_RANK", os.environ.get("SLURM_LOCALID", "0"))
+            index = int(local) % max(1, torch.cuda.device_count())
+        else:
+            index = torch.device(device).index or 0
+        return torch.cuda.get_device_capability(index)[0] >= 8
+    except (RuntimeError, ValueError, AssertionError):
+        return False  # a bad device or LOCAL_RANK is reported where it is used
 
 
 def merge(base: dict, extra: dict) -> dict:

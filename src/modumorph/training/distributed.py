@@ -75,6 +75,7 @@ class DistContext:
     signal_grace_s: float = 10.0
     interrupted: Callable[[], bool] | None = field(default=None, repr=False)
     broken: bool = False  # a collective failed: the group cannot be torn down politely
+    ready: bool = False  # a collective has completed (NCCL's communicators exist)
 
     @property
     def is_main(self) -> bool:
@@ -92,7 +93,8 @@ class DistContext:
             if not _is_comm_failure(exc):
                 raise  # a real bug or an out-of-memory error, not a lost rank
             detail = _error_detail(exc)
-            if _is_setup_error(detail):
+            self.broken = True
+            if not self.ready and _is_setup_error(detail):  # later: a GPU fault, a lost peer
                 raise ModumorphError(
                     f"distributed: the {self.backend} backend refused {what} on rank "
                     f"{self.rank} ({detail}); one GPU per rank is needed"
@@ -114,19 +116,27 @@ class DistContext:
         start = time.monotonic()
         noticed: float | None = None  # when a stop signal was first seen in this wait
         pause = 0.0
-        while not self._run(what, work.is_completed):
-            now = time.monotonic()
-            if now - start > self.timeout_s:
-                raise self._lost(what, f"no answer within dist_timeout_s={self.timeout_s:g} s")
-            if self.interrupted is not None and self.interrupted():
-                noticed = now if noticed is None else noticed
-                if now - noticed > self.signal_grace_s:
-                    raise self._lost(
-                        what, f"asked to stop and still waiting after {self.signal_grace_s:g} s"
-                    )
-            time.sleep(pause)
-            pause = min(2 * pause + 2e-5, 1e-3)
+        try:
+            while not self._run(what, work.is_completed):
+                now = time.monotonic()
+                if now - start > self.timeout_s:
+                    raise self._lost(what, f"no answer within dist_timeout_s={self.timeout_s:g} s")
+                if self.interrupted is not None and self.interrupted():
+                    noticed = now if noticed is None else noticed
+                    if now - noticed > self.signal_grace_s:
+                        raise self._lost(
+                            what,
+                            f"asked to stop and still waiting after {self.signal_grace_s:g} s",
+                        )
+                time.sleep(pause)
+                pause = min(2 * pause + 2e-5, 1e-3)
+        except BaseException:
+            # Whatever left the wait (a second Ctrl-C included), the work is still pending
+            # in the backend: the group cannot be torn down without it.
+            self.broken = True
+            raise
         self._run(what, work.wait)
+        self.ready = True
 
     # -- collectives ----------------------------------------------------------------------------
     def mean(self, tensor: torch.Tensor, what: str = "all_reduce") -> torch.Tensor:
@@ -229,9 +239,13 @@ def _error_detail(exc: BaseException) -> str:
     if not lines:
         return type(exc).__name__
     detail = lines[0][:200]
-    last = [line for line in lines[1:] if line.lower().startswith("last error")]
-    if last:
-        detail += f" / {last[0][:200]}"
+    for k, line in enumerate(lines[1:], start=1):
+        if line.lower().startswith("last error"):
+            cause = line.split(":", 1)[1].strip() if ":" in line else ""
+            if not cause and k + 1 < len(lines):  # "Last error:" then the cause on its line
+                cause = lines[k + 1]
+            detail += f" / Last error: {cause[:200]}"
+            break
     return detail
 
 
@@ -257,13 +271,15 @@ def _is_comm_failure(exc: RuntimeError) -> bool:
 
 
 def pick_device(
-    requested: str, local_rank: int, world_size: int = 1, local_world_size: int = 1
+    requested: str, local_rank: int, world_size: int = 1, local_world_size: int | None = 1
 ) -> torch.device:
     """``auto``: this rank's GPU (``cuda:LOCAL_RANK``) when CUDA is present, else the CPU.
 
     Several ranks must not share a GPU (NCCL refuses it), so with several ranks the GPU is
-    always the local rank's, and a node with more ranks than GPUs is an error. One visible
-    GPU per process (SLURM's per-task binding) is the exception: every rank takes cuda:0.
+    always the local rank's, and a node with more ranks than GPUs is an error (when the
+    ranks per node are known: ``local_world_size`` None skips the check and leaves it to
+    NCCL). One visible GPU per process (SLURM's per-task binding) is the exception: every
+    rank takes cuda:0.
     """
     if requested == "auto":
         requested = "cuda" if torch.cuda.is_available() else "cpu"
@@ -287,7 +303,7 @@ def pick_device(
         if index is None or not 0 <= index < count:
             raise ConfigError(f"device: {requested} requested but there are {count} GPUs")
         return torch.device("cuda", index)
-    if count > 1 and local_world_size > count:
+    if count > 1 and local_world_size is not None and local_world_size > count:
         raise ConfigError(
             f"device: {local_world_size} ranks on this node but {count} GPUs; start at most "
             f"one rank per GPU (--nproc-per-node {count}) or train on CPUs with device=cpu"
@@ -310,15 +326,19 @@ def _env_int(name: str, default: int) -> int:
 def init_distributed(device: str = "auto", timeout_s: float = 1800.0) -> DistContext:
     """Join the process group described by the environment (or run alone without one).
 
-    ``timeout_s`` bounds every collective, including the rendezvous: a rank that never
-    arrives or dies makes the others fail with :class:`RankLostError` after at most this
-    long (sooner when the backend sees the connection drop).
+    ``timeout_s`` bounds every collective: a rank that dies makes the others fail with
+    :class:`RankLostError` after at most this long (sooner when the backend sees the
+    connection drop). The rendezvous and the backend's own timeout are ``timeout_s`` plus a
+    backstop of 300 s (see ``_BACKSTOP_S``).
     """
     world = _env_int("WORLD_SIZE", 1)
     rank = _env_int("RANK", 0)
     local_rank = _env_int("LOCAL_RANK", _env_int("SLURM_LOCALID", 0))
-    local_world = _env_int("LOCAL_WORLD_SIZE", _env_int("SLURM_NTASKS_PER_NODE", world))
-    dev = pick_device(device, local_rank, world, local_world)
+    known = next(
+        (n for n in ("LOCAL_WORLD_SIZE", "SLURM_NTASKS_PER_NODE") if n in os.environ), None
+    )
+    local_world = _env_int(known, world) if known else world  # for the threads per rank
+    dev = pick_device(device, local_rank, world, local_world if known else None)
     if dev.type == "cuda":
         torch.cuda.set_device(dev)  # pinned memory and NCCL use the current device
     if world <= 1:
@@ -331,6 +351,11 @@ def init_distributed(device: str = "auto", timeout_s: float = 1800.0) -> DistCon
             "(launch with torchrun, or set them as SLURM scripts do)"
         )
     backend = "nccl" if dev.type == "cuda" else "gloo"
+    if backend == "nccl":
+        # Errors are handled in Python (``_wait``): NCCL's watchdog should abort the
+        # communicator (so the pending work fails and ``_wait`` raises), not end the process
+        # before the state is saved (its default, 3).
+        os.environ.setdefault("TORCH_NCCL_ASYNC_ERROR_HANDLING", "2")
     ctx = DistContext(rank, world, local_rank, local_world, dev, backend, timeout_s)
     ctx._run(
         "the rendezvous",

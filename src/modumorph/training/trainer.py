@@ -204,6 +204,8 @@ class Trainer:
         self._robot_iter: dict[int, list[tuple[float, int]]] = {}
         self._staging: dict[tuple, torch.Tensor] = {}
         self._stop = _Stop()
+        self._latest: dict | None = None  # the snapshot after the last completed update
+        self._saved_for_stop = False
         self._reset_seed: int | None = self.seed  # seed of the next env reset (None: go on)
 
     @property
@@ -350,6 +352,8 @@ class Trainer:
         # Keeps each env slot's per-robot work (FA attention, HN weights) between steps.
         stepper = self.policy.rollout_stepper()
         for t in range(T):
+            if self._stop.requested and not self._saved_for_stop:
+                self._stop_requested()  # several ranks: save now, stop at the iteration end
             t0 = time.perf_counter()
             step_seeds = None
             if dropout and ppo.consistent_dropout:
@@ -442,11 +446,11 @@ class Trainer:
         curve: list[float] = []
         # The state after the last completed update; an interruption or a failure saves this,
         # never a half-collected or half-updated state. Only rank 0 writes, so only it keeps one.
-        snapshot = self._snapshot()
+        snapshot = self._latest = self._snapshot()
         obs = robot_ids = None
         self._stop = _Stop(cooperative=self.dist.enabled)
         # A collective still waiting some seconds after a stop signal gives up (a lost peer).
-        self.dist.interrupted = lambda: self._stop.requested
+        self.dist.interrupted = self._stop_requested
         try:
             with self._stop:
                 while self.iteration < total:
@@ -454,7 +458,7 @@ class Trainer:
                     if obs is None or boundary:
                         obs, robot_ids = self._reset_envs()
                     row = self._iteration(obs, robot_ids, total)
-                    snapshot = self._snapshot()
+                    snapshot = self._latest = self._snapshot()
                     obs, robot_ids = row.pop("_obs"), row.pop("_robot_ids")
                     curve.append(row["mean_return"])
                     if bar is not None:
@@ -487,6 +491,17 @@ class Trainer:
             if self.run is not None:
                 self.run.logger.close()
         return TrainResult(self.iteration, self.env_steps, interrupted, curve)
+
+    def _stop_requested(self) -> bool:
+        """Whether a stop signal has arrived. With several ranks the stop waits for the end of
+        the iteration, but torchrun kills the ranks 30 s after its SIGTERM (SLURM after its
+        ``--signal`` lead time), maybe before that: so on the first look after the signal,
+        rank 0 writes the state after the last completed update at once."""
+        if self._stop.requested and not self._saved_for_stop:
+            self._saved_for_stop = True
+            if self.run is not None and self._latest is not None:
+                self.run.save_checkpoint(self._latest)
+        return self._stop.requested
 
     def _snapshot(self) -> dict:
         """A host copy of the state: saving it after a failure touches no device, so it
