@@ -71,6 +71,15 @@ def _by_hand(mode: str, out: Path, args: list[str]) -> list[subprocess.Popen]:
     return procs
 
 
+def _wait_for_iterations(run: Path, rank0: subprocess.Popen, n: int) -> None:
+    """Until rank 0 has logged ``n`` iterations (it must not exit meanwhile)."""
+    deadline = time.monotonic() + 90
+    metrics = run / "metrics.csv"
+    while not metrics.is_file() or len(metrics.read_text().splitlines()) < 1 + n:
+        assert time.monotonic() < deadline and rank0.poll() is None
+        time.sleep(0.2)
+
+
 def _load(path: Path) -> dict:
     return torch.load(path, weights_only=True)
 
@@ -365,13 +374,7 @@ def test_a_signal_while_waiting_on_a_stalled_rank_saves_within_the_grace_period(
             "checkpoint_every=1000", "dist_timeout_s=600"]  # fmt: skip
     procs = _by_hand("stall:2", tmp_path, args)
     try:
-        deadline = time.monotonic() + 90
-        while (
-            not (run / "metrics.csv").is_file()
-            or len((run / "metrics.csv").read_text().splitlines()) < 3
-        ):
-            assert time.monotonic() < deadline and procs[0].poll() is None
-            time.sleep(0.2)
+        _wait_for_iterations(run, procs[0], 2)
         time.sleep(1.0)  # rank 0 is now waiting for rank 1, which never comes
         assert not (run / "checkpoint.pt").exists()  # checkpoint_every=1000: none yet
         procs[0].send_signal(signal.SIGTERM)
@@ -429,13 +432,7 @@ def test_a_signal_to_one_rank_stops_all_ranks_at_the_same_iteration(suite, tmp_p
             "checkpoint_every=1000", "dist_timeout_s=60"]  # fmt: skip
     procs = _by_hand("dump", tmp_path, args)
     try:
-        deadline = time.monotonic() + 90
-        while (
-            not (run / "metrics.csv").is_file()
-            or len((run / "metrics.csv").read_text().splitlines()) < 3
-        ):
-            assert time.monotonic() < deadline and procs[0].poll() is None
-            time.sleep(0.2)
+        _wait_for_iterations(run, procs[0], 2)
         procs[1].send_signal(signal.SIGTERM)  # as SLURM or a user would, to one rank only
         outs = [p.communicate(timeout=60) for p in procs]
     finally:
