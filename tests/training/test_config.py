@@ -63,7 +63,7 @@ def test_bf16_follows_the_learner_device(monkeypatch):
     import torch
 
     from modumorph.training.config import cpu_supports_bf16, learner_supports_bf16
-    from modumorph.training.trainer import check_bf16
+    from modumorph.training.placement import check_bf16
 
     assert learner_supports_bf16("cpu") == cpu_supports_bf16()
     monkeypatch.setattr(torch.cuda, "is_available", lambda: True)

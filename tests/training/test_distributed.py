@@ -448,7 +448,7 @@ def test_a_signal_to_one_rank_stops_all_ranks_at_the_same_iteration(suite, tmp_p
 
 def test_layout_and_device_errors_are_one_line_config_errors(suite, tmp_path, capsys):
     from modumorph.errors import ConfigError
-    from modumorph.training.trainer import check_layout, learner_device
+    from modumorph.training.placement import check_layout, learner_device
 
     cfg = resolve_train_config("smoke", {"global_batch": True, "ppo": {"num_envs": 3}})
     with pytest.raises(ConfigError, match="num_envs=3 is not divisible by the 2 ranks"):

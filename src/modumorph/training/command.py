@@ -109,7 +109,8 @@ def run_train(args) -> int:
     if args.single_robot and len(suite) != 1:
         raise ModumorphError(f"--single-robot needs one robot, the suite has {len(suite)}")
     from modumorph.training.distributed import init_distributed
-    from modumorph.training.trainer import check_layout, learner_device, train
+    from modumorph.training.placement import check_layout, learner_device
+    from modumorph.training.trainer import train
 
     dist = init_distributed(learner_device(cfg), cfg.dist_timeout_s)
     try:

@@ -23,9 +23,7 @@ from the seed, the rank and the iteration).
 
 from __future__ import annotations
 
-import dataclasses
 import os
-import signal
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -37,18 +35,20 @@ from modumorph.envs.factory import suite_env_factory
 from modumorph.envs.sampling import make_sampler
 from modumorph.envs.unimal_env import EnvConfig
 from modumorph.envs.vector import MultiRobotVectorEnv
-from modumorph.errors import ConfigError, ModumorphError
+from modumorph.errors import ModumorphError
 from modumorph.policies.actor_critic import ActorCritic
 from modumorph.robots.morphology import load_morphology
 from modumorph.robots.suites import Suite
 from modumorph.training.checkpoint import host_copy
-from modumorph.training.config import PPOConfig, TrainConfig
-from modumorph.training.distributed import DistContext, RankLostError, pick_device, rank_seed
+from modumorph.training.config import TrainConfig
+from modumorph.training.distributed import DistContext, RankLostError, rank_seed
 from modumorph.training.gae import compute_gae
 from modumorph.training.normalize import ObsNormalizer, RewardScaler, sync_statistics
+from modumorph.training.placement import check_bf16, check_layout, single_process
 from modumorph.training.ppo import learning_rate, ppo_update
 from modumorph.training.run_dir import RunDir
 from modumorph.training.shards import ShardSampler, robot_cost, shard_robots
+from modumorph.training.stop import StopSignal
 
 STATIC_KEYS = ("context", "limb_mask", "action_mask")
 
@@ -59,88 +59,6 @@ class TrainResult:
     env_steps: int
     interrupted: bool
     mean_returns: list[float] = field(default_factory=list)
-
-
-class _Stop:
-    """Turns SIGTERM into the same clean stop as Ctrl-C.
-
-    Alone, a signal stops the run at once (the last completed update is saved). With
-    several ranks (``cooperative``) a first SIGINT or SIGTERM only raises ``requested``; the
-    ranks agree on it at the end of the iteration and all stop there together, so no rank
-    is left waiting in a collective. A second signal stops at once.
-    """
-
-    def __init__(self, cooperative: bool = False):
-        self.requested = False
-        self.cooperative = cooperative
-        self._old: dict = {}
-
-    def __enter__(self):
-        def handler(signum, frame):
-            if self.cooperative and not self.requested:
-                self.requested = True
-                return
-            self.requested = True
-            raise KeyboardInterrupt
-
-        signals = (signal.SIGTERM, signal.SIGINT) if self.cooperative else (signal.SIGTERM,)
-        try:
-            for sig in signals:
-                self._old[sig] = signal.signal(sig, handler)
-        except ValueError:  # not the main thread
-            self._old = {}
-        return self
-
-    def __exit__(self, *exc):
-        for sig, old in self._old.items():
-            signal.signal(sig, old)
-
-
-def learner_device(cfg: TrainConfig) -> str:
-    """The device setting to use: bitwise-exact (deterministic) runs stay on the CPU."""
-    if not cfg.deterministic:
-        return cfg.device
-    if cfg.device not in ("auto", "cpu"):
-        raise ConfigError(f"deterministic: bitwise resume needs device=cpu, got {cfg.device!r}")
-    return "cpu"
-
-
-def single_process(cfg: TrainConfig) -> DistContext:
-    """The context of a run without a process group, on the learner device of ``cfg``."""
-    device = pick_device(learner_device(cfg), 0)
-    if device.type == "cuda":
-        torch.cuda.set_device(device)  # pinned buffers and caches go with the learner's GPU
-    return DistContext(device=device, timeout_s=cfg.dist_timeout_s)
-
-
-def check_bf16(cfg: TrainConfig, device: torch.device) -> None:
-    """bf16 autocast on a GPU without bfloat16 would fail inside the first update."""
-    if cfg.bf16 and device.type == "cuda" and not torch.cuda.is_bf16_supported():
-        raise ConfigError(
-            f"bf16: {torch.cuda.get_device_name(device)} has no bfloat16; set bf16=false"
-        )
-
-
-def check_layout(cfg: TrainConfig, world_size: int) -> PPOConfig:
-    """This rank's PPO config, or a clear error before anything is written."""
-    if world_size > 1 and cfg.deterministic:
-        raise ConfigError("deterministic: exact resume is for single-process runs only")
-    return local_ppo(cfg.ppo, world_size, cfg.global_batch)
-
-
-def local_ppo(ppo: PPOConfig, world_size: int, global_batch: bool) -> PPOConfig:
-    """This rank's PPO sizes: the configured ones, or (``global_batch``) a 1/K share of them."""
-    if not global_batch or world_size == 1:
-        return ppo
-    for name in ("num_envs", "minibatch_size"):
-        if getattr(ppo, name) % world_size:
-            raise ConfigError(
-                f"global_batch: ppo.{name}={getattr(ppo, name)} is not divisible by the "
-                f"{world_size} ranks"
-            )
-    return dataclasses.replace(
-        ppo, num_envs=ppo.num_envs // world_size, minibatch_size=ppo.minibatch_size // world_size
-    )
 
 
 class Trainer:
@@ -203,7 +121,7 @@ class Trainer:
         self.episode_lengths: list[int] = []
         self._robot_iter: dict[int, list[tuple[float, int]]] = {}
         self._staging: dict[tuple, torch.Tensor] = {}
-        self._stop = _Stop()
+        self._stop = StopSignal()
         self._latest: dict | None = None  # the snapshot after the last completed update
         self._saved_for_stop = False
         self._reset_seed: int | None = self.seed  # seed of the next env reset (None: go on)
@@ -448,7 +366,7 @@ class Trainer:
         # never a half-collected or half-updated state. Only rank 0 writes, so only it keeps one.
         snapshot = self._latest = self._snapshot()
         obs = robot_ids = None
-        self._stop = _Stop(cooperative=self.dist.enabled)
+        self._stop = StopSignal(cooperative=self.dist.enabled)
         # A collective still waiting some seconds after a stop signal gives up (a lost peer).
         self.dist.interrupted = self._stop_requested
         try:
