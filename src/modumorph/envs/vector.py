@@ -26,18 +26,20 @@ Determinism: every episode is reset with an explicit seed drawn from env *i*'s o
 ``SeedSequence(seed, spawn_key=(0, i))``, so trajectories do not depend on how envs are
 spread over workers or which pooled env object serves an episode; in-process and
 multi-process runs with the same seed are identical.
+
+This module is the parent's side: the public env, its options, starting and stopping the
+workers, seeds, the sampler and the step contract. What steps the envs (in a worker process
+or in-process) is in :mod:`modumorph.envs.vector_worker`; the buffer layout and the pipe
+messages both sides share are in :mod:`modumorph.envs.vector_shared`.
 """
 
 from __future__ import annotations
 
-import math
 import multiprocessing as mp
 import os
 import pickle
-import signal
 import time
 import weakref
-from collections import OrderedDict
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from multiprocessing.connection import Connection, wait
@@ -48,26 +50,20 @@ import numpy as np
 from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space
 
-from modumorph.envs.observations import ProprioBatch
 from modumorph.envs.sampling import RobotSampler, make_sampler
+from modumorph.envs.vector_shared import (
+    _STEP,
+    _STEPPED,
+    EnvFactory,
+    _Layout,
+    _obs_spec,
+    _one_line,
+)
+from modumorph.envs.vector_shared import RESERVED_INFO_KEYS as RESERVED_INFO_KEYS
+from modumorph.envs.vector_worker import _EnvFailure, _EnvPool, _EnvSlots, _worker_main
 from modumorph.errors import ConfigError, ModumorphError
 
 __all__ = ["MultiRobotVectorEnv", "VectorEnvOptions", "EnvFactory"]
-
-EnvFactory = Callable[[int], gym.Env]
-"""``make_env(robot_id) -> gymnasium.Env`` for one robot; must be picklable for workers."""
-
-#: Info keys the vector env sets itself; an env's own info entries of these names are dropped.
-RESERVED_INFO_KEYS = frozenset({"robot_id", "robot", "episode", "final_obs", "final_info"})
-
-_ALIGN = 64
-
-#: The two messages of every step, raw bytes instead of pickles (the replies of the other
-#: commands are pickles, which never start with these bytes): parent -> worker "step
-#: every slot", and worker -> parent "stepped, no episode ended". Every other step reply
-#: is a pickled ``("ok", (finished, built))`` or ``("error", message)``.
-_STEP = b"s"
-_STEPPED = b"k"
 
 
 @dataclass(frozen=True)
@@ -110,395 +106,7 @@ class VectorEnvOptions:
             raise ConfigError(f"num_workers: expected >= 0 or None, got {self.num_workers}")
 
 
-# -- shared buffers ---------------------------------------------------------------------------
-
-
-@dataclass(frozen=True)
-class _Field:
-    name: str
-    shape: tuple[int, ...]
-    dtype: str
-    offset: int
-
-    @property
-    def nbytes(self) -> int:
-        return int(np.prod(self.shape, dtype=np.int64)) * np.dtype(self.dtype).itemsize
-
-
-class _Layout:
-    """Byte layout of all per-step arrays inside one flat shared buffer (picklable)."""
-
-    def __init__(self, specs: Sequence[tuple[str, tuple[int, ...], np.dtype]]):
-        fields, offset = [], 0
-        for name, shape, dtype in specs:
-            field = _Field(name, tuple(int(s) for s in shape), np.dtype(dtype).str, offset)
-            fields.append(field)
-            offset += -(-field.nbytes // _ALIGN) * _ALIGN
-        self.fields = tuple(fields)
-        self.nbytes = max(offset, _ALIGN)
-
-    def views(self, buffer: Any) -> dict[str, np.ndarray]:
-        raw = np.frombuffer(buffer, dtype=np.uint8)
-        return {
-            f.name: raw[f.offset : f.offset + f.nbytes].view(f.dtype).reshape(f.shape)
-            for f in self.fields
-        }
-
-
-def _obs_spec(space: gym.Space) -> dict[str, tuple[tuple[int, ...], np.dtype]]:
-    """Key -> (shape, dtype) of a Dict observation space with fixed-shape entries."""
-    if not isinstance(space, gym.spaces.Dict):
-        raise ModumorphError(
-            f"vector env: observation_space must be a gymnasium Dict space, got {type(space).__name__}"
-        )
-    spec = {}
-    for key, sub in space.spaces.items():
-        if sub.shape is None or sub.dtype is None:
-            raise ModumorphError(
-                f"vector env: observation key {key!r} has no fixed shape/dtype ({sub})"
-            )
-        spec[key] = (tuple(sub.shape), np.dtype(sub.dtype))
-    return spec
-
-
-def _one_line(exc: BaseException) -> str:
-    text = " ".join(str(exc).split())
-    return f"{type(exc).__name__}: {text}" if text else type(exc).__name__
-
-
-def _info_scalars(info: dict[str, Any]) -> dict[str, bool | int | float]:
-    """The bool / int / float entries of a finished step's info (what crosses the pipe)."""
-    out: dict[str, bool | int | float] = {}
-    for key, value in info.items():
-        if key in RESERVED_INFO_KEYS or key.startswith("_"):
-            continue
-        if isinstance(value, bool | np.bool_):
-            out[key] = bool(value)
-        elif isinstance(value, int | np.integer):
-            out[key] = int(value)
-        elif isinstance(value, float | np.floating):
-            out[key] = float(value)
-    return out
-
-
-# -- the envs of one worker -------------------------------------------------------------------
-
-
-class _EnvFailure(Exception):
-    """An env (or its factory) raised; carries which env/robot and the one-line cause."""
-
-    def __init__(self, env_index: int, robot_id: int, phase: str, cause: str):
-        self.message = f"env {env_index} (robot {robot_id}) failed in {phase}: {cause}"
-        super().__init__(self.message)
-
-
-class _EnvPool:
-    """Env objects not in use, per robot, so that a robot's model is compiled once per worker.
-
-    With ``max_envs`` set, the free env released longest ago is closed whenever more than
-    ``max_envs`` env objects exist (in use plus free); envs in use are never evicted.
-    """
-
-    def __init__(self, make_env: EnvFactory, obs_spec: dict[str, Any], max_envs: int | None):
-        self.make_env = make_env
-        self.obs_spec = obs_spec
-        self.max_envs = max_envs
-        self.free: OrderedDict[int, list[gym.Env]] = OrderedDict()  # oldest release first
-        self.total = 0  # env objects alive, in use or free
-        self.built = 0  # make_env calls so far
-
-    def count(self, robot: int) -> int:
-        return len(self.free.get(robot, ()))
-
-    def take(self, robot: int, slot: int) -> gym.Env:
-        """A free env of ``robot``, or a newly built one (``slot`` is for error messages)."""
-        free = self.free.get(robot)
-        if free:
-            env = free.pop()
-            if not free:
-                del self.free[robot]
-            return env
-        return self.build(robot, slot)
-
-    def build(self, robot: int, slot: int) -> gym.Env:
-        try:
-            env = self.make_env(robot)
-        except Exception as exc:
-            raise _EnvFailure(slot, robot, "make_env", _one_line(exc)) from exc
-        self.built += 1
-        self.total += 1
-        spec = _obs_spec(env.observation_space)
-        if spec != self.obs_spec:
-            raise _EnvFailure(
-                slot,
-                robot,
-                "make_env",
-                f"observation space {spec} differs from robot 0's {self.obs_spec}",
-            )
-        self._evict()
-        return env
-
-    def give(self, robot: int, env: gym.Env) -> None:
-        self.free.setdefault(robot, []).append(env)
-        self.free.move_to_end(robot)
-        self._evict()
-
-    def _evict(self) -> None:
-        while self.max_envs is not None and self.total > self.max_envs and self.free:
-            robot, envs = next(iter(self.free.items()))
-            env = envs.pop(0)
-            if not envs:
-                del self.free[robot]
-            self.total -= 1
-            _close_quietly(env)
-
-    def close(self) -> None:
-        for envs in self.free.values():
-            for env in envs:
-                _close_quietly(env)
-        self.free.clear()
-        self.total = 0
-
-
-def _close_quietly(env: gym.Env) -> None:
-    try:
-        env.close()
-    except Exception:  # noqa: S110 - closing is best effort
-        pass
-
-
-class _EnvSlots:
-    """Steps a set of env slots in series; the same code runs in a worker or in-process.
-
-    Each step writes every env's observation into its row of the shared ``obs/*`` buffers,
-    the last observation of a finished episode included: the parent copies those rows into
-    ``final_obs`` before the reset that overwrites them. Envs with ``step_into`` (the
-    UNIMAL env) write their rows directly; any other env's ``step`` result is copied in.
-    """
-
-    def __init__(
-        self,
-        slots: Sequence[int],
-        buffers: dict[str, np.ndarray],
-        pool: _EnvPool,
-    ):
-        self.slots = list(slots)
-        self.obs = {k: buffers[f"obs/{k}"] for k in pool.obs_spec}
-        self.rows = {slot: {k: buf[slot] for k, buf in self.obs.items()} for slot in self.slots}
-        self.action = buffers["action"]
-        self.reward = buffers["reward"]
-        self.terminated = buffers["terminated"]
-        self.truncated = buffers["truncated"]
-        # The slots are consecutive env indices: one slice covers them in the (N,) buffers.
-        self.span = slice(self.slots[0], self.slots[-1] + 1)
-        self.action_rows = self.action[self.span]
-        self.pool = pool
-        self.active: dict[int, tuple[int, gym.Env]] = {}  # slot -> (robot, env)
-        self.steppers: dict[int, Callable[[np.ndarray, dict], tuple]] = {}
-        # Envs whose proprioceptive observations are written together (see _batchable).
-        self.batched: dict[int, gym.Env] = {}
-        proprio = self.obs.get("proprioceptive")
-        self.batch = None
-        if proprio is not None and proprio.dtype == np.float32 and proprio.ndim == 3:
-            self.batch = ProprioBatch(len(self.slots), proprio.shape[1])
-            self.proprio_rows = proprio[self.span]
-
-    def reset(self, items: Sequence[tuple[int, int, int]]) -> int:
-        """Reset ``(slot, robot, seed)`` items (old envs go back to the pool first);
-        returns the number of envs built so far."""
-        for slot, _, _ in items:
-            if slot in self.active:
-                robot, env = self.active.pop(slot)
-                self.pool.give(robot, env)
-        for slot, robot, seed in items:
-            env = self.pool.take(robot, slot)
-            self.active[slot] = (robot, env)
-            self.steppers[slot] = _stepper(env)
-            self._bind_batch(slot, env)
-            try:
-                obs, info = env.reset(seed=seed)
-                reported = info.get("robot_id", robot)
-                if int(reported) != robot:
-                    raise ValueError(
-                        f"make_env({robot}) built an env reporting robot_id {reported}"
-                    )
-                for key, buf in self.rows[slot].items():
-                    buf[...] = obs[key]
-            except Exception as exc:
-                raise _EnvFailure(slot, robot, "reset", _one_line(exc)) from exc
-        return self.pool.built
-
-    def preload(self, robots: Sequence[int], copies: int = 1) -> int:
-        """Build envs until each robot has ``copies`` (in use + free); returns envs built so far."""
-        in_use: dict[int, int] = {}
-        for robot, _ in self.active.values():
-            in_use[robot] = in_use.get(robot, 0) + 1
-        for robot in robots:
-            for _ in range(copies - in_use.get(robot, 0) - self.pool.count(robot)):
-                self.pool.give(robot, self.pool.build(robot, self.slots[0]))
-        return self.pool.built
-
-    def _bind_batch(self, slot: int, env: gym.Env) -> None:
-        if self.batch is None:
-            return
-        index = slot - self.span.start
-        if _batchable(env, self.batch.staging.num_tokens):
-            self.batched[slot] = env
-            self.batch.bind(index, env.proprio_writer)
-        else:
-            self.batched.pop(slot, None)
-            self.batch.writers[index] = None
-
-    def step(self) -> tuple[list[tuple[int, dict[str, bool | int | float]]], int]:
-        """Step every slot with its action row; returns the finished slots' info scalars
-        and the number of envs built so far."""
-        if len(self.batched) == len(self.slots):
-            results = self._step_batched()
-        else:
-            results = self._step_each()
-        finished = []
-        rewards, terminations, truncations = [], [], []
-        for slot, (reward, terminated, truncated, info) in zip(self.slots, results, strict=True):
-            rewards.append(reward)
-            terminations.append(terminated)
-            truncations.append(truncated)
-            if terminated or truncated:
-                finished.append((slot, _info_scalars(info)))
-        # One conversion per buffer instead of three scalar writes per env.
-        self.reward[self.span] = rewards
-        self.terminated[self.span] = terminations
-        self.truncated[self.span] = truncations
-        return finished, self.pool.built
-
-    def _step_each(self) -> list[tuple]:
-        """Every env steps and writes its own observation rows."""
-        results = []
-        action, rows, steppers = self.action, self.rows, self.steppers
-        for slot in self.slots:
-            try:
-                results.append(steppers[slot](action[slot], rows[slot]))
-            except Exception as exc:
-                raise _EnvFailure(slot, self.active[slot][0], "step", _one_line(exc)) from exc
-        return results
-
-    def _step_batched(self) -> list[tuple]:
-        """Every env steps its physics, then one :class:`ProprioBatch` write fills all the
-        proprioceptive rows, then each env writes the rest of its observation (height map,
-        unstable-state clean-up). The rows hold every static entry since the reset."""
-        states = []
-        action, envs, batch, start = self.action, self.batched, self.batch, self.span.start
-        # One finiteness check for all action rows (a finite sum has no NaN or inf); if it
-        # fails, each env checks and cleans its own controls.
-        finite = math.isfinite(np.add.reduce(self.action_rows, axis=None))
-        for slot in self.slots:
-            try:
-                states.append(envs[slot].step_state(action[slot], finite))
-                batch.gather(slot - start)  # while its MjData is in cache
-            except Exception as exc:
-                raise _EnvFailure(slot, self.active[slot][0], "step", _one_line(exc)) from exc
-        batch.finish(self.proprio_rows)
-        for slot, state in zip(self.slots, states, strict=True):
-            try:
-                envs[slot].write_obs(self.rows[slot], safe=state[4], statics=False, proprio=False)
-            except Exception as exc:
-                raise _EnvFailure(slot, self.active[slot][0], "step", _one_line(exc)) from exc
-        return [state[:4] for state in states]
-
-    def close(self) -> None:
-        for _, env in self.active.values():
-            _close_quietly(env)
-        self.active.clear()
-        self.steppers.clear()
-        self.batched.clear()
-        self.pool.close()
-
-
-def _batchable(env: gym.Env, num_tokens: int) -> bool:
-    """Whether ``env``'s class offers the batched step (``step_state``, ``proprio_writer``
-    and ``write_obs``, as ``UnimalEnv``) for this token count; looked up on the class so
-    that a wrapper is never bypassed."""
-    cls = type(env)
-    if not all(callable(getattr(cls, name, None)) for name in ("step_state", "write_obs")):
-        return False
-    if not isinstance(getattr(cls, "proprio_writer", None), property):
-        return False
-    return env.proprio_writer.staging.num_tokens == num_tokens
-
-
-def _stepper(env: gym.Env) -> Callable[[np.ndarray, dict[str, np.ndarray]], tuple]:
-    """``(action_row, obs_rows) -> (reward, terminated, truncated, info)`` for ``env``.
-
-    The env's own ``step_into`` (see ``UnimalEnv.step_into``) when its class defines
-    one (looked up on the class, so
-    that a wrapper forwarding attributes to the env inside is never bypassed); otherwise
-    ``step`` on a copy of the action row (the env may keep it; the buffer changes next
-    step), its observation copied into the rows.
-    """
-    if callable(getattr(type(env), "step_into", None)):
-        step_into = env.step_into
-
-        def step_rows(action: np.ndarray, rows: dict[str, np.ndarray]) -> tuple:
-            # The rows hold this env's full observation since its reset: write only the
-            # entries that change.
-            return step_into(action, rows, False)
-
-        return step_rows
-
-    def step(action: np.ndarray, rows: dict[str, np.ndarray]) -> tuple:
-        obs, reward, terminated, truncated, info = env.step(action.copy())
-        for key, buf in rows.items():
-            buf[...] = obs[key]
-        return reward, terminated, truncated, info
-
-    return step
-
-
-def _worker_main(
-    index: int,
-    conn: Connection,
-    make_env: EnvFactory,
-    slots: list[int],
-    layout: _Layout,
-    shared: Any,
-    obs_spec: dict[str, tuple[tuple[int, ...], np.dtype]],
-    max_envs: int | None,
-) -> None:
-    """Body of a worker process: answer control messages until "close" or a closed pipe.
-
-    Every reply is ``("ok", result)`` or ``("error", one-line message)``; results carry the
-    worker's count of built envs so that the parent can report compile activity.
-    """
-    signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the parent's to handle
-    core = _EnvSlots(slots, layout.views(shared), _EnvPool(make_env, obs_spec, max_envs))
-    handlers: dict[str, Callable[[Any], Any]] = {
-        "step": lambda _: core.step(),
-        "reset": core.reset,
-        "preload": lambda arg: core.preload(*arg),
-    }
-    try:
-        conn.send(("ok", None))
-        while True:
-            raw = conn.recv_bytes()
-            command, arg = ("step", None) if raw == _STEP else pickle.loads(raw)
-            if command == "close":
-                break
-            try:
-                result = handlers[command](arg)
-            except _EnvFailure as exc:
-                conn.send(("error", exc.message))
-                continue
-            except Exception as exc:
-                conn.send(("error", f"worker {index}: {command}: {_one_line(exc)}"))
-                continue
-            if command == "step" and not result[0]:
-                conn.send_bytes(_STEPPED)  # steps build no envs: the count is unchanged
-            else:
-                conn.send(("ok", result))
-    except (EOFError, BrokenPipeError, ConnectionResetError, KeyboardInterrupt):
-        pass  # the parent went away
-    finally:
-        core.close()
-        conn.close()
+# -- stopping workers -------------------------------------------------------------------------
 
 
 def _shutdown(
