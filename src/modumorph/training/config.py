@@ -9,7 +9,6 @@ defaults to the paper's value for that method and task (``table:ES``).
 from __future__ import annotations
 
 import dataclasses
-import os
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -170,26 +169,21 @@ def cpu_supports_bf16() -> bool:
 
 
 def learner_supports_bf16(device: str = "auto") -> bool:
-    """Native bfloat16 on the device the update will run on: compute capability 8 or more
-    (Ampere and later; older GPUs only emulate it, slowly) when the learner goes to CUDA
-    (``device`` cuda[:N], or auto with a GPU: this rank's ``cuda:LOCAL_RANK``), else the
-    CPU's flags. Asks for the capability only, so no GPU context is created here."""
+    """Native bfloat16 on the device the update will run on: the CPU's flags for a CPU
+    learner; for a GPU learner (the one :func:`~modumorph.training.distributed.pick_device`
+    gives this rank), compute capability 8 or more (Ampere and later; older GPUs only
+    emulate it, slowly). Asks for the capability only, so no GPU context is created here."""
     import torch
 
-    on_gpu = device.startswith("cuda") or (device == "auto" and torch.cuda.is_available())
-    if not on_gpu:
-        return cpu_supports_bf16()
-    if not torch.cuda.is_available():
-        return False  # pick_device reports the missing GPU
+    from modumorph.training.distributed import local_rank_from_env, pick_device
+
     try:
-        if device in ("auto", "cuda"):
-            local = os.environ.get("LOCAL_RANK", os.environ.get("SLURM_LOCALID", "0"))
-            index = int(local) % max(1, torch.cuda.device_count())
-        else:
-            index = torch.device(device).index or 0
-        return torch.cuda.get_device_capability(index)[0] >= 8
-    except (RuntimeError, ValueError, AssertionError):
-        return False  # a bad device or LOCAL_RANK is reported where it is used
+        learner = pick_device(device, local_rank_from_env())
+    except ConfigError:
+        return False  # a bad device or LOCAL_RANK is reported where the device is picked
+    if learner.type != "cuda":
+        return cpu_supports_bf16()
+    return torch.cuda.get_device_capability(learner.index)[0] >= 8
 
 
 def merge(base: dict, extra: dict) -> dict:

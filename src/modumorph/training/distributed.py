@@ -102,7 +102,6 @@ class DistContext:
             raise self._lost(what, detail) from None
 
     def _lost(self, what: str, reason: str) -> RankLostError:
-        self.broken = True
         return RankLostError(
             f"distributed: rank {self.rank} of {self.world_size} lost the group during "
             f"{what} (another rank died or cannot be reached: {reason})"
@@ -192,10 +191,12 @@ class DistContext:
         """Rank 0's ``obj`` on every rank."""
         if not self.enabled:
             return obj
-        data = self._bytes(pickle.dumps(obj) if self.is_main else b"")
-        size = torch.tensor([data.numel()], dtype=torch.int64, device=self.device)
+        payload = pickle.dumps(obj) if self.is_main else b""
+        size = torch.tensor([len(payload)], dtype=torch.int64, device=self.device)
         self._collective(what, dist.broadcast, size, src=0)
-        if not self.is_main:
+        if self.is_main:
+            data = self._bytes(payload)
+        else:
             data = torch.empty(int(size.cpu()), dtype=torch.uint8, device=self.device)
         self._collective(what, dist.broadcast, data, src=0)
         return obj if self.is_main else _unpickle(data)
@@ -213,9 +214,8 @@ class DistContext:
                 self._wait(what, work)
 
     def _bytes(self, payload: bytes) -> torch.Tensor:
-        return torch.frombuffer(bytearray(payload) or bytearray(1), dtype=torch.uint8)[
-            : len(payload)
-        ].to(self.device)
+        """A pickle (never empty) as a uint8 tensor on the collectives' device."""
+        return torch.frombuffer(bytearray(payload), dtype=torch.uint8).to(self.device)
 
     def close(self) -> None:
         """Leave the group. After a failed collective the backend may still be waiting on
@@ -323,6 +323,12 @@ def _env_int(name: str, default: int) -> int:
         ) from None
 
 
+def local_rank_from_env() -> int:
+    """This process's rank on its node: torchrun's ``LOCAL_RANK``, else SLURM's
+    ``SLURM_LOCALID``, else 0."""
+    return _env_int("LOCAL_RANK", _env_int("SLURM_LOCALID", 0))
+
+
 def init_distributed(device: str = "auto", timeout_s: float = 1800.0) -> DistContext:
     """Join the process group described by the environment (or run alone without one).
 
@@ -333,7 +339,7 @@ def init_distributed(device: str = "auto", timeout_s: float = 1800.0) -> DistCon
     """
     world = _env_int("WORLD_SIZE", 1)
     rank = _env_int("RANK", 0)
-    local_rank = _env_int("LOCAL_RANK", _env_int("SLURM_LOCALID", 0))
+    local_rank = local_rank_from_env()
     known = next(
         (n for n in ("LOCAL_WORLD_SIZE", "SLURM_NTASKS_PER_NODE") if n in os.environ), None
     )

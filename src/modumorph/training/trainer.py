@@ -122,7 +122,7 @@ class Trainer:
         self._robot_iter: dict[int, list[tuple[float, int]]] = {}
         self._staging: dict[tuple, torch.Tensor] = {}
         self._stop = StopSignal()
-        self._latest: dict | None = None  # the snapshot after the last completed update
+        self._latest: dict = {}  # the snapshot after the last completed update (train())
         self._saved_for_stop = False
         self._reset_seed: int | None = self.seed  # seed of the next env reset (None: go on)
 
@@ -270,7 +270,7 @@ class Trainer:
         # Keeps each env slot's per-robot work (FA attention, HN weights) between steps.
         stepper = self.policy.rollout_stepper()
         for t in range(T):
-            if self._stop.requested and not self._saved_for_stop:
+            if self._stop.requested:
                 self._stop_requested()  # several ranks: save now, stop at the iteration end
             t0 = time.perf_counter()
             step_seeds = None
@@ -364,7 +364,7 @@ class Trainer:
         curve: list[float] = []
         # The state after the last completed update; an interruption or a failure saves this,
         # never a half-collected or half-updated state. Only rank 0 writes, so only it keeps one.
-        snapshot = self._latest = self._snapshot()
+        self._latest = self._snapshot()
         obs = robot_ids = None
         self._stop = StopSignal(cooperative=self.dist.enabled)
         # A collective still waiting some seconds after a stop signal gives up (a lost peer).
@@ -376,7 +376,7 @@ class Trainer:
                     if obs is None or boundary:
                         obs, robot_ids = self._reset_envs()
                     row = self._iteration(obs, robot_ids, total)
-                    snapshot = self._latest = self._snapshot()
+                    self._latest = self._snapshot()
                     obs, robot_ids = row.pop("_obs"), row.pop("_robot_ids")
                     curve.append(row["mean_return"])
                     if bar is not None:
@@ -390,17 +390,17 @@ class Trainer:
                         raise KeyboardInterrupt
         except KeyboardInterrupt:
             interrupted = True
-            self._save_snapshot(snapshot)
+            self._save_snapshot(self._latest)
         except RankLostError as exc:
-            path = self._save_snapshot(snapshot)
+            path = self._save_snapshot(self._latest)
             if path is not None:
                 raise RankLostError(
-                    f"{exc}; the state after iteration {snapshot['iteration']} is saved in "
+                    f"{exc}; the state after iteration {self._latest['iteration']} is saved in "
                     f"{path} (continue with: modumorph train --resume {self.run.path})"
                 ) from None
             raise
         except Exception:
-            self._save_snapshot(snapshot)  # whatever failed, the completed work is kept
+            self._save_snapshot(self._latest)  # whatever failed, the completed work is kept
             raise
         finally:
             if bar is not None:
@@ -417,7 +417,7 @@ class Trainer:
         rank 0 writes the state after the last completed update at once."""
         if self._stop.requested and not self._saved_for_stop:
             self._saved_for_stop = True
-            if self.run is not None and self._latest is not None:
+            if self.run is not None:
                 self.run.save_checkpoint(self._latest)
         return self._stop.requested
 
