@@ -1,0 +1,268 @@
+"""The study: a resumable grid of training runs and their zero-shot evaluation, with the
+paper's table, training curves and a machine-readable summary written as small files.
+
+    python benchmarks/reproduce.py run --out runs/study --docs docs/reproduction \\
+        --methods modumorph metamorph-star --seeds 1409 1410 1411 --steps 5000000
+    python benchmarks/reproduce.py status --out runs/study
+    python benchmarks/reproduce.py collect --out runs/study
+
+``run`` trains each run of the grid in turn (``modumorph train --no-eval``), evaluates it
+zero-shot on the test robots (``modumorph evaluate``), and after every finished run copies a
+light record (config, metrics, evaluation; no checkpoint) into ``--docs`` and rebuilds the
+table, curves and ``summary.json`` there. Stop it at any time (Ctrl-C, kill): the next
+``run`` with the same ``--out`` resumes the run it was in from its last checkpoint. On another
+machine, with only the committed ``--docs`` folder, ``run`` skips every run recorded there
+as done and starts the others afresh.
+
+The grid is saved as ``study.json`` in ``--out`` (and in ``--docs``); a later ``run`` with a
+different grid is refused. Extra ``KEY=VALUE`` arguments are passed to every ``train``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import shutil
+import subprocess
+import sys
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+EVAL_NAME = "study_test"
+# The paper's zero-shot table (test robots, 100M steps for FT, 3 seeds).
+PAPER_FT = {
+    "metamorph": (1384, 62),
+    "metamorph-star": (1266, 105),
+    "fa": (1439, 27),
+    "hn": (1259, 112),
+    "modumorph": (1490, 59),
+}
+RECORD_FILES = ("config.yaml", "metrics.csv")
+EVAL_FILES = ("returns.json", "returns.csv", "robots.csv")
+
+
+@dataclass(frozen=True)
+class Study:
+    """The grid. Every run shares everything but its method and seed."""
+
+    task: str = "ft"
+    methods: tuple[str, ...] = ("modumorph", "metamorph-star")
+    seeds: tuple[int, ...] = (1409, 1410, 1411)
+    steps: int = 5_000_000
+    robots: str = "unimal-100/train"
+    test_robots: str = "unimal-100/test"
+    episodes: int = 8
+    preset: str = "cpu"
+    overrides: tuple[str, ...] = field(default_factory=tuple)
+
+    def runs(self) -> list[tuple[str, str, int]]:
+        """(name, method, seed) in the order they are trained: seed-major, so that an
+        interrupted study has every method at the same number of seeds."""
+        return [(f"{m}-s{s}", m, s) for s in self.seeds for m in self.methods]
+
+
+def fail(message: str) -> None:
+    print(f"reproduce: error: {message}", file=sys.stderr)
+    raise SystemExit(2)
+
+
+def load_or_save_study(out: Path, docs: Path, asked: Study | None) -> Study:
+    """The study of ``out`` (or of ``docs``), checked against the one asked for."""
+    for where in (out / "study.json", docs / "study.json"):
+        if where.is_file():
+            data = json.loads(where.read_text())
+            saved = Study(**{k: tuple(v) if isinstance(v, list) else v for k, v in data.items()})
+            if asked is not None and asked != saved:
+                fail(f"{where} holds another grid ({saved}); use another --out/--docs")
+            break
+    else:
+        if asked is None:
+            fail(f"{out}: no study.json; start the study with its grid options")
+        saved = asked
+    for where in (out, docs):
+        where.mkdir(parents=True, exist_ok=True)
+        (where / "study.json").write_text(json.dumps(dataclasses.asdict(saved), indent=1) + "\n")
+    return saved
+
+
+def modumorph(*args: str) -> int:
+    """Run one modumorph command in this Python; its exit status."""
+    cmd = [sys.executable, "-m", "modumorph", *args]
+    print("+", " ".join(cmd), flush=True)
+    return subprocess.call(cmd)
+
+
+def is_recorded(docs: Path, name: str) -> bool:
+    returns = docs / "runs" / name / "evaluation" / EVAL_NAME / "returns.json"
+    if not returns.is_file():
+        return False
+    return bool(json.loads(returns.read_text()).get("complete"))
+
+
+def run_one(study: Study, out: Path, docs: Path, name: str, method: str, seed: int) -> None:
+    """Train (or resume) one run, evaluate it, and record it in ``docs``."""
+    run = out / "runs" / name
+    trained = run / "study_trained"
+    if not trained.is_file():
+        if (run / "checkpoint.pt").is_file():
+            code = modumorph("train", "--resume", str(run), "--no-progress")
+        else:
+            code = modumorph(
+                "train", "--preset", study.preset, "--task", study.task, "--method", method,
+                "--robots", study.robots, "--steps", str(study.steps), "--seed", str(seed),
+                "--out", str(run), "--force", "--no-eval", "--no-progress", *study.overrides,
+            )  # fmt: skip
+        if code != 0:
+            fail(f"training {name} stopped (exit {code}); rerun the same command to continue")
+        trained.write_text("ok\n")
+    code = modumorph(
+        "evaluate", str(run), "--robots", study.test_robots, "--episodes", str(study.episodes),
+        "--out", EVAL_NAME, "--no-progress",
+    )  # fmt: skip
+    if code != 0:
+        fail(f"evaluating {name} stopped (exit {code}); rerun the same command to continue")
+    record(run, docs / "runs" / name)
+
+
+def record(run: Path, dest: Path) -> None:
+    """The light copy of a finished run that compare/figures read: no checkpoint."""
+    tmp = dest.with_name(dest.name + ".tmp")
+    shutil.rmtree(tmp, ignore_errors=True)
+    (tmp / "evaluation" / EVAL_NAME).mkdir(parents=True)
+    for f in RECORD_FILES:
+        shutil.copy2(run / f, tmp / f)
+    for f in EVAL_FILES:
+        src = run / "evaluation" / EVAL_NAME / f
+        if src.is_file():
+            shutil.copy2(src, tmp / "evaluation" / EVAL_NAME / f)
+    shutil.rmtree(dest, ignore_errors=True)
+    tmp.rename(dest)
+
+
+def final_return(metrics: Path, fraction: float = 0.1) -> tuple[float, int]:
+    """Mean return over the last ``fraction`` of the iterations, and the env steps run."""
+    import csv
+
+    rows = list(csv.DictReader(metrics.open()))
+    steps = int(float(rows[-1]["env_steps"])) if rows else 0
+    ys = [float(r["mean_return"]) for r in rows if r.get("mean_return") not in ("", None)]
+    ys = [y for y in ys if np.isfinite(y)]
+    if not ys:
+        return float("nan"), steps
+    k = max(1, int(np.ceil(fraction * len(ys))))
+    return float(np.mean(ys[-k:])), steps
+
+
+def collect(study: Study, docs: Path) -> None:
+    """Rebuild summary.json, the tables and the curves from the records in ``docs``."""
+    from modumorph.evaluation import compare, figures
+
+    done = [(n, m, s) for n, m, s in study.runs() if is_recorded(docs, n)]
+    summary = []
+    for name, method, seed in done:
+        rec = docs / "runs" / name
+        final, steps = final_return(rec / "metrics.csv")
+        ev = json.loads((rec / "evaluation" / EVAL_NAME / "returns.json").read_text())
+        summary.append({
+            "run": name, "method": method, "seed": seed, "task": study.task,
+            "env_steps": steps, "train_return_final": final,
+            "zero_shot_mean": ev["suite_mean"], "zero_shot_robots": ev["num_robots"],
+            "episodes_per_robot": study.episodes,
+        })  # fmt: skip
+    (docs / "summary.json").write_text(json.dumps(summary, indent=1) + "\n")
+    commit = subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True,
+                            cwd=Path(__file__).parent).stdout.strip()  # fmt: skip
+    lines = [f"# Study status (commit {commit or 'unknown'})", ""]
+    for name, _, _ in study.runs():
+        lines.append(f"- {name}: {'done' if is_recorded(docs, name) else 'to do'}")
+    (docs / "status.md").write_text("\n".join(lines) + "\n")
+    if not done:
+        return
+    recs = [docs / "runs" / n for n, _, _ in done]
+    table = compare.compare_runs(recs, by="method", evaluation=EVAL_NAME)
+    (docs / "table.md").write_text(
+        compare.to_markdown(table, transpose=True) + paper_rows(study, table)
+        + welch_note(summary)
+    )  # fmt: skip
+    (docs / "table.tex").write_text(compare.to_latex(table, transpose=True))
+    figures.plot_training_curves([figures.read_curve(r) for r in recs], docs / "curves",
+                                 title=f"{study.task}: {study.steps:,} steps per run")  # fmt: skip
+
+
+def paper_rows(study: Study, table) -> str:
+    from modumorph.evaluation import compare
+
+    if study.task != "ft":
+        return ""
+    cols = table.groups
+    head = "| | " + " | ".join(compare.label("method", g) for g in cols) + " |"
+    row = "| FT, paper (100M steps) | " + " | ".join(
+        "{} ± {}".format(*PAPER_FT[g]) if g in PAPER_FT else "–" for g in cols
+    ) + " |"  # fmt: skip
+    return f"\nThe paper's numbers (Table 1, same protocol, 100M steps):\n\n{head}\n" \
+        f"|---{'|---:' * len(cols)}|\n{row}\n"  # fmt: skip
+
+
+def welch_note(summary: list[dict]) -> str:
+    from modumorph.evaluation import stats
+
+    a = [r["zero_shot_mean"] for r in summary if r["method"] == "modumorph"]
+    b = [r["zero_shot_mean"] for r in summary if r["method"] == "metamorph-star"]
+    if len(a) < 2 or len(b) < 2:
+        return ""
+    w = stats.welch(a, b)
+    return (f"\nModuMorph vs MetaMorph*: {np.mean(a):.1f} vs {np.mean(b):.1f} "
+            f"(Welch's t-test p = {w.p:.3g}, {len(a)} and {len(b)} seeds).\n")  # fmt: skip
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("action", choices=["run", "status", "collect"])
+    ap.add_argument("--out", type=Path, required=True, help="where the runs go (checkpoints)")
+    ap.add_argument("--docs", type=Path, default=Path("docs/reproduction"),
+                    help="where the small result files go (committed)")  # fmt: skip
+    grid = ap.add_argument_group("the grid (only when the study starts)")
+    grid.add_argument("--task")
+    grid.add_argument("--methods", nargs="+")
+    grid.add_argument("--seeds", nargs="+", type=int)
+    grid.add_argument("--steps", type=int)
+    grid.add_argument("--robots")
+    grid.add_argument("--test-robots")
+    grid.add_argument("--episodes", type=int)
+    grid.add_argument("--preset")
+    args, overrides = ap.parse_known_args(argv)
+    bad = [o for o in overrides if "=" not in o or o.startswith("-")]
+    if bad:
+        fail(f"unrecognised arguments: {' '.join(bad)} (overrides are KEY=VALUE)")
+    given = {k: getattr(args, k) for k in ("task", "methods", "seeds", "steps", "robots",
+                                          "test_robots", "episodes", "preset")}  # fmt: skip
+    given = {k: tuple(v) if isinstance(v, list) else v for k, v in given.items() if v is not None}
+    if overrides:
+        given["overrides"] = tuple(overrides)
+    asked = Study(**given) if given else None
+    study = load_or_save_study(args.out, args.docs, asked)
+    if args.action == "run":
+        for name, method, seed in study.runs():
+            if is_recorded(args.docs, name):
+                print(f"{name}: done (recorded in {args.docs})")
+                continue
+            run_one(study, args.out, args.docs, name, method, seed)
+            collect(study, args.docs)
+        collect(study, args.docs)
+    elif args.action == "collect":
+        collect(study, args.docs)
+    for name, _, _ in study.runs():
+        run = args.out / "runs" / name
+        state = ("done" if is_recorded(args.docs, name) else
+                 "trained, not evaluated" if (run / "study_trained").is_file() else
+                 "in progress (resumes from its checkpoint)" if (run / "checkpoint.pt").is_file()
+                 else "to do")  # fmt: skip
+        print(f"{name}: {state}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
