@@ -144,7 +144,9 @@ def build_parser() -> argparse.ArgumentParser:
     tr.add_argument("--out", help="run directory")
     tr.add_argument("--seed", type=int)
     tr.add_argument("--config", help="YAML config file")
-    tr.add_argument("--preset", default="cpu", help="paper, cpu (default) or smoke")
+    tr.add_argument("--preset", default="cpu",
+                    help="paper, reference (paper with the published code's behaviour), cpu "
+                    "(default) or smoke")  # fmt: skip
     tr.add_argument("--single-robot", choices=["sr-fair", "sr-10m"], help="single-robot budget")
     tr.add_argument("--resume", metavar="RUN_DIR", help="continue the run in RUN_DIR")
     tr.add_argument("--force", action="store_true", help="overwrite a run in --out")

@@ -164,3 +164,35 @@ def test_step_is_bitwise_the_reference_step(f1_path, f3_path, task):
                 _assert_same_step(got, want)
                 if got[2] or got[3]:
                     break
+
+
+# Torso context row (body_pos x, y, z after the fixed normalisation) of the reference robot
+# floor-1409-1-6-01-07-43-16 (torso z 0.65 in its file) at each task's start pose, as the
+# published code built it: it read the torso position after the task had placed the robot.
+TORSO_ROW = {
+    "ft": (0.0, 0.0, 0.692),
+    "incline": (-143.78, 0.0, -9.329),  # x = -71.89, z lowered by sin(10 deg) * 73
+    "exploration": (100.0, 0.0, 0.692),  # x = 50, the arena's centre
+    "vt": (0.0, 0.0, 0.692),
+    "obstacles": (0.0, 0.0, 0.692),
+}
+
+
+@pytest.mark.parametrize("task", list(TORSO_ROW))
+def test_torso_context_row_follows_the_task_start_pose(f1_path, task):
+    env = gym.make(modumorph.ENV_ID, robot=str(f1_path), task=task).unwrapped
+    obs, _ = env.reset(seed=0)
+    np.testing.assert_allclose(obs["context"][0, :3], TORSO_ROW[task], atol=0.01)
+    torso = env.model.body("torso/0").id
+    # the proprioceptive body_pos of the torso is the same start position, unnormalised
+    np.testing.assert_allclose(obs["proprioceptive"][0, 13:16], env.model.body_pos[torso],
+                               rtol=1e-6)  # fmt: skip
+    # switched off: the file's pose raised by the ground offset, the same in every task
+    off = UnimalEnv(f1_path, task, torso_start_pose=False)
+    plain, _ = off.reset(seed=0)
+    np.testing.assert_allclose(plain["context"][0, :3], TORSO_ROW["ft"], atol=0.01)
+    morph = load_morphology(f1_path)
+    np.testing.assert_allclose(plain["context"][: morph.num_tokens], morph.context(), atol=1e-6)
+    # only the torso's position entries depend on the start pose
+    np.testing.assert_array_equal(obs["context"][1:], plain["context"][1:])
+    np.testing.assert_array_equal(obs["context"][0, 3:], plain["context"][0, 3:])

@@ -272,3 +272,85 @@ def test_token_counts_from_metadata_match_the_mjcf_on_real_robots():
     suite = open_suite(shared_suite("test"))  # skips with a reason when ../shared is absent
     for name in suite.names[:5]:
         assert robot_tokens(suite, name) == load_morphology(suite.xml_path(name)).num_tokens
+
+
+# -- protocols per task, and what a run is evaluated on --------------------------------------
+
+TASKS = ("ft", "incline", "exploration", "vt", "obstacles")
+
+
+@pytest.mark.parametrize("name", ["paper", "published"])
+def test_falls_are_waived_on_ft_and_vt_only_as_the_published_script(name, tmp_path):
+    """The published script's no-fall flag reached flat and variable terrain only; incline,
+    exploration and obstacles ended episodes on falls. The rule reaches the envs and is
+    recorded in returns.json; ``--terminate-on-fall`` ends episodes on falls everywhere."""
+    from modumorph.evaluation.zero_shot import suite_factory
+
+    suite = tmp_path / "suite"
+    generate_suite(suite, count=1, seed=2)
+    waived = make_protocol(name)
+    forced = make_protocol(name, terminate_on_fall=True)
+    for task in TASKS:
+        expected = task not in ("ft", "vt")
+        assert waived.ends_on_fall(task) is expected and forced.ends_on_fall(task) is True
+        make_env, _ = suite_factory(open_suite(suite), task, waived, 12)
+        assert make_env.keywords["config"].terminate_on_fall is expected
+        ev = evaluate_to(tmp_path / task, {**HEADER, "task": task}, ScriptedPolicy(),
+                         identity_normalizer(), dummy_factory(), NAMES[:1],
+                         make_protocol(name, episodes=1))  # fmt: skip
+        recorded = read_evaluation(ev.path)["protocol"]
+        assert recorded["ends_on_fall"] is expected and recorded["falls_waived_on"] == ["ft", "vt"]
+        words = "episodes end on falls" if expected else "no fall termination"
+        assert recorded["description"].startswith(f"{name}: 1 episode per robot, sampled "
+                                                  f"actions, {words} (published rule")  # fmt: skip
+    assert (
+        forced.to_dict("ft")["ends_on_fall"] is True and forced.to_dict()["falls_waived_on"] == []
+    )
+    env = make_env(0)  # obstacles: a fall ends the episode
+    assert env.config.terminate_on_fall is True
+    env.close()
+
+
+def test_the_run_is_evaluated_with_its_own_torso_start_pose(tmp_path, monkeypatch):
+    """A run trained with the start-pose context is evaluated with it, one trained without
+    (``torso_start_pose=false``, or saved before the switch existed) without it."""
+    from modumorph.evaluation import evaluate as evaluate_mod
+    from modumorph.training.config import config_from_saved
+
+    suite = tmp_path / "suite"
+    generate_suite(suite, count=1, seed=2)
+    seen = []
+
+    def spy(directory, header, policy, obs_norm, make_env, *args, **kwargs):
+        env = make_env(0)
+        seen.append(float(env.reset(seed=0)[0]["context"][0, 0]))
+        env.close()
+
+    monkeypatch.setattr(evaluate_mod, "evaluate_to", spy)
+    for pose in (True, False):
+        run = fake_run(tmp_path / f"run{pose}", suite, task="incline", torso_start_pose=pose)
+        loaded = load_run_policy(run)
+        assert loaded.config.torso_start_pose is pose
+        evaluate_mod.evaluate_run(loaded, open_suite(suite), make_protocol("paper", episodes=1))
+    np.testing.assert_allclose(seen, [-143.78, 0.0], atol=0.01)
+    assert config_from_saved({"task": "incline"}).torso_start_pose is False  # an older run
+
+
+def test_evaluate_defaults_to_the_test_split_of_the_training_suite(tmp_path, capsys):
+    """Without --robots a run is evaluated on the robots held out from its own training suite
+    (the sibling test/ of a train/ folder), and a run whose suite has none is told so."""
+    train, test = tmp_path / "bench" / "train", tmp_path / "bench" / "test"
+    generate_suite(train, count=1, seed=2)
+    generate_suite(test, count=1, seed=3)
+    run = fake_run(tmp_path / "run", train, eval_robots="auto")
+    args = ["evaluate", str(run), "--episodes", "1", "--episode-steps", "5", "--workers", "0",
+            "--no-progress"]  # fmt: skip
+    assert main(args) == 0
+    data = read_evaluation(run / "evaluation" / "test_paper_e1_t5")
+    assert data["suite"] == str(test.resolve()) and tuple(data["robots"]) == open_suite(test).names
+    capsys.readouterr()
+    alone = tmp_path / "alone"
+    generate_suite(alone, count=1, seed=4)
+    lone_run = fake_run(tmp_path / "lone", alone, eval_robots="auto")
+    _one_line_error(capsys, ["evaluate", str(lone_run)], f"trained on {alone}, which has no "
+                    "test split; pass --robots DIR")  # fmt: skip

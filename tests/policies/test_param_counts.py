@@ -87,12 +87,14 @@ def test_fa_and_hn_are_the_sum_of_their_parts():
 
 
 def test_mlp_follows_the_paper_three_hidden_layers():
-    """Paper: 3 hidden layers of 256 (the reference code has 2: 65,792 fewer per network)."""
+    """Paper: 3 hidden layers of 256. The published MLP has the same layers: an input layer
+    Linear(624, 256) and 2 x Linear(256, 256), so 592,420 parameters, and the docs say so."""
+    from pathlib import Path
+
     mlp = make_policy("mlp")
     body = linear(12 * 52, 256) + 2 * linear(256, 256)
     assert n_params(mlp.actor) == body + linear(256, 24)
     assert n_params(mlp.critic) == body + linear(256, 12)
-    print(
-        f"mlp ft total {n_params(mlp):,} (reference 2-hidden-layer MLP "
-        f"{n_params(mlp) - 2 * linear(256, 256):,})"
-    )
+    assert n_params(mlp) == 592_420
+    docs = (Path(__file__).resolve().parents[2] / "docs" / "policies.md").read_text()
+    assert "| mlp | ft | 297,752 | 294,668 | 592,420 | 592,420 | 0 |" in docs

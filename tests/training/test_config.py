@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import pytest
 
 from modumorph.config import parse_overrides
@@ -83,3 +85,64 @@ def test_bf16_follows_the_learner_device(monkeypatch):
         check_bf16(resolve_train_config("cpu", {"bf16": True}), gpu)
     check_bf16(resolve_train_config("cpu", {"bf16": False}), gpu)
     check_bf16(resolve_train_config("cpu", {"bf16": True}), torch.device("cpu"))
+
+
+def test_paper_preset_evaluates_with_the_papers_64_rollouts():
+    cfg = resolve_train_config("paper")
+    assert cfg.eval_episodes == 64 and cfg.eval_protocol == "paper"
+    assert cfg.eval_robots == "auto"  # the training suite's own test split
+
+
+@pytest.mark.parametrize("task", ["ft", "incline", "exploration", "vt", "obstacles"])
+def test_reference_preset_turns_every_switch_to_the_published_behaviour(task):
+    """One preset for "closest to the paper": the paper's sizes and budgets, and every
+    difference that has a switch set to what the published code did."""
+    for method in ("metamorph", "modumorph"):
+        ref = resolve_train_config("reference", {"task": task, "method": method})
+        paper = resolve_train_config("paper", {"task": task, "method": method})
+        assert ref.ppo.bootstrap_truncated is False  # time-outs: target V(s_t)
+        assert ref.ppo.consistent_dropout is False  # fresh dropout masks in the update
+        assert ref.ppo.norm_padded_tokens is True  # padded zeros in the statistics
+        assert ref.ppo.kl_estimator == "log_ratio" and ref.sampler == "balanced"
+        assert ref.torso_start_pose is True
+        assert (ref.eval_protocol, ref.eval_episodes) == ("published", 32)
+        # everything else is the paper preset
+        assert ref.total_steps == paper.total_steps and ref.policy == paper.policy
+        assert ref.ppo.kl_threshold == paper.ppo.kl_threshold
+        assert dataclasses.replace(ref.ppo, bootstrap_truncated=True, consistent_dropout=True,
+                                   norm_padded_tokens=False) == paper.ppo  # fmt: skip
+    # the fixes stay the default everywhere else
+    for preset in ("paper", "cpu", "smoke"):
+        cfg = resolve_train_config(preset, {"task": task})
+        assert cfg.ppo.bootstrap_truncated and cfg.ppo.consistent_dropout
+        assert not cfg.ppo.norm_padded_tokens and cfg.torso_start_pose
+
+
+def test_eval_protocol_is_checked():
+    assert resolve_train_config("smoke", {"eval_protocol": "published"}).eval_protocol == (
+        "published"
+    )
+    with pytest.raises(ConfigError, match="eval_protocol: expected paper or published"):
+        resolve_train_config("smoke", {"eval_protocol": "papr"})
+
+
+def test_readme_lists_every_switch_of_the_reference_preset():
+    """The README's differences section names the preset and each switch back to the
+    published behaviour, with the value the reference preset gives it."""
+    from pathlib import Path
+
+    readme = (Path(__file__).resolve().parents[2] / "README.md").read_text()
+    section = readme.split("## Differences from the published code", 1)[1].split("\n## ", 1)[0]
+    ref = resolve_train_config("reference")
+    switches = {
+        "ppo.bootstrap_truncated=false": not ref.ppo.bootstrap_truncated,
+        "ppo.consistent_dropout=false": not ref.ppo.consistent_dropout,
+        "ppo.norm_padded_tokens=true": ref.ppo.norm_padded_tokens,
+        "eval_protocol=published eval_episodes=32": (ref.eval_protocol, ref.eval_episodes)
+        == ("published", 32),
+        "torso_start_pose=false": ref.torso_start_pose,  # published by default, switch away
+        "--terminate-on-fall": True,
+        "--preset reference": True,
+    }
+    for switch, matches_the_preset in switches.items():
+        assert switch in section and matches_the_preset, switch

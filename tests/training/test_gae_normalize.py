@@ -52,6 +52,29 @@ def test_obs_normalizer_ignores_padded_tokens():
     assert abs(out[:, 0].mean()) < 1.0
 
 
+def test_obs_normalizer_can_count_padded_zeros_as_the_reference_did():
+    """``padded_tokens=True``: every slot of every sample enters the statistics, so a slot
+    that is padding half of the time has its mean pulled halfway to zero."""
+    rng = np.random.default_rng(0)
+    norm = ObsNormalizer(num_tokens=3, num_features=2, padded_tokens=True)
+    x = rng.normal(5.0, 2.0, size=(4000, 3, 2))
+    mask = np.ones((4000, 3), dtype=np.int8)
+    mask[:, 2] = 0
+    x[:, 2] = 0.0
+    mask[:2000, 1] = 0
+    x[:2000, 1] = 0.0
+    for chunk in range(0, 4000, 32):
+        norm.update(x[chunk : chunk + 32], mask[chunk : chunk + 32])
+    mean, var = norm.rms.mean, norm.rms.var
+    np.testing.assert_allclose(mean[0], 5.0, atol=0.15)  # a real limb in every sample
+    np.testing.assert_allclose(mean[1], 2.5, atol=0.15)  # half padding: half the mean
+    np.testing.assert_allclose(var[1], 4.0 / 2 + 6.25, rtol=0.1)  # mixture of N(5, 4) and 0
+    np.testing.assert_allclose(norm.rms.count, 4000, rtol=1e-6)  # every slot counted
+    assert var[2].max() < 1e-6 and abs(mean[2]).max() < 1e-6  # all-padding slot: zeros
+    out = norm.normalize(x[:10], mask[:10])
+    assert not out[:, 2].any() and not out[:2000, 1].any()  # padded tokens stay exactly 0
+
+
 def test_reward_scaler_divides_by_return_std_and_resets_on_done():
     scaler = RewardScaler(num_envs=2, gamma=0.5)
     out = scaler(np.array([1.0, 1.0]), np.array([False, True]))

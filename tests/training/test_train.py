@@ -6,6 +6,7 @@ import dataclasses
 import json
 from pathlib import Path
 
+import numpy as np
 import pytest
 import torch
 
@@ -230,3 +231,89 @@ def test_resume_keeps_the_thread_count_of_a_deterministic_run(tiny_suite, tmp_pa
     args = ["train", "--resume", str(tmp_path / "det"), "--no-progress", "--no-eval"]
     assert main([*args, "torch_threads=2"]) == 2
     assert "would break the bitwise resume" in capsys.readouterr().err
+
+
+def test_training_sees_the_start_pose_context_and_the_chosen_statistics(tiny_suite, tmp_path):
+    """``torso_start_pose`` and ``ppo.norm_padded_tokens`` reach the training envs and the
+    observation normaliser. On incline the torso starts at x = -71.89: context -143.8."""
+    slot = 11  # generated robots have at most 11 tokens: slot 11 is always padding
+    for pose, padded in ((True, False), (False, True)):
+        cfg = _cfg(tiny_suite, task="incline", total_steps=128, torso_start_pose=pose,
+                   ppo={"norm_padded_tokens": padded})  # fmt: skip
+        trainer = Trainer(cfg, open_suite(tiny_suite), RunDir.create(tmp_path / f"{pose}", cfg),
+                          False)  # fmt: skip
+        obs, _ = trainer.envs.reset(seed=0)
+        expected = -143.78 if pose else 0.0
+        np.testing.assert_allclose(obs["context"][:, 0, 0], expected, atol=0.01)
+        trainer.train()
+        count = trainer.obs_norm.rms.count[slot]  # from its initial 1e-4
+        # padded zeros counted: 2 envs x (the reset observation + 64 steps)
+        assert count == pytest.approx(130 if padded else 0, abs=1e-3), count
+
+
+@pytest.mark.parametrize("task, steps", [("ft", 1_000_000), ("incline", 1_000_000),
+                                         ("exploration", 1_000_000), ("vt", 2_000_000),
+                                         ("obstacles", 2_000_000)])  # fmt: skip
+def test_sr_fair_is_the_tasks_multi_robot_budget_per_training_robot(tiny_suite, tmp_path,
+                                                                    capsys, task, steps):  # fmt: skip
+    """The paper's rule: 100M (200M for vt and obstacles) over its 100 training robots; the
+    task may come from a flag or from the config file."""
+    robot = sorted((tiny_suite / "xml").glob("*.xml"))[0]
+    base = ["train", "--preset", "smoke", "--single-robot", "sr-fair", "--robots", str(robot),
+            "--dry-run"]  # fmt: skip
+    assert main([*base, "--task", task]) == 0
+    assert f"total_steps: {steps}\n" in capsys.readouterr().out
+    config = tmp_path / "task.yaml"
+    config.write_text(f"task: {task}\n")
+    assert main([*base, "--config", str(config)]) == 0
+    assert f"total_steps: {steps}\n" in capsys.readouterr().out
+    assert main([*base, "--task", task, "total_steps=5"]) == 0  # an override still wins
+    assert "total_steps: 5\n" in capsys.readouterr().out
+
+
+def test_held_out_split_belongs_to_the_training_suite(tmp_path):
+    from modumorph.training.command import held_out_split
+
+    train, test = tmp_path / "bench" / "train", tmp_path / "bench" / "test"
+    for folder in (train / "xml", test / "xml", tmp_path / "alone" / "xml"):
+        folder.mkdir(parents=True)
+    assert held_out_split(str(train)) == str(test)
+    assert held_out_split(str(train / "xml" / "robot.xml")) == str(test)  # one robot of it
+    assert held_out_split(str(test)) is None  # its sibling test/ is itself
+    assert held_out_split(str(tmp_path / "alone")) is None
+    assert held_out_split("default") == held_out_split("default:train") == "default:test"
+    assert held_out_split("default:test") is None
+
+
+def test_training_evaluates_on_its_own_suites_test_split(tmp_path, monkeypatch, capsys):
+    """Not on the generated default:test whatever the run trained on; with no test split the
+    command says so and evaluates nothing."""
+    from modumorph.evaluation import evaluate as evaluate_mod
+
+    monkeypatch.setenv("MODUMORPH_CACHE", str(tmp_path / "cache"))  # never the user's cache
+    calls = []
+
+    class Result:
+        robot_means = {"r": 1.0}
+        path = tmp_path
+
+    def spy(loaded, suite, protocol, workers=2, *args, **kwargs):
+        calls.append((suite.root, protocol))
+        return Result()
+
+    monkeypatch.setattr(evaluate_mod, "evaluate_run", spy)
+    train, test = tmp_path / "bench" / "train", tmp_path / "bench" / "test"
+    generate_suite(train, count=1, seed=2)
+    generate_suite(test, count=1, seed=3)
+    base = ["train", "--preset", "smoke", "--no-progress", "ppo.epochs=1", "total_steps=128"]
+    assert main([*base, "--robots", str(train), "--out", str(tmp_path / "a")]) == 0
+    assert capsys.readouterr().out.count(f"zero-shot on {test}") == 1
+    assert [root for root, _ in calls] == [test]
+    assert calls[0][1].name == "paper" and calls[0][1].episodes == 1  # the smoke preset's
+    alone = tmp_path / "alone"
+    generate_suite(alone, count=1, seed=4)
+    assert main([*base, "--robots", str(alone), "--out", str(tmp_path / "b")]) == 0
+    out = capsys.readouterr().out
+    assert f"no test split for the training suite {alone}" in out
+    assert f"no zero-shot evaluation: the training suite {alone} has no test split" in out
+    assert len(calls) == 1  # nothing evaluated

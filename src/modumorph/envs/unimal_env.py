@@ -8,11 +8,14 @@ Semantics (reference facts 10): timestep 0.005 s, frame skip 4, 1000-step episod
 ``truncated``, falls and the terrain edge as ``terminated``, uniform reset noise of 0.005 on
 every qpos and qvel entry. A step whose physics goes unstable (non-finite state, or a MuJoCo
 bad-qacc warning) ends the episode with ``info["unstable"] = True`` and zero reward instead of
-raising or returning NaNs.
+raising or returning NaNs. The torso's static position features (its context row and
+proprioceptive ``body_pos``) are taken at the task's start pose, as the published code did
+(:func:`start_pose_morphology`; ``EnvConfig.torso_start_pose=False`` turns that off).
 """
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass
 from pathlib import Path
@@ -39,6 +42,10 @@ class EnvConfig:
     max_episode_steps: int = 1000
     reset_noise: float = 0.005
     terminate_on_fall: bool = True
+    # The torso's static body position (its context row and proprioceptive body_pos) is
+    # where the task starts it, as in the published code; False: the file's pose in every
+    # task. See start_pose_morphology.
+    torso_start_pose: bool = True
     render_width: int = 320
     render_height: int = 240
 
@@ -86,6 +93,22 @@ def build_model(
     return model
 
 
+def start_pose_morphology(morph: Morphology, model: mujoco.MjModel) -> Morphology:
+    """``morph`` whose torso static position is the task's start pose in ``model``.
+
+    The published code read the torso's ``body_pos`` from the model after the task had placed
+    the robot, so on incline (torso at x = -71.89, about 12.7 m lower) and exploration (x = 50)
+    the torso's context row and proprioceptive ``body_pos`` carried that start position: after
+    the fixed context normalisation about (-143.8, 0, -9.3) and (100, 0, 0.7) instead of the
+    (0, 0, 0.7) of the other tasks. FA, HN and ModuMorph read the context directly, so matching
+    their inputs needs the same numbers. This is the one place that computes them, for the gym
+    env, training and evaluation alike (all build a ``UnimalEnv``).
+    """
+    limb_static = morph.limb_static.copy()
+    limb_static[0, :3] = model.body_pos[model.body(morph.limbs[0].name).id]
+    return dataclasses.replace(morph, limb_static=limb_static)
+
+
 class UnimalEnv(gym.Env):
     """A UNIMAL robot in a task arena with the padded per-limb observation of the contract."""
 
@@ -124,7 +147,10 @@ class UnimalEnv(gym.Env):
             self.morphology, self.task, cfg.timestep, textures=render_mode is not None
         )
         self.data = mujoco.MjData(self.model)
-        self.obs_builder = LimbObservation(self.morphology, self.model, cfg.num_tokens)
+        observed = self.morphology
+        if cfg.torso_start_pose:
+            observed = start_pose_morphology(self.morphology, self.model)
+        self.obs_builder = LimbObservation(observed, self.model, cfg.num_tokens)
         self.torso_id = int(self.obs_builder.body_ids[0])
         # Static parts of the observation, built once (read-only) and copied per step.
         self._static_obs = {

@@ -143,6 +143,7 @@ def run_rollout(
         wanted = {int(s) for s in render}
     env_cfg = EnvConfig(
         num_tokens=run.config.num_tokens,
+        torso_start_pose=run.config.torso_start_pose,  # the context the policy trained with
         terminate_on_fall=False,
         render_width=width,
         render_height=height,

@@ -36,7 +36,8 @@ def register(subparsers) -> None:
     )
     ev.add_argument("run_dir", metavar="RUN_DIR", help="a training run directory")
     ev.add_argument("--robots", help="suite dir or default[:test] (default: the run's "
-                    "eval_robots); with --variants: the unvaried robots")  # fmt: skip
+                    "eval_robots, normally the test split of its training suite); with "
+                    "--variants: the unvaried robots")  # fmt: skip
     ev.add_argument("--variants", metavar="DIR",
                     help="a `modumorph robots vary` output (kinematics/ and dynamics/)")  # fmt: skip
     ev.add_argument("--protocol", choices=["paper", "published"], default="paper",
@@ -47,7 +48,8 @@ def register(subparsers) -> None:
     ev.add_argument("--deterministic", action="store_true",
                     help="act with the Gaussian's mean (default: sampled actions)")  # fmt: skip
     ev.add_argument("--terminate-on-fall", action="store_true",
-                    help="end episodes on falls, as in training (default: no fall termination)")  # fmt: skip
+                    help="end episodes on falls in every task, as in training (default: the "
+                    "published rule, falls waived on ft and vt only)")  # fmt: skip
     ev.add_argument("--seed", type=int, default=1409, help="evaluation seed (default 1409)")
     ev.add_argument("--workers", type=int, help="env worker processes, 0 = in-process "
                     "(default: the run's workers, at most the CPU count)")  # fmt: skip
@@ -156,9 +158,15 @@ def _evaluate(args, loaded, protocol, workers: int, printer: _Printer) -> int:
             print(f"{group}: suite mean {ev.suite_mean:.2f} over {len(ev.names)} robots")
         print(format_report(report))
         return 0
-    spec = args.robots or loaded.config.eval_robots
+    from modumorph.training.command import eval_suite_spec
+
+    spec = args.robots or eval_suite_spec(loaded.config)
     if not spec:
-        raise ModumorphError(f"{loaded.path}: the run has no eval_robots; pass --robots DIR")
+        cfg = loaded.config
+        why = "has no eval_robots" if cfg.eval_robots is None else (
+            f"trained on {cfg.robots}, which has no test split"
+        )  # fmt: skip
+        raise ModumorphError(f"{loaded.path}: the run {why}; pass --robots DIR")
     suite = resolve_suite(spec)
     ev = evaluate_run(loaded, suite, protocol, workers, args.out, progress=printer)
     print(format_table(ev))

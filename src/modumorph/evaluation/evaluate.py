@@ -223,7 +223,7 @@ def evaluate_to(
     ``HEADER_KEYS`` except ``protocol``, which is added from ``protocol``.
     """
     directory = Path(directory)
-    header = {**header, "protocol": protocol.to_dict()}
+    header = {**header, "protocol": protocol.to_dict(header.get("task"))}
     env_names = tuple(env_names or names)
     old = directory / RETURNS_JSON
     if old.is_file():
@@ -308,7 +308,8 @@ def evaluate_run(
             f"{loaded.path}: {cfg.method} has node-wise parameters per training robot and can "
             "only be evaluated on its own training suite"
         )
-    make_env, _ = suite_factory(subset, loaded.task, protocol, cfg.num_tokens)
+    make_env, _ = suite_factory(subset, loaded.task, protocol, cfg.num_tokens,
+                               cfg.torso_start_pose)  # fmt: skip
     header = {
         "name": name or default_name(suite, protocol),
         "method": loaded.method,

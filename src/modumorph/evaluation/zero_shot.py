@@ -33,6 +33,14 @@ from modumorph.training.normalize import ObsNormalizer
 PROTOCOL_EPISODES = {"paper": 64, "published": 32}
 """Default episodes per robot: the paper's 64 rollouts, the published script's 32 envs."""
 
+FALL_WAIVED_TASKS = ("ft", "vt")
+"""Tasks whose evaluation episodes do not end on falls unless ``terminate_on_fall`` is set.
+
+The published evaluation script's no-fall-termination flag reached only the locomotion tasks
+(flat and variable terrain); incline, exploration and obstacles always ended episodes on
+falls. Both protocols follow that rule: the paper does not say how it handled falls, and that
+script is the only evaluation code its authors released."""
+
 OBS_KEYS = ("context", "limb_mask", "action_mask", "height_map")
 
 
@@ -42,14 +50,16 @@ class EvalProtocol:
 
     ``paper``: 64 rollouts per robot from random initial states (the paper's Evaluation Setup;
     it does not say whether actions were sampled, so ``deterministic`` chooses).
-    ``published``: the published ``tools/evaluate.py``: the first episode of each of 32 envs,
-    sampled actions, no fall termination. Both default to sampled actions and no fall
-    termination, the published defaults (reference facts 6, 8.2 item 7).
+    ``published``: the published evaluation script: the first episode of each of 32 envs.
+    Both default to the published script's other choices: sampled actions, and falls end
+    episodes on incline, exploration and obstacles but not on ft and vt
+    (:data:`FALL_WAIVED_TASKS`, :meth:`ends_on_fall`).
     """
 
     episodes: int = 32
     deterministic: bool = False  # True: the Gaussian's mean; False: sampled actions
-    terminate_on_fall: bool = False  # the published script did not end episodes on falls
+    # True: falls end episodes in every task; False: not on ft and vt (the published rule)
+    terminate_on_fall: bool = False
     seed: int = 1409
     name: str = "published"
     envs_per_robot: int = 32  # envs run together per robot (block size)
@@ -68,11 +78,26 @@ class EvalProtocol:
         """Envs stepped together for one robot."""
         return min(self.envs_per_robot, self.episodes)
 
-    def describe(self) -> str:
+    def ends_on_fall(self, task: str) -> bool:
+        """Whether a fall ends an evaluation episode on ``task`` (a canonical task name)."""
+        return self.terminate_on_fall or task not in FALL_WAIVED_TASKS
+
+    def falls(self, task: str | None = None) -> str:
+        """The fall rule in words, for ``task`` or for every task."""
+        if self.terminate_on_fall:
+            return "episodes end on falls"
+        rule = "published rule: falls waived on ft and vt only"
+        if task is None:
+            return f"no fall termination on ft and vt, episodes end on falls elsewhere ({rule})"
+        if self.ends_on_fall(task):
+            return f"episodes end on falls ({rule})"
+        return f"no fall termination ({rule})"
+
+    def describe(self, task: str | None = None) -> str:
         return (
             f"{self.name}: {_plural(self.episodes, 'episode')} per robot, "
             f"{'deterministic (mean) actions' if self.deterministic else 'sampled actions'}, "
-            f"{'episodes end on falls' if self.terminate_on_fall else 'no fall termination'}, "
+            f"{self.falls(task)}, "
             f"seed {self.seed}, {_plural(self.block, 'env')} per robot, "
             f"{self.episode_steps}-step limit"
         )
@@ -95,8 +120,17 @@ class EvalProtocol:
             parts.append(f"t{self.episode_steps}")
         return "_".join(parts)
 
-    def to_dict(self) -> dict[str, Any]:
-        return {**asdict(self), "description": self.describe()}
+    def to_dict(self, task: str | None = None) -> dict[str, Any]:
+        """The fields, the tasks whose falls are waived, and the description; with ``task``
+        also ``ends_on_fall``, the rule this evaluation ran under."""
+        out = {
+            **asdict(self),
+            "falls_waived_on": [] if self.terminate_on_fall else list(FALL_WAIVED_TASKS),
+        }
+        if task is not None:
+            out["ends_on_fall"] = self.ends_on_fall(task)
+        out["description"] = self.describe(task)
+        return out
 
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> EvalProtocol:
@@ -336,12 +370,22 @@ def check_tokens(suite: Suite, num_tokens: int) -> None:
             )
 
 
-def suite_factory(suite: Suite, task: str, protocol: EvalProtocol, num_tokens: int):
-    """``(make_env, num_robots)`` of a suite with the protocol's env options."""
+def suite_factory(
+    suite: Suite,
+    task: str,
+    protocol: EvalProtocol,
+    num_tokens: int,
+    torso_start_pose: bool = True,
+):
+    """``(make_env, num_robots)`` of a suite with the protocol's env options for ``task``.
+
+    ``torso_start_pose`` must be the run's (``TrainConfig.torso_start_pose``), so that the
+    policy sees the context it was trained with."""
     env_cfg = EnvConfig(
         num_tokens=num_tokens,
-        terminate_on_fall=protocol.terminate_on_fall,
+        terminate_on_fall=protocol.ends_on_fall(task),
         max_episode_steps=protocol.episode_steps,
+        torso_start_pose=torso_start_pose,
     )
     return suite_env_factory(suite, task, env_cfg)
 
@@ -355,6 +399,7 @@ def evaluate_suite(
     num_tokens: int = 12,
     num_envs: int = 16,
     workers: int = 2,
+    torso_start_pose: bool = True,
 ) -> dict[str, list[float]]:
     """{robot name: [return of each episode]} for every robot of ``suite``.
 
@@ -363,6 +408,6 @@ def evaluate_suite(
     """
     del num_envs
     check_tokens(suite, num_tokens)
-    make_env, _ = suite_factory(suite, task, protocol, num_tokens)
+    make_env, _ = suite_factory(suite, task, protocol, num_tokens, torso_start_pose)
     results = rollout_robots(policy, obs_norm, make_env, suite.names, protocol, workers)
     return {r.name: r.returns for r in results}

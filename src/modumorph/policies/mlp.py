@@ -6,10 +6,10 @@ features (1410-64-64, ReLU) where the task has one ("early" fusion: an MLP has n
 over). Output: S x out_dim, reshaped per token, so the actor gives S x 2 means and the critic S
 per-limb values that the actor-critic averages over real limbs, as the reference does.
 
-Deliberate differences from the reference MLP (facts 2.8): 3 hidden layers instead of 2
-(following the paper); the output layer is initialised like the transformer decoder
-(U(+-0.01), bias 0) rather than PyTorch's default, so that initial actions are near zero for
-every method.
+The layers are the published MLP's (an input layer and two 256 x 256 layers: 592,420
+parameters for ft, actor and critic together). Deliberate difference: the output layer is
+initialised like the transformer decoder (U(+-0.01), bias 0) rather than PyTorch's default, so
+that initial actions are near zero for every method.
 """
 
 from __future__ import annotations

@@ -10,17 +10,38 @@ import numpy as np
 
 from modumorph.config import load_yaml, parse_overrides, to_dict
 from modumorph.errors import ModumorphError
+from modumorph.policies.presets import resolve_task
 from modumorph.robots.morphology import load_morphology
 from modumorph.robots.suites import Suite, resolve_suite
-from modumorph.training.config import TrainConfig, config_from_saved, merge, resolve_train_config
+from modumorph.training.config import (
+    PAPER_STEPS,
+    TrainConfig,
+    config_from_saved,
+    merge,
+    resolve_train_config,
+)
 from modumorph.training.run_dir import RunDir
 
-# Single-robot budgets of the paper: SR-fair = the per-robot share of the multi-robot budget
-# (100M steps over 100 robots), SR-10M = 10M steps, trained until convergence.
-SINGLE_ROBOT_STEPS = {"sr-fair": 1_000_000, "sr-10m": 10_000_000}
+# Single-robot budgets of the paper. SR-fair is the per-robot share of the task's multi-robot
+# budget: PAPER_STEPS[task] over the paper's 100 training robots, so 1M steps for ft, incline
+# and exploration and 2M for vt and obstacles (trained for 200M). SR-10M is 10M steps in every
+# task, trained until convergence.
+PAPER_TRAIN_ROBOTS = 100
+SR_10M_STEPS = 10_000_000
 
 
-def _flag_layer(args) -> dict:
+def single_robot_steps(budget: str, task: str) -> int:
+    """Step budget of ``--single-robot sr-fair`` or ``sr-10m`` on ``task``."""
+    if budget == "sr-fair":
+        return PAPER_STEPS[resolve_task(task)] // PAPER_TRAIN_ROBOTS
+    if budget == "sr-10m":
+        return SR_10M_STEPS
+    raise ModumorphError(f"--single-robot: expected sr-fair or sr-10m, got {budget!r}")
+
+
+def _flag_layer(args, task: str | None = None) -> dict:
+    """The command-line flags as a config layer; ``task`` is the resolved task, which the
+    single-robot budget depends on (None: the flag's own task, or ft)."""
     layer = {}
     for flag, key in (("task", "task"), ("method", "method"), ("robots", "robots"),
                       ("steps", "total_steps"), ("seed", "seed")):  # fmt: skip
@@ -30,7 +51,8 @@ def _flag_layer(args) -> dict:
     if args.deterministic:
         layer["deterministic"] = True
     if args.single_robot:
-        layer["total_steps"] = SINGLE_ROBOT_STEPS[args.single_robot]
+        task = task or args.task or "ft"
+        layer["total_steps"] = single_robot_steps(args.single_robot, task)
     return layer
 
 
@@ -53,6 +75,39 @@ def training_suite(spec: str, num_tokens: int) -> Suite:
                 "(set num_tokens=...)"
             )
     return suite
+
+
+def held_out_split(spec: str) -> str | None:
+    """The test split that belongs to the training suite ``spec``, or None when it has none.
+
+    The zero-shot evaluation after training must use the robots held out from *this* suite;
+    evaluating a run trained on real robots on the generated ones would say nothing about it.
+    Rules, first match wins:
+
+    - the embedded suite (``default``, ``default:train``): ``default:test``;
+    - a suite folder, or a robot file in a suite's ``xml/``, whose sibling folder ``test/`` is
+      a suite (``unimals_100/train`` -> ``unimals_100/test``);
+    - named suites add their own rule here.
+    """
+    spec = str(spec)
+    if spec in ("default", "default:train"):
+        return "default:test"
+    if spec.startswith("default:"):
+        return None  # another split of the embedded suite: nothing is held out from it
+    path = Path(spec).expanduser()
+    root = path.parent.parent if path.suffix == ".xml" else path
+    sibling = root.parent / "test"
+    if (sibling / "xml").is_dir() and sibling.resolve() != root.resolve():
+        return str(sibling)
+    return None
+
+
+def eval_suite_spec(cfg: TrainConfig) -> str | None:
+    """What a run is evaluated on zero-shot: ``eval_robots``, where ``auto`` is the training
+    suite's test split (:func:`held_out_split`); None when there is nothing to evaluate on."""
+    if cfg.eval_robots == "auto":
+        return held_out_split(cfg.robots)
+    return cfg.eval_robots
 
 
 # What may change when a run is resumed: where and how fast it runs, never what it trains.
@@ -93,6 +148,9 @@ def run_train(args) -> int:
         layers.append(_flag_layer(args))
         layers.append(parse_overrides(args.overrides))
         cfg = resolve_train_config(args.preset, *layers)
+        if args.single_robot:  # the budget depends on the task, known only now
+            layers[-2] = _flag_layer(args, cfg.task)
+            cfg = resolve_train_config(args.preset, *layers)
         if args.single_robot and cfg.method == "modumorph" and not args.method:
             cfg = resolve_train_config(args.preset, *layers, {"method": "mlp"})
         if args.dry_run:
@@ -121,6 +179,11 @@ def run_train(args) -> int:
             print(f"run {run.path}: {cfg.method} on {cfg.task}, {len(suite)} robots from "
                   f"{suite.root}{ranks}, {cfg.total_steps} steps "
                   f"({max(1, cfg.total_steps // batch)} iterations of {batch})")  # fmt: skip
+            if cfg.eval_robots and not args.no_eval:
+                spec = eval_suite_spec(cfg)
+                print(f"then zero-shot on {spec}" if spec else
+                      f"no test split for the training suite {cfg.robots}: no zero-shot "
+                      "evaluation after training (set eval_robots=DIR)")  # fmt: skip
         result = train(cfg, run, suite, resume=bool(args.resume),
                        progress=not args.no_progress, dist=dist)  # fmt: skip
     except BaseException as exc:
@@ -191,10 +254,16 @@ def _evaluate(cfg: TrainConfig, run: RunDir) -> None:
     from modumorph.evaluation.loading import load_run_policy
     from modumorph.evaluation.zero_shot import make_protocol
 
-    suite = resolve_suite(cfg.eval_robots)
-    protocol = make_protocol("paper", episodes=cfg.eval_episodes, seed=cfg.seed)
+    spec = eval_suite_spec(cfg)
+    if spec is None:
+        print(f"no zero-shot evaluation: the training suite {cfg.robots} has no test split "
+              "(a sibling test/ suite folder); set eval_robots=DIR to evaluate on other "
+              "robots")  # fmt: skip
+        return
+    suite = resolve_suite(spec)
+    protocol = make_protocol(cfg.eval_protocol, episodes=cfg.eval_episodes, seed=cfg.seed)
     workers = 0 if cfg.deterministic else cfg.workers
     result = evaluate_run(load_run_policy(run.path), suite, protocol, workers=workers)
     mean = float(np.mean(list(result.robot_means.values())))
-    print(f"zero-shot on {len(suite)} held-out robots ({protocol.describe()}): "
+    print(f"zero-shot on {len(suite)} held-out robots ({protocol.describe(cfg.task)}): "
           f"mean return {mean:.1f} (details: {result.path})")  # fmt: skip

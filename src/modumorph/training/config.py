@@ -1,7 +1,8 @@
 """Training configuration: PPO hyperparameters, run options and the named size presets.
 
-Resolution order (later wins): the size preset (``paper``, ``cpu``, ``smoke``), a YAML file,
-then dotted command-line overrides. The policy section is built by the policies package from
+Resolution order (later wins): the preset (``paper``, ``reference``, ``cpu``, ``smoke``), a YAML
+file, then dotted command-line overrides. ``reference`` is ``paper`` with every switch set to
+the published code's behaviour. The policy section is built by the policies package from
 ``method``/``task``/``policy_size`` and then overridden field by field; the KL threshold
 defaults to the paper's value for that method and task (``table:ES``).
 """
@@ -49,6 +50,9 @@ class PPOConfig:
     # With embedding dropout (MetaMorph): True replays each sample's rollout mask in the
     # update (ratio 1 before any step); False draws fresh masks, as the reference did.
     consistent_dropout: bool = True
+    # True counts padded tokens' zeros in the per-(slot, feature) observation statistics, as
+    # the reference did; False counts real limbs only (training/normalize.py).
+    norm_padded_tokens: bool = False
     obs_clip: float = 10.0
     reward_clip: float = 10.0
 
@@ -82,8 +86,11 @@ class TrainConfig:
     task: str = "ft"
     method: str = "modumorph"
     robots: str = "default"
-    eval_robots: str | None = "default:test"  # zero-shot evaluation after training
+    # Zero-shot evaluation after training: "auto" = the test split that belongs to the training
+    # suite (training.command.held_out_split), a suite spec, or None for no evaluation.
+    eval_robots: str | None = "auto"
     eval_episodes: int = 4
+    eval_protocol: str = "paper"  # paper | published (evaluation/zero_shot.py)
     total_steps: int = 100_000_000
     seed: int = 1409
     policy_size: str = "paper"
@@ -95,12 +102,19 @@ class TrainConfig:
     bf16: bool = False  # bfloat16 autocast for the update on CPU (fp32 is the reference)
     torch_threads: int = 0  # 0 = torch's default (distributed: the node's cores / local ranks)
     device: str = "auto"  # learner and inference: auto (this rank's GPU if any), cpu, cuda[:N]
+    # The torso's static position features (FA/HN context row, proprioceptive body_pos) at
+    # the task's start pose, as the published code (envs/unimal_env.start_pose_morphology).
+    torso_start_pose: bool = True
     global_batch: bool = False  # distributed: ppo.num_envs/minibatch_size are split over ranks
     dist_timeout_s: float = 1800.0  # a collective waiting longer fails (a rank died or hung)
     ppo: PPOConfig = field(default_factory=PPOConfig)
     policy: PolicyConfig = field(default_factory=PolicyConfig)
 
     def __post_init__(self):
+        if self.eval_protocol not in ("paper", "published"):
+            raise ConfigError(
+                f"eval_protocol: expected paper or published, got {self.eval_protocol!r}"
+            )
         if not self.dist_timeout_s > 0:
             raise ConfigError(f"dist_timeout_s: expected seconds > 0, got {self.dist_timeout_s}")
 
@@ -110,13 +124,30 @@ class TrainConfig:
         return max(1, self.total_steps // self.ppo.batch_size)
 
 
-# Named size presets: partial dicts applied before the YAML file and the overrides.
+# Named presets: partial dicts applied before the YAML file and the overrides.
 PRESETS: dict[str, dict[str, Any]] = {
     "paper": {
         "policy_size": "paper",
         "total_steps": 100_000_000,
         "workers": 16,
+        "eval_episodes": 64,  # the paper's 64 rollouts per robot
+    },
+    # The paper preset with every switch at the published code's behaviour (README,
+    # "Differences from the published code", lists what still differs).
+    "reference": {
+        "policy_size": "paper",
+        "total_steps": 100_000_000,
+        "workers": 16,
+        "eval_protocol": "published",
         "eval_episodes": 32,
+        "torso_start_pose": True,
+        "ppo": {
+            "bootstrap_truncated": False,
+            "consistent_dropout": False,
+            "norm_padded_tokens": True,
+            "kl_estimator": "log_ratio",
+        },
+        "sampler": "balanced",
     },
     "cpu": {
         "policy_size": "small",
@@ -144,6 +175,8 @@ PRESETS: dict[str, dict[str, Any]] = {
         "policy": {"num_layers": 1, "ff_dim": 64},
     },
 }
+# Presets whose step budget is the paper's per task.
+PAPER_BUDGET_PRESETS = ("paper", "reference")
 # The paper trains vt and obstacles for 200M steps.
 PAPER_STEPS = {
     "ft": 100_000_000,
@@ -208,7 +241,8 @@ def resolve_train_config(preset: str = "paper", *layers: dict) -> TrainConfig:
     for key in raw:
         if key not in names:
             raise unknown_key_error(key, names)
-    if preset == "cpu" and "bf16" not in {k for layer in layers for k in layer}:
+    given = {k for layer in layers for k in layer}  # top-level keys set by a layer
+    if preset == "cpu" and "bf16" not in given:
         # The CPU preset uses bf16 where the learner's device has it natively.
         device = "cpu" if raw.get("deterministic") else str(raw.get("device", "auto"))
         raw["bf16"] = learner_supports_bf16(device)  # deterministic runs learn on the CPU
@@ -219,7 +253,7 @@ def resolve_train_config(preset: str = "paper", *layers: dict) -> TrainConfig:
     task = resolve_task(top.task)
     if task not in TASK_NAMES:
         raise ConfigError(f"unknown task '{top.task}'")
-    if preset == "paper" and "total_steps" not in {k for layer in layers for k in layer}:
+    if preset in PAPER_BUDGET_PRESETS and "total_steps" not in given:
         top = dataclasses.replace(top, total_steps=PAPER_STEPS[task])
     policy = make_config(
         method, task, size=top.policy_size, num_tokens=top.num_tokens, **policy_overrides
@@ -235,6 +269,8 @@ def resolve_train_config(preset: str = "paper", *layers: dict) -> TrainConfig:
 def config_from_saved(data: dict) -> TrainConfig:
     """Rebuild the exact config saved in a run directory's ``config.yaml``."""
     data = dict(data)
+    # Runs saved before the switch existed put the torso at the file's pose in every task.
+    data.setdefault("torso_start_pose", False)
     policy = data.pop("policy", {}) or {}
     ppo = data.pop("ppo", {}) or {}
     top = from_dict(TrainConfig, data)

@@ -1,10 +1,11 @@
-"""Running observation normalisation and reward scaling (reference facts 1.5), with its bug fixed.
+"""Running observation normalisation and reward scaling, with a bug of the published code fixed.
 
-The reference kept one running mean/std per element of the padded (12 x 52) vector and fed the
-padded zeros into the statistics, so a slot that is padding for most robots had its mean and
-variance dragged towards zero. Here the statistics are still per (token slot, feature), as in
-the reference, but only real limbs are counted (``limb_mask``). A slot no robot ever fills keeps
-mean 0 and variance 1.
+The published code kept one running mean/std per element of the padded (12 x 52) vector and fed
+the padded zeros into the statistics, so a slot that is padding for most robots had its mean and
+variance dragged towards zero. Here the statistics are still per (token slot, feature), but only
+real limbs are counted (``limb_mask``); a slot no robot ever fills keeps mean 0 and variance 1.
+``ObsNormalizer(padded_tokens=True)`` (``ppo.norm_padded_tokens=true``) counts the padded zeros
+again, as the published code did.
 
 State is plain numpy (float64) so it can be checkpointed and merged across ranks exactly
 (:func:`sync_statistics`, once per iteration in distributed runs).
@@ -92,12 +93,26 @@ def sync_statistics(rms: RunningMeanStd, dist, what: str) -> None:
 
 
 class ObsNormalizer:
-    """Normalises ``proprioceptive`` (B, S, F) per (slot, feature) over real limbs only."""
+    """Normalises ``proprioceptive`` (B, S, F) per (slot, feature) over real limbs only.
 
-    def __init__(self, num_tokens: int, num_features: int, clip: float = 10.0, eps: float = 1e-8):
+    ``padded_tokens=True`` (``ppo.norm_padded_tokens``) brings back the reference's statistics:
+    every slot of every observation is counted, so padded tokens' zeros enter the mean and
+    variance of the slots they pad. Only the statistics change; padded tokens still normalise
+    to exactly zero, which the policies ignore either way (they mask padded tokens).
+    """
+
+    def __init__(
+        self,
+        num_tokens: int,
+        num_features: int,
+        clip: float = 10.0,
+        eps: float = 1e-8,
+        padded_tokens: bool = False,
+    ):
         self.rms = RunningMeanStd((num_tokens, num_features), count_shape=(num_tokens,))
         self.clip = clip
         self.eps = eps
+        self.padded_tokens = padded_tokens
         self.frozen = False
 
     def update(self, proprio: np.ndarray, limb_mask: np.ndarray) -> None:
@@ -105,6 +120,8 @@ class ObsNormalizer:
             return
         x = proprio.reshape(-1, *self.rms.mean.shape).astype(np.float64)
         m = limb_mask.reshape(-1, self.rms.mean.shape[0]).astype(np.float64)
+        if self.padded_tokens:
+            m = np.ones_like(m)
         count = m.sum(axis=0)  # (S,)
         safe = np.maximum(count, 1.0)[:, None]
         mean = (x * m[..., None]).sum(axis=0) / safe

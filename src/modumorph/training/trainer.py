@@ -98,14 +98,17 @@ class Trainer:
             eps=ppo.adam_eps,
             weight_decay=ppo.weight_decay,
         )
-        self.obs_norm = ObsNormalizer(cfg.num_tokens, cfg.policy.obs_dim, clip=ppo.obs_clip)
+        self.obs_norm = ObsNormalizer(
+            cfg.num_tokens, cfg.policy.obs_dim, clip=ppo.obs_clip,
+            padded_tokens=ppo.norm_padded_tokens,
+        )  # fmt: skip
         self.reward_scaler = RewardScaler(ppo.num_envs, ppo.gamma, clip=ppo.reward_clip)
         for rms in (self.obs_norm.rms, self.reward_scaler.rms):
             rms.track_delta = self.dist.enabled  # merged across ranks every iteration
         self.shard, local_suite, sampler = self._shard(suite)
         # Policies see suite-wide robot ids (node-wise parameters are rows per robot).
         self._global_ids = torch.as_tensor(self.shard, dtype=torch.long, device=self.device)
-        env_cfg = EnvConfig(num_tokens=cfg.num_tokens)
+        env_cfg = EnvConfig(num_tokens=cfg.num_tokens, torso_start_pose=cfg.torso_start_pose)
         make_env, num_robots = suite_env_factory(local_suite, cfg.task, env_cfg)
         self.envs = MultiRobotVectorEnv(
             make_env,
