@@ -17,7 +17,12 @@ _P2 = np.array([2, 0, 1])
 
 
 def proprioceptive(obs, data) -> np.ndarray:
-    """(S, 52) float32 of ``LimbObservation`` ``obs`` for ``data``: the plain formula."""
+    """(S, 52) float32 of ``LimbObservation`` ``obs`` for ``data``: the plain formula.
+
+    Like the writer, it first brings ``data.cvel`` to the current ``qvel`` (``mj_step``
+    leaves it one substep old); ``test_observations.py`` checks the velocities against the
+    body Jacobian independently."""
+    mujoco.mj_comVel(obs.model, data)
     out = obs._template.copy()
     bodies = obs._bodies
     xpos = data.xpos[bodies]

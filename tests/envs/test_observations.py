@@ -6,7 +6,8 @@ import mujoco
 import numpy as np
 import pytest
 
-from modumorph.envs.observations import LimbObservation, ProprioWriter
+from modumorph.envs.observations import LimbObservation, ProprioBatch, ProprioWriter
+from modumorph.envs.unimal_env import UnimalEnv
 from modumorph.errors import RobotFileError
 from modumorph.robots import features as F
 from modumorph.robots.morphology import load_morphology
@@ -61,6 +62,59 @@ def test_dynamic_features_match_mujoco(f3_path):
     np.testing.assert_allclose(o[:n, F.proprio_static_columns()], morph.context_raw(), atol=1e-5)
     assert not o[n:].any() and not obs.context[n:].any()
     assert obs.limb_mask.tolist() == [1] * n + [0] * (12 - n)
+
+
+def _jacobian_velocities(model, data, body_ids):
+    """(n, 3) linear and (n, 3) angular world velocities of the bodies' frame origins:
+    ``mj_jacBody`` times ``qvel``, on ``data`` exactly as it is (no ``mj_forward``)."""
+    jacp, jacr = np.zeros((3, model.nv)), np.zeros((3, model.nv))
+    lin, ang = [], []
+    for b in body_ids:
+        mujoco.mj_jacBody(model, data, jacp, jacr, b)
+        lin.append(jacp @ data.qvel)
+        ang.append(jacr @ data.qvel)
+    return np.array(lin), np.array(ang)
+
+
+def _assert_jacobian_velocities(proprio, env):
+    """Features 3-8 of ``env``'s real tokens against its own MjData after a step."""
+    ids = env.obs_builder.body_ids
+    lin, ang = _jacobian_velocities(env.model, env.data, ids)
+    n = len(ids)
+    # float32 features of float64 values: a relative float32 tolerance
+    np.testing.assert_allclose(proprio[:n, F.XVELP], lin, rtol=1e-6, atol=1e-6)
+    np.testing.assert_allclose(proprio[:n, F.XVELR], ang, rtol=1e-6, atol=1e-6)
+    return np.abs(lin).max(), np.abs(ang).max()
+
+
+def test_body_velocities_are_the_jacobian_times_the_stepped_qvel(f1_path, f3_path):
+    """The reference's ``body_xvelp`` / ``body_xvelr`` after a step: the body Jacobian at the
+    positions of the last forward pass times the post-step ``qvel``. ``mj_step`` leaves
+    ``cvel`` one substep older than that, so this fails if the writer reads it as it is.
+    Both writers: ``env.step`` (one env's ``ProprioWriter``) and a vector env worker's
+    ``ProprioBatch`` over two envs."""
+    envs = [UnimalEnv(p, "ft", terminate_on_fall=False) for p in (f1_path, f3_path)]
+    rows = np.zeros((2, 12, F.PROPRIO_DIM), np.float32)
+    batch = ProprioBatch(2, 12)
+    for i, env in enumerate(envs):
+        rows[i] = env.reset(seed=i)[0]["proprioceptive"]
+        _assert_jacobian_velocities(rows[i], env)  # after reset's mj_forward
+        batch.bind(i, env.proprio_writer)
+    rng = np.random.default_rng(0)
+    speeds = []
+    for t in range(30):
+        actions = [rng.uniform(-1, 1, env.action_space.shape) for env in envs]
+        if t % 2:
+            for env, action in zip(envs, actions, strict=True):
+                proprio = env.step(action)[0]["proprioceptive"]
+                speeds.append(_assert_jacobian_velocities(proprio, env))
+        else:
+            for env, action in zip(envs, actions, strict=True):
+                env.step_state(action)
+            batch.write(rows)
+            for row, env in zip(rows, envs, strict=True):
+                speeds.append(_assert_jacobian_velocities(row, env))
+    assert np.min(np.max(speeds, axis=0)) > 0.5  # the robots do move: a real check
 
 
 def test_action_goes_to_the_right_motor(f1_path):

@@ -26,6 +26,7 @@ class LimbObservation:
             raise RobotFileError(
                 where, f"{n} limb tokens (torso included) but the token count S is {num_tokens}"
             )
+        self.model = model  # the writers recompute body velocities with it (mj_comVel)
         self.num_tokens = num_tokens
         self.n = n
         self.body_ids = np.asarray([model.body(limb.name).id for limb in morph.limbs])
@@ -141,6 +142,7 @@ class ProprioWriter:
     microsecond each, whatever the size of these small arrays, more when the caches are
     cold after other envs' physics), so a write is:
 
+    0. ``mj_comVel`` brings ``data.cvel`` to the current ``qvel`` (see :meth:`gather`);
     1. one ``take`` gathers every MjData value needed from a flat float64 view of MjData's
        buffer (``arena``) into a staging row (layout: :class:`_Staging`); tokens and joints
        beyond the robot's repeat the torso's and the first joint's values, so padding
@@ -159,6 +161,7 @@ class ProprioWriter:
         """``share_memory=False`` reads a private copy of the MjData arrays refreshed at
         each write (what happens anyway if MjData's layout does not allow a view)."""
         self.data = data
+        self.model = obs.model
         self.template = obs._template
         self.staging = staging = _staging(obs.num_tokens)
         self.arena, offset = _arena(data, self._SOURCES, share_memory)
@@ -208,7 +211,17 @@ class ProprioWriter:
         self._x32 = np.empty((1, S), dtype=np.float32)
 
     def gather(self, row: np.ndarray) -> None:
-        """Read the current MjData values into one staging row."""
+        """Read the current MjData values into one staging row.
+
+        ``mj_step`` integrates ``qvel`` after its forward pass, so the ``cvel`` it leaves
+        behind belongs to the velocities before the last substep. The observation's body
+        velocities are the body Jacobian (at the positions of that forward pass, which
+        ``xpos`` and ``xquat`` also show) times the current ``qvel``; ``mj_comVel`` computes
+        exactly that from ``cdof`` and ``qvel`` (one C call, well under a microsecond on
+        these robots). It changes only ``cvel`` and ``cdof_dot``, which the next
+        ``mj_step`` recomputes before using them, so the physics is unchanged; after a
+        ``mj_forward`` (a reset) it recomputes the same values."""
+        mujoco.mj_comVel(self.model, self.data)
         if self.copied:
             _refresh(self.arena, self.data, self._SOURCES)
         self.arena.take(self.src, out=row)
