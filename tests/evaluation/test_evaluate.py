@@ -182,9 +182,11 @@ def test_end_to_end_on_a_trained_run(trained, capsys):
     assert again.splitlines()[-5:] == out.splitlines()[-5:]
 
 
-def test_the_rollout_fast_path_evaluates_exactly_like_the_plain_path(trained):
+def test_the_rollout_fast_path_evaluates_like_the_plain_path(trained):
     """Evaluation steps through ``RolloutStepper`` when the policy has it; a policy without
-    it (exported, scripted) takes ``prepare``. Both give the same episodes."""
+    it (exported, scripted) takes ``prepare``. Both give the same episodes up to float32
+    rounding: the two paths do the same arithmetic in other matrix shapes, whose last bits
+    may differ on another CPU or library build (and then so do the sampled actions)."""
     from modumorph.evaluation.zero_shot import suite_factory
 
     run, suite = trained
@@ -201,7 +203,9 @@ def test_the_rollout_fast_path_evaluates_exactly_like_the_plain_path(trained):
 
     fast = zero_shot.rollout_robots(loaded.policy, loaded.obs_norm, make_env, names, protocol)
     plain = zero_shot.rollout_robots(Plain(), loaded.obs_norm, make_env, names, protocol)
-    assert [r.returns for r in fast] == [r.returns for r in plain]
+    assert [r.name for r in fast] == [r.name for r in plain] == list(names)
+    for f, p in zip(fast, plain, strict=True):
+        np.testing.assert_allclose(f.returns, p.returns, rtol=1e-5, atol=1e-6, err_msg=f.name)
     assert [r.lengths for r in fast] == [r.lengths for r in plain] != []
 
 
