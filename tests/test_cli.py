@@ -25,6 +25,7 @@ def run(*args: str) -> subprocess.CompletedProcess:
         ["robots", "generate"],
         ["robots", "vary"],
         ["robots", "inspect"],
+        ["robots", "download"],
         ["rollout"],
         ["bench"],
     ],
@@ -87,3 +88,77 @@ def test_rollout_runs_random_episodes(tmp_path, capsys):
     assert main(args) == 0
     out = capsys.readouterr().out
     assert "600 env steps" in out and "2 robots" in out
+
+
+def test_inspect_reports_every_robot_and_then_each_bad_one(tmp_path):
+    suite = tmp_path / "suite"
+    assert main(["robots", "generate", "--count", "2", "--seed", "3", "--out", str(suite)]) == 0
+    (suite / "xml" / "a-broken.xml").write_text("<mujoco><worldbody>")
+    (suite / "metadata" / "a-broken.json").write_text("{}")
+    (suite / "xml" / "z-lost.xml").write_bytes((suite / "xml" / "gen-3-0.xml").read_bytes())
+    proc = run("robots", "inspect", str(suite))
+    assert proc.returncode == 2 and "Traceback" not in proc.stderr
+    rows = proc.stdout.strip().splitlines()
+    assert [r.split()[0] for r in rows[1:]] == ["gen-3-0", "gen-3-1"]  # the good ones, all
+    errors = proc.stderr.strip().splitlines()
+    assert len(errors) == 2
+    assert "a-broken.xml: malformed MJCF" in errors[0]
+    assert "z-lost.json: missing metadata file" in errors[1]
+
+
+def _no_download_cache(tmp_path) -> dict:
+    import os
+
+    return {**os.environ, "MODUMORPH_CACHE": str(tmp_path / "empty-cache")}
+
+
+@pytest.mark.parametrize(
+    "args",
+    [
+        ["robots", "inspect", "unimal-100/train"],
+        ["rollout", "--robots", "unimal-100/test", "--steps", "1"],
+        ["train", "--robots", "unimal-100/train", "--preset", "smoke", "--out", "run"],
+    ],
+)
+def test_a_named_suite_not_downloaded_is_one_line_naming_the_command(args, tmp_path):
+    proc = subprocess.run([sys.executable, "-m", "modumorph", *args], capture_output=True,
+                          text=True, timeout=300, env=_no_download_cache(tmp_path),
+                          cwd=tmp_path)  # fmt: skip
+    assert proc.returncode == 2 and "Traceback" not in proc.stderr
+    lines = proc.stderr.strip().splitlines()
+    assert len(lines) == 1 and "modumorph robots download unimal-100" in lines[0], proc.stderr
+
+
+def test_download_from_a_path_then_use_the_named_suites(tmp_path, monkeypatch, capsys):
+    from tests.robots.test_download import make_archive
+
+    monkeypatch.setenv("MODUMORPH_CACHE", str(tmp_path / "cache"))
+    archive = make_archive(tmp_path / "unimals_100.zip", limit=2, variants=False)
+    assert main(["robots", "download", "unimal-100", "--from", str(archive)]) == 0
+    out = capsys.readouterr().out
+    assert "installed unimal-100" in out and "train 2, test 2 robots" in out
+    assert "note: the archive has no kinematics or dynamics robots" in out
+    assert main(["robots", "inspect", "unimal-100/test", "--json"]) == 0
+    records = [json.loads(line) for line in capsys.readouterr().out.splitlines()]
+    assert len(records) == 2 and all(r["outside_design_space"] == [] for r in records)
+    assert main(["robots", "download", "unimal-100", "--from", str(archive)]) == 0
+    assert "already installed" in capsys.readouterr().out
+
+    import gymnasium as gym
+
+    import modumorph
+
+    env = gym.make(modumorph.ENV_ID, robot=f"unimal-100/test/{records[0]['name']}")
+    assert env.unwrapped.morphology.name == records[0]["name"]
+    env.close()
+
+
+def test_download_bad_source_is_one_line(tmp_path):
+    proc = subprocess.run(
+        [sys.executable, "-m", "modumorph", "robots", "download", "unimal-100", "--from",
+         str(tmp_path / "nothing.zip")],
+        capture_output=True, text=True, timeout=300, env=_no_download_cache(tmp_path),
+    )  # fmt: skip
+    assert proc.returncode == 2 and "Traceback" not in proc.stderr
+    lines = proc.stderr.strip().splitlines()
+    assert len(lines) == 1 and "nothing.zip: --from: no such archive file" in lines[0]

@@ -33,19 +33,21 @@ def _robots_vary(args) -> int:
 
 
 def _robots_inspect(args) -> int:
+    """Every robot is reported: a table (or JSON lines) of the good ones, then one error line
+    per robot that does not load, and exit status 2 if there was any."""
+    from modumorph.errors import RobotFileError
     from modumorph.robots.design_space import check
     from modumorph.robots.morphology import load_morphology
-    from modumorph.robots.suites import resolve_suite, robot_files
+    from modumorph.robots.suites import robot_files
 
-    paths: list[Path] = []
-    for spec in args.paths:
-        if spec == "default" or spec.startswith("default:"):
-            paths.extend(resolve_suite(spec).paths)
-        else:
-            paths.extend(robot_files([spec]))
-    records = []
+    paths = robot_files(args.paths)
+    records, bad = [], []
     for path in paths:
-        morph = load_morphology(path)
+        try:
+            morph = load_morphology(path)
+        except RobotFileError as exc:
+            bad.append(str(exc))
+            continue
         records.append(
             {
                 "name": morph.name,
@@ -60,15 +62,41 @@ def _robots_inspect(args) -> int:
     if args.json:
         for rec in records:
             print(json.dumps(rec))
+    elif records:
+        print(f"{'robot':<36} {'limbs':>5} {'dof':>4} {'tokens':>6}  design space")
+        for rec in records:
+            issues = "; ".join(rec["outside_design_space"]) or "inside"
+            fits = "" if rec["fits_tokens"] else f" (exceeds S={args.tokens})"
+            print(
+                f"{rec['name']:<36} {rec['num_limbs']:>5} {rec['dof']:>4} {rec['tokens']:>6}"
+                f"{fits}  {issues}"
+            )
+    sys.stdout.flush()
+    for line in bad:
+        print(f"modumorph: error: {line}", file=sys.stderr)
+    return 2 if bad else 0
+
+
+def _robots_download(args) -> int:
+    from modumorph.robots.download import ARCHIVE_NAME, ProgressPrinter, install
+
+    printer = None if args.no_progress else ProgressPrinter(f"downloading {ARCHIVE_NAME}")
+    try:
+        done = install(args.source, force=args.force, progress=printer)
+    finally:
+        if printer is not None:
+            printer.close()
+    counts = ", ".join(f"{split} {n}" for split, n in done.splits.items())
+    if done.already:
+        print(f"{args.name} is already installed in {done.root} ({counts} robots); "
+              "--force reinstalls it")  # fmt: skip
         return 0
-    print(f"{'robot':<36} {'limbs':>5} {'dof':>4} {'tokens':>6}  design space")
-    for rec in records:
-        issues = "; ".join(rec["outside_design_space"]) or "inside"
-        fits = "" if rec["fits_tokens"] else f" (exceeds S={args.tokens})"
-        print(
-            f"{rec['name']:<36} {rec['num_limbs']:>5} {rec['dof']:>4} {rec['tokens']:>6}{fits}"
-            f"  {issues}"
-        )
+    print(f"installed {args.name} in {done.root}: {counts} robots")
+    print(f"archive sha256 {done.sha256 or '(unpacked folder, no archive)'}")
+    for note in done.notes:
+        print(f"note: {note}")
+    names = ", ".join(f"{args.name}/{split}" for split in done.splits)
+    print(f"use the named suites {names} wherever a robots folder is accepted")
     return 0
 
 
@@ -99,7 +127,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--version", action="version", version=_version())
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
 
-    robots = sub.add_parser("robots", help="generate, vary and inspect UNIMAL robots")
+    robots = sub.add_parser("robots", help="generate, vary, inspect and download UNIMAL robots")
     rsub = robots.add_subparsers(dest="robots_command", required=True, metavar="ACTION")
     gen = rsub.add_parser("generate", help="generate new robots from the UNIMAL design space")
     gen.add_argument("--count", type=int, required=True, help="number of robots")
@@ -116,10 +144,31 @@ def build_parser() -> argparse.ArgumentParser:
     vary.set_defaults(handler=_robots_vary)
 
     insp = rsub.add_parser("inspect", help="one record per robot: limbs, dof, tokens, checks")
-    insp.add_argument("paths", nargs="+", help="robot files, suite dirs, or 'default[:test]'")
+    insp.add_argument(
+        "paths", nargs="+", help="robot files, suite dirs, or named suites (default[:test], "
+        "unimal-100/train, ...)",
+    )  # fmt: skip
     insp.add_argument("--json", action="store_true", help="one JSON object per line")
     insp.add_argument("--tokens", type=int, default=12, help="token count S to check against")
     insp.set_defaults(handler=_robots_inspect)
+
+    down = rsub.add_parser(
+        "download",
+        help="install the official Unimal-100 benchmark into the cache",
+        description="Install the Unimal-100 robots (train, test, kinematics and dynamics "
+        "variants) into $MODUMORPH_CACHE or ~/.cache/modumorph, checked before anything is "
+        "installed. Afterwards unimal-100/train, unimal-100/test, unimal-100/kinematics and "
+        "unimal-100/dynamics work wherever a robots folder does. Fetched from Google Drive "
+        "(with gdown if installed: pip install 'modumorph[download]') unless --from is given.",
+    )
+    down.add_argument("name", choices=["unimal-100"], help="the benchmark")
+    down.add_argument(
+        "--from", dest="source", metavar="PATH_OR_URL",
+        help="a local copy (unimals_100.zip, or the folder it was unpacked into) or a mirror URL",
+    )  # fmt: skip
+    down.add_argument("--force", action="store_true", help="reinstall over an installed copy")
+    down.add_argument("--no-progress", action="store_true", help="no download progress")
+    down.set_defaults(handler=_robots_download)
 
     roll = sub.add_parser("rollout", help="run random-action episodes on a suite (smoke job)")
     roll.add_argument("--robots", default=None, help="suite dir (default: embedded suite)")

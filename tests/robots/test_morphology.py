@@ -118,3 +118,55 @@ def test_bad_inputs_give_one_line_errors(f1_path, tmp_path):
     meta.unlink()
     with pytest.raises(RobotFileError, match="missing metadata"):
         load_morphology(xml)
+
+
+def _robot_with_include(folder, f1_path):
+    """F1 split in two: the robot file includes its <actuator> block from a sibling file."""
+    import re
+
+    xml = f1_path.read_text()
+    block = re.search(r"<actuator>.*?</actuator>", xml, re.S).group(0)
+    (folder / "xml").mkdir(parents=True)
+    (folder / "xml" / "motors.xml").write_text(f"<mujoco>{block}</mujoco>")
+    robot = folder / "xml" / "split.xml"
+    robot.write_text(xml.replace(block, '<include file="motors.xml"/>'))
+    return robot
+
+
+def test_include_paths_resolve_against_the_robot_files_folder(tmp_path, f1_path, monkeypatch):
+    robot = _robot_with_include(tmp_path / "suite", f1_path)
+    elsewhere = tmp_path / "elsewhere"
+    elsewhere.mkdir()
+    monkeypatch.chdir(elsewhere)  # MuJoCo would look for motors.xml here
+    morph = load_morphology(robot)
+    whole = load_morphology(f1_path)
+    assert (morph.num_limbs, morph.dof) == (whole.num_limbs, whole.dof)
+    np.testing.assert_array_equal(morph.joint_static, whole.joint_static)
+    assert "<include" not in morph.xml  # self-contained: an env elsewhere needs no motors.xml
+    from modumorph.envs.unimal_env import UnimalEnv
+
+    env = UnimalEnv(morph, "ft")
+    assert env.model.nu == whole.dof
+
+
+def test_a_missing_include_names_the_file_and_the_folder_rule(tmp_path, f1_path):
+    robot = _robot_with_include(tmp_path / "suite", f1_path)
+    (robot.parent / "motors.xml").unlink()
+    with pytest.raises(RobotFileError) as exc:
+        load_morphology(robot)
+    message = str(exc.value)
+    assert message.startswith(f"{robot}: <include file='motors.xml'>")
+    assert "relative to the robot file's folder" in message and "malformed" not in message
+
+
+def test_a_suite_with_dotted_robot_names_opens(tmp_path, f1_path):
+    suite = tmp_path / "suite"
+    for kind in ("xml", "metadata"):
+        (suite / kind).mkdir(parents=True)
+    shutil.copy(f1_path, suite / "xml" / "dot.name.xml")
+    shutil.copy(f1_path.parent.parent / "metadata" / f"{f1_path.stem}.json",
+                suite / "metadata" / "dot.name.json")  # fmt: skip
+    (suite / "xml" / "._dot.name.xml").write_bytes(b"\x00")  # macOS junk is not a robot
+    opened = open_suite(suite)
+    assert opened.names == ("dot.name",)
+    assert load_morphology(opened.paths[0]).name == "dot.name"

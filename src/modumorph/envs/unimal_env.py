@@ -27,6 +27,7 @@ from modumorph.envs.observations import LimbObservation, ProprioWriter
 from modumorph.envs.tasks import Task, TaskConfig, make_task
 from modumorph.robots import features as F
 from modumorph.robots.morphology import Morphology, load_morphology
+from modumorph.robots.suites import resolve_robot
 
 
 @dataclass(frozen=True)
@@ -117,7 +118,10 @@ class UnimalEnv(gym.Env):
             raise ConfigError(f"render_mode must be None or 'rgb_array', got {render_mode!r}")
         self.config = cfg
         self.render_mode = render_mode
-        self.morphology = robot if isinstance(robot, Morphology) else load_morphology(robot)
+        # A path, or a robot of a named suite such as "unimal-100/train/<name>".
+        self.morphology = (
+            robot if isinstance(robot, Morphology) else load_morphology(resolve_robot(robot))
+        )
         self.robot_id = int(robot_id)
         self.task = make_task(task)
         self.model = build_model(

@@ -46,10 +46,10 @@ def training_robot_paths(run: LoadedRun) -> list[Path]:
     ``config.yaml`` stores ``robots`` as typed on the command line, so a relative path is tried
     against the working directory, then the run directory's parent, then the run directory.
     """
-    from modumorph.robots.suites import resolve_suite
+    from modumorph.robots.suites import is_named_suite, resolve_suite
 
     spec = str(run.config.robots)
-    if spec == "default" or spec.startswith("default:"):
+    if is_named_suite(spec):
         return resolve_suite(spec).paths
     raw = Path(spec).expanduser()
     candidates = [raw] if raw.is_absolute() else [raw, run.path.parent / raw, run.path / raw]

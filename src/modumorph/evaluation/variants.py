@@ -29,7 +29,7 @@ from modumorph.evaluation.evaluate import (
 from modumorph.evaluation.stats import ParameterScore, variant_scores
 from modumorph.evaluation.zero_shot import EvalProtocol, check_tokens
 from modumorph.fileio import write_text_atomic
-from modumorph.robots.suites import Suite, open_suite, resolve_suite
+from modumorph.robots.suites import Suite, benchmark_variants_dir, open_suite, resolve_suite
 from modumorph.robots.variations import GROUPS, PARAMETERS
 
 FORMAT = "modumorph-variants/1"
@@ -56,8 +56,9 @@ class VariantSuites:
 
 
 def open_variants(path: str | Path) -> VariantSuites:
-    """Open a variants folder; a one-line error when a subfolder is missing."""
-    root = Path(path).expanduser()
+    """Open a variants folder (or ``unimal-100``: the benchmark's official variants); a
+    one-line error when a subfolder is missing."""
+    root = benchmark_variants_dir(path).expanduser()
     if not root.is_dir():
         raise ModumorphError(f"{root}: variants directory does not exist")
     missing = [g for g in GROUPS if not (root / g / "xml").is_dir()]

@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import json
 import xml.etree.ElementTree as ET
+from collections.abc import Sequence
 from dataclasses import replace
 from pathlib import Path
 
@@ -37,16 +38,22 @@ from modumorph.robots.genome import (
     robot_from_genome,
     sph,
 )
-from modumorph.robots.morphology import metadata_path_for
+from modumorph.robots.morphology import expand_includes, metadata_path_for
 
 _MAX_INIT_MUTATIONS = 500  # DERL loops forever; a robot this unlucky is redrawn
 
 
-def generate_genome(rng: np.random.Generator) -> Genome:
-    """A new random genome with at least T limbs, T drawn from {2..8} (spec 2.2)."""
+def generate_genome(
+    rng: np.random.Generator, limb_counts: tuple[int, ...] = D.INIT_LIMB_COUNTS
+) -> Genome:
+    """A new random genome with at least T limbs, T drawn uniformly from ``limb_counts``.
+
+    The default is DERL's {2..8} (spec 2.2); a tuple with repeated entries weights the draw
+    (the default suite uses Unimal-100's limb-count histogram, see ``selection``).
+    """
     while True:
         genome = M.new_genome(rng)
-        target = int(M.pick(rng, D.INIT_LIMB_COUNTS))
+        target = int(M.pick(rng, limb_counts))
         genome = M.grow_limb_genome(genome, rng)
         for _ in range(_MAX_INIT_MUTATIONS):
             if genome.num_limbs >= target:
@@ -63,11 +70,21 @@ def suite_names(count: int, seed: int, prefix: str = "gen") -> list[str]:
     return [f"{prefix}-{seed}-{i}" for i in range(count)]
 
 
-def generate_suite(out_dir: Path, count: int, seed: int, prefix: str = "gen") -> list[Path]:
+def generate_suite(
+    out_dir: Path,
+    count: int,
+    seed: int,
+    prefix: str = "gen",
+    *,
+    indices: Sequence[int] | None = None,
+    limb_counts: tuple[int, ...] = D.INIT_LIMB_COUNTS,
+) -> list[Path]:
     """Write ``count`` robots to ``out_dir/{xml,metadata}``; returns the xml paths.
 
     Robot ``i`` is named ``<prefix>-<seed>-<i>`` and drawn from the ``i``-th child of
-    ``np.random.SeedSequence(seed)``.
+    ``np.random.SeedSequence(seed)`` with target limb counts ``limb_counts``. ``indices``
+    writes those robots instead of ``0..count-1`` (``count`` must then be their number): the
+    default suite keeps only the candidates its selection kept.
     """
     if count < 0:
         raise ConfigError(f"count must be >= 0, got {count}")
@@ -75,10 +92,14 @@ def generate_suite(out_dir: Path, count: int, seed: int, prefix: str = "gen") ->
         raise ConfigError(f"seed must be >= 0 (names carry it), got {seed}")
     if not prefix or "." in prefix or "/" in prefix:
         raise ConfigError(f"prefix {prefix!r}: must be non-empty without '.' or '/'")
-    children = np.random.SeedSequence(seed).spawn(count)
+    wanted = list(range(count)) if indices is None else [int(i) for i in indices]
+    if len(wanted) != count or any(i < 0 for i in wanted) or len(set(wanted)) != count:
+        raise ConfigError(f"indices: expected {count} distinct indices >= 0")
+    children = np.random.SeedSequence(seed).spawn(max(wanted, default=-1) + 1)
     paths = []
-    for name, child in zip(suite_names(count, seed, prefix), children, strict=True):
-        robot = generate_robot(np.random.default_rng(child), name)
+    for i in wanted:
+        rng = np.random.default_rng(children[i])
+        robot = robot_from_genome(generate_genome(rng, limb_counts), f"{prefix}-{seed}-{i}")
         paths.append(write_robot(robot, Path(out_dir)))
     return paths
 
@@ -100,6 +121,7 @@ def load_robot(xml_path: str | Path) -> GeneratedRobot:
         xml = xml_path.read_text(encoding="utf-8")
     except (OSError, UnicodeDecodeError) as exc:
         raise RobotFileError(xml_path, f"cannot read robot file ({exc})") from None
+    xml = expand_includes(xml, xml_path)
     meta_path = metadata_path_for(xml_path)
     metadata: dict = {}
     if meta_path.is_file():

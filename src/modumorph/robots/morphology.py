@@ -142,10 +142,64 @@ def load_morphology(path: str | Path, *, require_metadata: bool | None = None) -
         metadata = _read_metadata(meta_path)
     elif require_metadata:
         raise RobotFileError(meta_path, "missing metadata file for robot " + path.stem)
+    xml = expand_includes(xml, path)
     morph = morphology_from_xml(xml, name=path.stem, source=path, metadata=metadata)
     if metadata:
         _check_metadata(morph, metadata, meta_path)
     return morph
+
+
+def expand_includes(xml: str, path: Path) -> str:
+    """``xml`` (the text of the robot file ``path``) with every ``<include file=...>`` inlined.
+
+    MuJoCo resolves include paths against the folder of the main model file; compiled from a
+    string, it would resolve them against the working directory instead and fail with a
+    misleading "malformed MJCF". Inlining here also keeps ``Morphology.xml`` self-contained,
+    so envs built from it elsewhere do not need the included files. Text without an include
+    is returned unchanged (byte for byte).
+    """
+    if "<include" not in xml:
+        return xml
+    import xml.etree.ElementTree as ET
+
+    base = path.parent
+
+    def parse(text: str, where: Path):
+        try:
+            return ET.fromstring(text)
+        except ET.ParseError as exc:
+            raise RobotFileError(where, f"malformed MJCF ({exc})") from None
+
+    def inline(elem, seen: tuple[Path, ...]) -> None:
+        children = []
+        for child in elem:
+            if child.tag != "include":
+                inline(child, seen)
+                children.append(child)
+                continue
+            name = child.get("file")
+            if not name:
+                raise RobotFileError(path, "<include> without a file attribute")
+            target = (base / name).resolve()
+            if target in seen:
+                raise RobotFileError(path, f"<include file='{name}'> includes itself")
+            try:
+                text = target.read_text(encoding="utf-8")
+            except (OSError, UnicodeDecodeError) as exc:
+                reason = "no such file" if isinstance(exc, FileNotFoundError) else exc
+                raise RobotFileError(path, f"<include file='{name}'>: cannot read {target} "
+                                     f"({reason}; paths are relative to the robot file's "
+                                     "folder)") from None  # fmt: skip
+            included = parse(text, target)
+            if included.tag != "mujoco":
+                raise RobotFileError(target, "an included file must have a <mujoco> root")
+            inline(included, (*seen, target))
+            children.extend(included)
+        elem[:] = children
+
+    root = parse(xml, path)
+    inline(root, (path.resolve(),))
+    return ET.tostring(root, encoding="unicode")
 
 
 def morphology_from_xml(

@@ -3,23 +3,32 @@
 Robots are always listed in sorted name order, never in directory-listing order: the reference
 took ``os.listdir`` order, so its seeded robot sampling depended on the filesystem.
 
-The embedded default is a generated suite (100 train + 100 test robots from fixed seeds), built
-on first use into a cache directory, so nothing is ever downloaded.
+The embedded default is a generated suite (100 train + 100 test robots from fixed seeds, kept by
+the physical checks of :mod:`modumorph.robots.selection`), built on first use into a cache
+directory, so nothing is ever downloaded.
+
+Named suites are accepted wherever a robots folder is: ``default`` (``default:train``) and
+``default:test`` for the embedded suite, and ``unimal-100/train``, ``unimal-100/test``,
+``unimal-100/kinematics``, ``unimal-100/dynamics`` for the official benchmark once
+``modumorph robots download unimal-100`` installed it into the cache. A name wins over a
+folder of the same relative path; write ``./unimal-100/train`` to mean the folder.
 """
 
 from __future__ import annotations
 
 import os
+import re
 import shutil
 import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 
-from modumorph.errors import ModumorphError, RobotFileError
+from modumorph.errors import ModumorphError
 from modumorph.robots.morphology import Morphology, load_morphology
 
-DEFAULT_SUITE_VERSION = "v1"
-DEFAULT_SPLITS = {"train": (1409, 100), "test": (1410, 100)}  # split -> (seed, count)
+# v2: robots selected to stand and fall like Unimal-100's (robots/selection.py); v1 was the
+# first 100 unselected draws of each seed. A new version never reuses an old cache.
+DEFAULT_SUITE_VERSION = "v2"
 
 
 @dataclass(frozen=True)
@@ -57,19 +66,22 @@ def open_suite(path: str | Path) -> Suite:
     xml_dir = root / "xml"
     if not xml_dir.is_dir():
         raise ModumorphError(f"{root}: not a robot suite (expected a folder {xml_dir})")
-    names = sorted(p.stem for p in xml_dir.glob("*.xml"))
+    # The name is the file name without ".xml" (dots inside are fine: the loader and the
+    # metadata lookup use the same rule); hidden files such as macOS "._x.xml" are not robots.
+    names = sorted(p.name[:-4] for p in xml_dir.glob("*.xml") if not p.name.startswith("."))
     if not names:
         raise ModumorphError(f"{xml_dir}: robot suite is empty (no .xml files)")
-    bad = [n for n in names if "." in n]
-    if bad:
-        raise RobotFileError(xml_dir / f"{bad[0]}.xml", "robot names must not contain '.'")
     return Suite(root=root, names=tuple(names))
 
 
 def robot_files(paths: list[str | Path]) -> list[Path]:
     """Expand files and suite directories into robot xml paths (suites in sorted order)."""
     out: list[Path] = []
-    for p in map(Path, paths):
+    for spec in paths:
+        if is_named_suite(spec):
+            out.extend(resolve_suite(spec).paths)
+            continue
+        p = Path(spec)
         if p.is_dir():
             out.extend(open_suite(p).paths)
         elif p.is_file():
@@ -87,19 +99,22 @@ def cache_dir() -> Path:
 
 
 def default_suite(split: str = "train", root: Path | None = None) -> Suite:
-    """The embedded generated suite, built into the cache on first use."""
-    if split not in DEFAULT_SPLITS:
+    """The embedded generated suite, built into the cache on first use (a few seconds)."""
+    from modumorph.robots.selection import DEFAULT_SELECTION, LIMB_TARGETS
+
+    if split not in DEFAULT_SELECTION:
         raise ModumorphError(f"unknown default split '{split}'; expected train or test")
     base = (root or cache_dir()) / f"default-suite-{DEFAULT_SUITE_VERSION}"
     target = base / split
     if not (target / "xml").is_dir():
         from modumorph.robots.generate import generate_suite
 
-        seed, count = DEFAULT_SPLITS[split]
+        seed, indices = DEFAULT_SELECTION[split]
         base.mkdir(parents=True, exist_ok=True)
         tmp = Path(tempfile.mkdtemp(prefix=f".{split}-", dir=base))
         try:
-            generate_suite(tmp, count=count, seed=seed, prefix=f"gen{split}")
+            generate_suite(tmp, len(indices), seed, f"gen{split}", indices=indices,
+                           limb_counts=LIMB_TARGETS)  # fmt: skip
             try:
                 os.replace(tmp, target)  # atomic: a half-built suite is never visible
             except OSError:
@@ -111,9 +126,123 @@ def default_suite(split: str = "train", root: Path | None = None) -> Suite:
 
 
 def resolve_suite(spec: str | Path | None, split: str = "train") -> Suite:
-    """``None`` or ``"default"`` -> the embedded suite (``default:test`` for its test split)."""
+    """A suite from a folder or a name.
+
+    ``None`` or ``"default"`` -> the embedded suite's ``split``; ``default:test`` its test
+    split; ``unimal-100/<split>`` the installed benchmark (a one-line error naming the
+    download command when it is not installed); anything else is a suite folder.
+    """
     if spec is None or str(spec) == "default":
         return default_suite(split)
-    if str(spec).startswith("default:"):
-        return default_suite(str(spec).split(":", 1)[1])
+    text = str(spec)
+    if text.startswith("default:"):
+        return default_suite(text.split(":", 1)[1])
+    if text == BENCHMARK or text.startswith(BENCHMARK + "/"):
+        return open_suite(benchmark_split_dir(text))
     return open_suite(spec)
+
+
+# ------------------------------------------------------------------ the official benchmark
+BENCHMARK = "unimal-100"
+BENCHMARK_SPLITS = ("train", "test", "kinematics", "dynamics")
+BENCHMARK_MANIFEST = "install.json"
+DOWNLOAD_COMMAND = f"modumorph robots download {BENCHMARK}"
+
+
+def is_named_suite(spec: str | Path | None) -> bool:
+    """Whether ``spec`` is a suite name rather than a folder (see the module docstring)."""
+    if spec is None:
+        return True
+    text = str(spec) if isinstance(spec, str) else None
+    if text is None:
+        return False
+    return (
+        text == "default"
+        or text.startswith("default:")
+        or text == BENCHMARK
+        or text.startswith(BENCHMARK + "/")
+    )
+
+
+def benchmark_root(root: Path | None = None) -> Path:
+    """Where ``robots download unimal-100`` installs the benchmark: ``<cache>/unimal-100``."""
+    return (root or cache_dir()) / BENCHMARK
+
+
+def benchmark_manifest(root: Path | None = None) -> dict | None:
+    """The install record (sha256, source, robots per split), or None if not installed."""
+    import json
+
+    path = benchmark_root(root) / BENCHMARK_MANIFEST
+    if not path.is_file():
+        return None
+    try:
+        data = json.loads(path.read_text(encoding="utf-8"))
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise ModumorphError(f"{path}: unreadable install record ({exc}); reinstall with: "
+                             f"{DOWNLOAD_COMMAND} --force") from None  # fmt: skip
+    return data if isinstance(data, dict) else None
+
+
+def benchmark_split_dir(spec: str, root: Path | None = None) -> Path:
+    """The folder of ``unimal-100/<split>``; one-line errors for unknown or missing splits."""
+    split = spec[len(BENCHMARK) + 1 :] if spec.startswith(BENCHMARK + "/") else ""
+    if split not in BENCHMARK_SPLITS:
+        choices = ", ".join(f"{BENCHMARK}/{s}" for s in BENCHMARK_SPLITS)
+        got = f"unknown split '{split}'" if split else "a benchmark, not a suite"
+        raise ModumorphError(f"{spec}: {got}; name one of {choices}")
+    manifest = benchmark_manifest(root)
+    if manifest is None:
+        raise ModumorphError(f"{spec}: the benchmark is not downloaded yet; run: "
+                             f"{DOWNLOAD_COMMAND} (or add --from PATH for a local copy)")  # fmt: skip
+    if split not in manifest.get("splits", {}):
+        raise ModumorphError(f"{spec}: the installed archive had no {split} robots "
+                             f"(installed: {', '.join(manifest.get('splits', {}))})")  # fmt: skip
+    return benchmark_root(root) / split
+
+
+def benchmark_variants_dir(spec: str | Path) -> Path:
+    """A variants folder (``kinematics/`` and ``dynamics/`` inside) for ``evaluate --variants``:
+    ``unimal-100`` -> the installed benchmark's official variants; anything else as given."""
+    if str(spec) != BENCHMARK:
+        return Path(spec)
+    for split in ("kinematics", "dynamics"):
+        benchmark_split_dir(f"{BENCHMARK}/{split}")
+    return benchmark_root()
+
+
+def held_out_split(spec: str | Path | None) -> str | None:
+    """The held-out split of a named training suite, or None for a folder.
+
+    ``default``/``default:train`` -> ``default:test``; ``unimal-100/<any split>`` ->
+    ``unimal-100/test``. Training's final evaluation uses it, so a run is scored on the test
+    robots of the suite it trained on.
+    """
+    if not is_named_suite(spec):
+        return None
+    text = "default" if spec is None else str(spec)
+    if text.startswith(BENCHMARK):
+        return f"{BENCHMARK}/test"
+    return "default:test"
+
+
+_ROBOT_IN_SUITE = re.compile(r"^(?P<suite>default(?::\w+)?|unimal-100/\w+)/(?P<name>[^/]+)$")
+
+
+def resolve_robot(spec: str | Path) -> Path:
+    """One robot file: a path, or ``<named suite>/<robot name>`` (e.g.
+    ``unimal-100/train/floor-1409-1-6-01-07-43-16``, ``default:test/gentest-1410-3``)."""
+    if not isinstance(spec, str) or spec.endswith(".xml"):
+        return Path(spec)  # a file path (a robot name never ends in .xml)
+    match = _ROBOT_IN_SUITE.match(spec)
+    if match is not None:
+        suite = resolve_suite(match["suite"])
+        if match["name"] not in suite.names:
+            raise ModumorphError(f"{spec}: no robot '{match['name']}' in {match['suite']} "
+                                 f"({suite.root})")  # fmt: skip
+        return suite.xml_path(match["name"])
+    if is_named_suite(spec):
+        suite = resolve_suite(spec)
+        raise ModumorphError(f"{spec}: a suite of {len(suite)} robots; name one robot, "
+                             f"e.g. {spec}/{suite.names[0]}")  # fmt: skip
+    return Path(spec)

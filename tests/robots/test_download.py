@@ -1,0 +1,295 @@
+"""``robots download unimal-100``: offline, from archives built here in the official layout.
+
+The archives are made from ``../shared/unimals_100`` (skipped with a reason when absent); the
+variant sets are fabricated by copying a few robots under variant names. Every test points
+``MODUMORPH_CACHE`` at a temporary folder.
+"""
+
+from __future__ import annotations
+
+import http.server
+import json
+import threading
+import zipfile
+from contextlib import contextmanager
+from pathlib import Path
+
+import pytest
+
+from modumorph.errors import ModumorphError
+from modumorph.robots.download import drive_confirm_url, install, split_of
+from modumorph.robots.suites import (
+    held_out_split,
+    resolve_robot,
+    resolve_suite,
+)
+from tests.conftest import UNIMALS, shared_suite
+
+
+@pytest.fixture(autouse=True)
+def cache(tmp_path, monkeypatch) -> Path:
+    monkeypatch.setenv("MODUMORPH_CACHE", str(tmp_path / "cache"))
+    return tmp_path / "cache"
+
+
+def make_archive(
+    out: Path,
+    *,
+    limit: int | None = None,
+    variants: bool = True,
+    drop_metadata: str | None = None,
+    junk: bool = True,
+) -> Path:
+    """``unimals_100.zip`` in the official layout: ``unimals_100/{train,test,...}/{xml,metadata}``."""
+    splits = {s: sorted((shared_suite(s) / "xml").glob("*.xml"))[:limit] for s in ("train", "test")}
+    with zipfile.ZipFile(out, "w", zipfile.ZIP_DEFLATED) as zf:
+        for split, paths in splits.items():
+            for p in paths:
+                zf.write(p, f"unimals_100/{split}/xml/{p.name}")
+                meta = UNIMALS / split / "metadata" / f"{p.stem}.json"
+                if p.stem != drop_metadata:
+                    zf.write(meta, f"unimals_100/{split}/metadata/{p.stem}.json")
+        if variants:
+            for p in splits["train"][:2]:
+                meta = UNIMALS / "train" / "metadata" / f"{p.stem}.json"
+                for group, param in (("kinematics", "limb_params"), ("dynamics", "damping")):
+                    for k in range(2):
+                        name = f"{p.stem}_{param}_{k}"
+                        zf.write(p, f"unimals_100/{group}/xml/{name}.xml")
+                        zf.write(meta, f"unimals_100/{group}/metadata/{name}.json")
+        if junk:  # what macOS zips carry, and a folder of no split
+            zf.writestr("__MACOSX/unimals_100/train/xml/._x.xml", b"\x00\x05")
+            zf.writestr("unimals_100/train/unimal_init/x.pkl", b"not read")
+    return out
+
+
+@pytest.fixture(scope="module")
+def full_archive(tmp_path_factory) -> Path:
+    return make_archive(tmp_path_factory.mktemp("zip") / "unimals_100.zip")
+
+
+def test_install_by_path_gives_the_named_suites(full_archive, cache):
+    done = install(str(full_archive))
+    assert done.root == cache / "unimal-100" and not done.missing and not done.already
+    n_train = len(list((UNIMALS / "train" / "xml").glob("*.xml")))
+    n_test = len(list((UNIMALS / "test" / "xml").glob("*.xml")))
+    assert done.splits == {"train": n_train, "test": n_test, "kinematics": 4, "dynamics": 4}
+    record = json.loads((done.root / "install.json").read_text())
+    import hashlib
+
+    assert record["sha256"] == hashlib.sha256(full_archive.read_bytes()).hexdigest()
+    assert record["archive_folders"]["train"] == "unimals_100/train"
+    train = resolve_suite("unimal-100/train")
+    assert train.root == done.root / "train" and len(train) == n_train
+    assert list(train.names) == sorted(p.stem for p in (UNIMALS / "train" / "xml").glob("*.xml"))
+    assert len(resolve_suite("unimal-100/test")) == n_test
+    assert resolve_suite("unimal-100/dynamics").names[0].endswith("_damping_0")
+    first = train.names[0]
+    assert resolve_robot(f"unimal-100/train/{first}") == train.xml_path(first)
+    # Installed copies are the files of the archive, byte for byte.
+    assert (
+        train.xml_path(first).read_bytes()
+        == (UNIMALS / "train" / "xml" / f"{first}.xml").read_bytes()
+    )
+    assert not (done.root / "train" / "unimal_init").exists()
+    assert install(str(full_archive)).already  # a second call fetches nothing
+    assert [p.name for p in cache.iterdir()] == ["unimal-100"]  # no temporary folder left
+
+
+def test_archive_without_variants_installs_train_and_test_and_says_so(tmp_path):
+    done = install(str(make_archive(tmp_path / "a.zip", limit=2, variants=False)))
+    assert set(done.splits) == {"train", "test"}
+    assert done.missing == ["kinematics", "dynamics"]
+    assert "no kinematics or dynamics robots" in done.notes[0]
+    with pytest.raises(ModumorphError, match="the installed archive had no kinematics robots"):
+        resolve_suite("unimal-100/kinematics")
+
+
+@contextmanager
+def serve(folder: Path, truncate_to: int | None = None):
+    """A local HTTP server on 127.0.0.1 for ``folder``; with ``truncate_to`` it announces the
+    full size but closes the connection after that many bytes (an interrupted download)."""
+
+    class Handler(http.server.SimpleHTTPRequestHandler):
+        def __init__(self, *a, **kw):
+            super().__init__(*a, directory=str(folder), **kw)
+
+        def log_message(self, *a):
+            pass
+
+        def copyfile(self, source, outputfile):
+            if truncate_to is None:
+                return super().copyfile(source, outputfile)
+            outputfile.write(source.read(truncate_to))
+            self.close_connection = True
+
+    server = http.server.ThreadingHTTPServer(("127.0.0.1", 0), Handler)
+    server.timeout = 10
+    thread = threading.Thread(target=server.serve_forever, daemon=True)
+    thread.start()
+    try:
+        yield f"http://127.0.0.1:{server.server_address[1]}"
+    finally:
+        server.shutdown()
+        server.server_close()
+        thread.join(timeout=10)
+
+
+def test_install_from_a_local_http_mirror(tmp_path, cache):
+    archive = make_archive(tmp_path / "unimals_100.zip", limit=3)
+    seen = []
+    with serve(tmp_path) as url:
+        done = install(f"{url}/unimals_100.zip", progress=lambda d, t: seen.append((d, t)))
+    assert done.splits["train"] == 3 and done.splits["test"] == 3
+    assert seen and seen[-1] == (archive.stat().st_size, archive.stat().st_size)
+    assert json.loads((done.root / "install.json").read_text())["source"].endswith(".zip")
+
+
+def _nothing_installed(cache: Path) -> bool:
+    return not cache.exists() or not any(cache.iterdir())
+
+
+def test_interrupted_download_installs_nothing(tmp_path, cache):
+    archive = make_archive(tmp_path / "unimals_100.zip", limit=3)
+    with serve(tmp_path, truncate_to=archive.stat().st_size // 2) as url:
+        with pytest.raises(ModumorphError, match="download interrupted after .* of .* bytes"):
+            install(f"{url}/unimals_100.zip")
+    assert _nothing_installed(cache)
+
+
+def test_truncated_archive_installs_nothing(tmp_path, cache):
+    archive = make_archive(tmp_path / "unimals_100.zip", limit=3)
+    cut = tmp_path / "cut.zip"
+    cut.write_bytes(archive.read_bytes()[: archive.stat().st_size * 2 // 3])
+    with pytest.raises(ModumorphError, match="truncated") as exc:
+        install(str(cut))
+    assert str(cut) in str(exc.value) and "\n" not in str(exc.value)
+    assert _nothing_installed(cache)
+
+
+def test_corrupt_member_installs_nothing(tmp_path, cache):
+    archive = make_archive(tmp_path / "unimals_100.zip", limit=3, variants=False, junk=False)
+    data = bytearray(archive.read_bytes())
+    with zipfile.ZipFile(archive) as zf:
+        info = zf.getinfo(zf.namelist()[0])
+    start = info.header_offset + 30 + len(info.filename) + len(info.extra)
+    data[start + 10 : start + 20] = b"\xff" * 10  # inside the compressed bytes
+    (tmp_path / "bad.zip").write_bytes(bytes(data))
+    with pytest.raises(ModumorphError, match="corrupt archive member"):
+        install(str(tmp_path / "bad.zip"))
+    assert _nothing_installed(cache)
+
+
+def test_missing_metadata_file_installs_nothing(tmp_path, cache):
+    victim = sorted((shared_suite("test") / "xml").glob("*.xml"))[1].stem
+    bad = make_archive(tmp_path / "a.zip", limit=3, drop_metadata=victim)
+    with pytest.raises(ModumorphError) as exc:
+        install(str(bad))
+    message = str(exc.value)
+    assert f"unimals_100/test/xml/{victim}.xml" in message and "no metadata file" in message
+    assert _nothing_installed(cache)
+
+
+def test_a_robot_that_does_not_load_installs_nothing(tmp_path, cache):
+    archive = make_archive(tmp_path / "a.zip", limit=2, variants=False, junk=False)
+    with zipfile.ZipFile(archive, "a") as zf:
+        zf.writestr("unimals_100/train/xml/broken.xml", "<mujoco><worldbody>")
+        zf.writestr("unimals_100/train/metadata/broken.json", "{}")
+    with pytest.raises(ModumorphError, match=r"unimals_100/train/xml/broken.xml: malformed MJCF"):
+        install(str(archive))
+    assert _nothing_installed(cache)  # nor the good robots of the same archive
+
+
+def test_failed_reinstall_keeps_the_previous_install(tmp_path, cache):
+    install(str(make_archive(tmp_path / "good.zip", limit=2, variants=False)))
+    cut = tmp_path / "cut.zip"
+    cut.write_bytes((tmp_path / "good.zip").read_bytes()[:100])
+    with pytest.raises(ModumorphError, match="truncated"):
+        install(str(cut), force=True)
+    assert len(resolve_suite("unimal-100/train")) == 2
+    assert sorted(p.name for p in cache.iterdir()) == ["unimal-100"]
+
+
+def test_an_unpacked_folder_installs_like_the_zip(tmp_path):
+    src = tmp_path / "unpacked"
+    with zipfile.ZipFile(make_archive(tmp_path / "a.zip", limit=2)) as zf:
+        zf.extractall(src)
+    done = install(str(src))
+    assert done.splits == {"train": 2, "test": 2, "kinematics": 4, "dynamics": 4}
+    assert done.sha256 is None
+
+
+def test_no_network_fails_in_one_line_naming_from(tmp_path):
+    with serve(tmp_path) as url:
+        pass  # the server is gone: nothing listens on that port any more
+    with pytest.raises(ModumorphError) as exc:
+        install(f"{url}/unimals_100.zip")
+    message = str(exc.value)
+    assert "cannot download" in message and "--from PATH" in message and "\n" not in message
+
+
+def test_not_downloaded_named_suite_names_the_download_command():
+    for spec in ("unimal-100/train", "unimal-100/test", "unimal-100/dynamics"):
+        with pytest.raises(ModumorphError, match="modumorph robots download unimal-100") as exc:
+            resolve_suite(spec)
+        assert "\n" not in str(exc.value)
+    with pytest.raises(ModumorphError, match="name one of unimal-100/train"):
+        resolve_suite("unimal-100/validation")
+    with pytest.raises(ModumorphError, match="robot directory does not exist"):
+        resolve_suite("./unimal-100/train")  # a folder, not the name
+
+
+def test_held_out_split_named_suites():
+    assert held_out_split("unimal-100/train") == "unimal-100/test"
+    assert held_out_split("unimal-100/kinematics") == "unimal-100/test"
+    assert held_out_split("default") == held_out_split(None) == "default:test"
+    assert held_out_split("default:train") == "default:test"
+    assert held_out_split("runs/robots/train") is None
+
+
+def test_folders_are_classified_by_name_and_variant_words():
+    assert split_of("unimals_100/train") == "train"
+    assert split_of("x/unimals_100/test") == "test"
+    assert split_of("unimals_100/kinematics") == "kinematics"
+    assert split_of("unimals_100/Dynamic_variants/train") == "dynamics"
+    assert split_of("unimals_100/unimal_init") is None
+
+
+def test_drive_confirmation_page_is_followed():
+    page = (
+        '<html><form id="download-form" action="https://drive.usercontent.google.com/download"'
+        ' method="get"><input type="hidden" name="id" value="ABC"><input type="hidden" '
+        'name="export" value="download"><input type="hidden" name="confirm" value="t">'
+        '<input type="hidden" name="uuid" value="u-1"></form></html>'
+    )
+    url = drive_confirm_url(page, "https://drive.google.com/uc?export=download&id=ABC", {})
+    assert url == (
+        "https://drive.usercontent.google.com/download?id=ABC&export=download&confirm=t&uuid=u-1"
+    )
+    old = '<a href="/uc?export=download&amp;confirm=Xy_9&amp;id=ABC">Download anyway</a>'
+    url = drive_confirm_url(old, "https://drive.google.com/uc?export=download&id=ABC", {})
+    assert "confirm=Xy_9" in url and "id=ABC" in url
+    assert drive_confirm_url("<html>quota exceeded</html>", "https://x/uc?id=A", {}) is None
+
+
+def test_official_variants_open_by_name_grouped_by_parameter(tmp_path):
+    from modumorph.evaluation.variants import open_variants
+
+    install(str(make_archive(tmp_path / "a.zip", limit=2)))
+    variants = open_variants("unimal-100")
+    assert variants.root == resolve_suite("unimal-100/train").root.parent
+    originals = list(resolve_suite("unimal-100/train").names)
+    assert variants.originals == originals
+    params = {name: info[1] for name, info in variants.info.items()}
+    assert sorted(set(params.values())) == ["damping", "limb_params"]
+    assert params[f"{originals[0]}_damping_1"] == "damping"
+
+
+def test_variants_by_name_need_the_download(tmp_path):
+    from modumorph.evaluation.variants import open_variants
+
+    with pytest.raises(ModumorphError, match="modumorph robots download unimal-100"):
+        open_variants("unimal-100")
+    install(str(make_archive(tmp_path / "a.zip", limit=1, variants=False)))
+    with pytest.raises(ModumorphError, match="the installed archive had no kinematics robots"):
+        open_variants("unimal-100")
