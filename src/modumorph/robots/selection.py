@@ -3,7 +3,7 @@
 Unimal-100's robots are the survivors of an evolution for locomotion; robots drawn straight
 from the design space are not. Unselected, 87 of 100 generated robots fall within 200 steps
 with their motors off (Unimal-100's train robots: 38) and random torques topple them in a
-median of 34 steps (Unimal-100: 88), so a policy trained on them learns to lunge and fall.
+median of 34 steps (Unimal-100: 67), so a policy trained on them learns to lunge and fall.
 The default suite therefore draws and keeps robots so that they stand and fall like
 Unimal-100's train robots (``benchmarks/bench_suite_stats.py`` prints both side by side):
 
@@ -20,10 +20,11 @@ Unimal-100's train robots (``benchmarks/bench_suite_stats.py`` prints both side 
    body that survives a policy's first random attempts long enough to learn from them is
    what the evolution kept.
 
-About one candidate in ten passes. The checks run once, offline (:func:`select`); the
-indices of the kept candidates are stored in :data:`DEFAULT_SELECTION`, so building the
-suite on first use only generates those robots (seconds), and every machine gets the same
-files whatever its MuJoCo build does with chaotic random-action episodes.
+About one candidate in 15 passes (train: 100 of 1,418, test: 100 of 1,654). The checks ran
+once, offline (:func:`select`); the indices of the kept candidates are stored in
+:data:`DEFAULT_SELECTION`, so building the suite on first use only generates those robots
+(seconds), and every machine gets the same files whatever its MuJoCo build does with chaotic
+random-action episodes.
 """
 
 from __future__ import annotations
