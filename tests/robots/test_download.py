@@ -86,6 +86,10 @@ def test_install_by_path_gives_the_named_suites(full_archive, cache):
     assert resolve_suite("unimal-100/dynamics").names[0].endswith("_damping_0")
     first = train.names[0]
     assert resolve_robot(f"unimal-100/train/{first}") == train.xml_path(first)
+    with pytest.raises(ModumorphError, match="a suite of .* robots; name one robot, e.g. unimal"):
+        resolve_robot("unimal-100/train")
+    with pytest.raises(ModumorphError, match="no robot 'nobody' in unimal-100/test"):
+        resolve_robot("unimal-100/test/nobody")
     # Installed copies are the files of the archive, byte for byte.
     assert (
         train.xml_path(first).read_bytes()

@@ -137,8 +137,8 @@ def resolve_suite(spec: str | Path | None, split: str = "train") -> Suite:
     text = str(spec)
     if text.startswith("default:"):
         return default_suite(text.split(":", 1)[1])
-    if text == BENCHMARK or text.startswith(BENCHMARK + "/"):
-        return open_suite(benchmark_split_dir(text))
+    if isinstance(spec, str) and is_named_suite(spec):  # a Path is always a folder
+        return open_suite(benchmark_split_dir(spec))
     return open_suite(spec)
 
 
@@ -153,14 +153,13 @@ def is_named_suite(spec: str | Path | None) -> bool:
     """Whether ``spec`` is a suite name rather than a folder (see the module docstring)."""
     if spec is None:
         return True
-    text = str(spec) if isinstance(spec, str) else None
-    if text is None:
-        return False
+    if not isinstance(spec, str):
+        return False  # a Path is always a folder
     return (
-        text == "default"
-        or text.startswith("default:")
-        or text == BENCHMARK
-        or text.startswith(BENCHMARK + "/")
+        spec == "default"
+        or spec.startswith("default:")
+        or spec == BENCHMARK
+        or spec.startswith(BENCHMARK + "/")
     )
 
 
@@ -231,7 +230,7 @@ _ROBOT_IN_SUITE = re.compile(r"^(?P<suite>default(?::\w+)?|unimal-100/\w+)/(?P<n
 
 def resolve_robot(spec: str | Path) -> Path:
     """One robot file: a path, or ``<named suite>/<robot name>`` (e.g.
-    ``unimal-100/train/floor-1409-1-6-01-07-43-16``, ``default:test/gentest-1410-3``)."""
+    ``unimal-100/train/floor-1409-1-6-01-07-43-16``, ``default:test/gentest-1410-20``)."""
     if not isinstance(spec, str) or spec.endswith(".xml"):
         return Path(spec)  # a file path (a robot name never ends in .xml)
     match = _ROBOT_IN_SUITE.match(spec)
