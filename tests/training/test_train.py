@@ -272,7 +272,7 @@ def test_sr_fair_is_the_tasks_multi_robot_budget_per_training_robot(tiny_suite, 
 
 
 def test_held_out_split_belongs_to_the_training_suite(tmp_path):
-    from modumorph.training.command import held_out_split
+    from modumorph.robots.suites import held_out_split
 
     train, test = tmp_path / "bench" / "train", tmp_path / "bench" / "test"
     for folder in (train / "xml", test / "xml", tmp_path / "alone" / "xml"):

@@ -211,18 +211,32 @@ def benchmark_variants_dir(spec: str | Path) -> Path:
 
 
 def held_out_split(spec: str | Path | None) -> str | None:
-    """The held-out split of a named training suite, or None for a folder.
+    """The test split that belongs to the training suite ``spec``, or None when it has none.
 
-    ``default``/``default:train`` -> ``default:test``; ``unimal-100/<any split>`` ->
-    ``unimal-100/test``. Training's final evaluation uses it, so a run is scored on the test
-    robots of the suite it trained on.
+    Training's final evaluation uses it: a run must be scored on the robots held out from
+    *the suite it trained on*; scoring a run trained on real robots on generated ones would say
+    nothing about it. Rules, first match wins:
+
+    - the embedded suite (``default``, ``default:train``, None): ``default:test``;
+    - ``unimal-100/<train, kinematics or dynamics>``: ``unimal-100/test``;
+    - another split of a named suite (``default:test``, ``unimal-100/test``): None, since
+      nothing is held out from a test split;
+    - a suite folder, or a robot file in a suite's ``xml/``, whose sibling folder ``test/`` is
+      a suite (``unimals_100/train`` -> ``unimals_100/test``).
     """
-    if not is_named_suite(spec):
+    if is_named_suite(spec):
+        text = "default" if spec is None else str(spec)
+        if text in ("default", "default:train"):
+            return "default:test"
+        if text.startswith(BENCHMARK + "/") and text != f"{BENCHMARK}/test":
+            return f"{BENCHMARK}/test"
         return None
-    text = "default" if spec is None else str(spec)
-    if text.startswith(BENCHMARK):
-        return f"{BENCHMARK}/test"
-    return "default:test"
+    path = Path(spec).expanduser()
+    root = path.parent.parent if path.suffix == ".xml" else path
+    sibling = root.parent / "test"
+    if (sibling / "xml").is_dir() and sibling.resolve() != root.resolve():
+        return str(sibling)
+    return None
 
 
 _ROBOT_IN_SUITE = re.compile(r"^(?P<suite>default(?::\w+)?|unimal-100/\w+)/(?P<name>[^/]+)$")

@@ -12,7 +12,7 @@ from modumorph.config import load_yaml, parse_overrides, to_dict
 from modumorph.errors import ModumorphError
 from modumorph.policies.presets import resolve_task
 from modumorph.robots.morphology import load_morphology
-from modumorph.robots.suites import Suite, resolve_suite
+from modumorph.robots.suites import Suite, held_out_split, resolve_suite
 from modumorph.training.config import (
     PAPER_STEPS,
     TrainConfig,
@@ -75,31 +75,6 @@ def training_suite(spec: str, num_tokens: int) -> Suite:
                 "(set num_tokens=...)"
             )
     return suite
-
-
-def held_out_split(spec: str) -> str | None:
-    """The test split that belongs to the training suite ``spec``, or None when it has none.
-
-    The zero-shot evaluation after training must use the robots held out from *this* suite;
-    evaluating a run trained on real robots on the generated ones would say nothing about it.
-    Rules, first match wins:
-
-    - the embedded suite (``default``, ``default:train``): ``default:test``;
-    - a suite folder, or a robot file in a suite's ``xml/``, whose sibling folder ``test/`` is
-      a suite (``unimals_100/train`` -> ``unimals_100/test``);
-    - named suites add their own rule here.
-    """
-    spec = str(spec)
-    if spec in ("default", "default:train"):
-        return "default:test"
-    if spec.startswith("default:"):
-        return None  # another split of the embedded suite: nothing is held out from it
-    path = Path(spec).expanduser()
-    root = path.parent.parent if path.suffix == ".xml" else path
-    sibling = root.parent / "test"
-    if (sibling / "xml").is_dir() and sibling.resolve() != root.resolve():
-        return str(sibling)
-    return None
 
 
 def eval_suite_spec(cfg: TrainConfig) -> str | None:

@@ -87,7 +87,7 @@ class TrainConfig:
     method: str = "modumorph"
     robots: str = "default"
     # Zero-shot evaluation after training: "auto" = the test split that belongs to the training
-    # suite (training.command.held_out_split), a suite spec, or None for no evaluation.
+    # suite (robots.suites.held_out_split), a suite spec, or None for no evaluation.
     eval_robots: str | None = "auto"
     eval_episodes: int = 4
     eval_protocol: str = "paper"  # paper | published (evaluation/zero_shot.py)
