@@ -10,7 +10,7 @@ from gymnasium.utils.env_checker import check_env
 
 import modumorph
 from modumorph.envs.unimal_env import UnimalEnv
-from modumorph.errors import ConfigError, RobotFileError
+from modumorph.errors import ConfigError, ModumorphError, RobotFileError
 from modumorph.robots.morphology import load_morphology
 
 from . import _reference as reference
@@ -81,8 +81,14 @@ def test_unstable_physics_ends_the_episode_cleanly(f1_path):
     assert all(np.isfinite(v).all() for v in obs.values())
     obs, _ = env.reset(seed=1)  # the env is usable again
     assert np.isfinite(obs["proprioceptive"]).all()
-    # NaN actions do not poison the state either
-    _, reward, *_ = env.step(np.full(env.action_space.shape, np.nan))
+    # NaN actions are refused before anything is stepped, and do not poison the state
+    qpos = env.data.qpos.copy()
+    with pytest.raises(ModumorphError, match=r"action is not finite \(nan at token 1"):
+        env.step(np.full(env.action_space.shape, np.nan))
+    assert np.array_equal(env.data.qpos, qpos) and np.isfinite(env.data.ctrl).all()
+    with pytest.raises(ModumorphError, match=r"action must have shape \(12, 2\).*got \(5,\)"):
+        env.step(np.zeros(5))
+    _, reward, *_ = env.step(np.zeros(env.action_space.shape))
     assert np.isfinite(reward) and np.isfinite(env.data.qpos).all()
 
 
@@ -153,7 +159,12 @@ def test_step_is_bitwise_the_reference_step(f1_path, f3_path, task):
                 if t % 17 == 5:
                     action[rng.integers(12), rng.integers(2)] = np.nan
                 if t % 23 == 7:
-                    action[0, 0] = np.inf
+                    action[0, 0] = np.inf  # the torso token has no joint: ignored
+                used = action.reshape(-1)[fast.obs_builder.ctrl_flat]
+                if not np.isfinite(used).all():  # refused on a real joint, nothing stepped
+                    with pytest.raises(ModumorphError, match="action is not finite"):
+                        fast.step(action)
+                    action = np.nan_to_num(action, nan=0.0, posinf=1.0, neginf=-1.0)
                 if episode == 1 and t == 40:  # MuJoCo flags this state and resets it
                     fast.data.qvel[:] = ref.data.qvel[:] = 1e12
                 if t % 2:

@@ -159,7 +159,7 @@ def test_shapes_and_dtypes_of_everything_returned():
     before = obs["proprioceptive"].copy()
     envs.step(np.zeros((3, S, 2)))
     np.testing.assert_array_equal(obs["proprioceptive"], before)
-    with pytest.raises(ValueError, match="shape"):
+    with pytest.raises(ModumorphError, match=r"must have shape \(3, 12, 2\).*got \(2, 12, 2\)"):
         envs.step(np.zeros((2, S, 2)))
     envs.close()
 
@@ -249,15 +249,15 @@ def test_options_robot_ids_and_reset_seed_are_reproducible():
 
 
 def _trace(envs: MultiRobotVectorEnv, steps: int, nan_every: int = 0) -> list[np.ndarray]:
-    """Everything returned over ``steps`` random steps (with a NaN action entry in env 1,
-    used or not by its robot, at every ``nan_every``-th step)."""
+    """Everything returned over ``steps`` random steps (with a NaN action entry in a padded
+    token of env 1, which every path ignores, at every ``nan_every``-th step)."""
     rng = np.random.default_rng(0)
     obs, info = envs.reset(seed=11)
     out = [*obs.values(), info["robot_id"]]
     for t in range(steps):
         action = rng.uniform(-1, 1, (envs.num_envs, S, 2))
         if nan_every and t % nan_every == 0:
-            action[1, 1 + t % 3, t % 2] = np.nan  # a limb's joint slot, or an unused one
+            action[1, S - 1, t % 2] = np.nan  # no test robot has S tokens: padding
         obs, reward, terminated, truncated, info = envs.step(action)
         out += [
             *obs.values(),
@@ -448,6 +448,25 @@ def test_unimal_batched_and_step_into_paths_match_the_generic_step_path(alarm, t
         assert len(got) == len(expected)
         for a, b in zip(expected, got, strict=True):
             np.testing.assert_array_equal(a, b)
+
+
+def test_a_nan_action_on_a_real_joint_is_refused_on_every_step_path(alarm):
+    """A diverged policy's NaN actions end the run with a one-line error naming the env and
+    its robot, whether the env steps batched, on its own or in a worker."""
+    factory, num_robots = _short_episode_factory()
+    mixed = functools.partial(_wrap_robot, factory=factory, robot=1)
+    for make, workers in ((factory, 0), (factory, 2), (mixed, 0)):
+        envs = MultiRobotVectorEnv(make, num_robots, 4, num_workers=workers)
+        envs.reset(seed=0, options={"robot_ids": [0, 1, 2, 1]})
+        action = np.zeros((4, S, 2))
+        action[3, 1, 0] = np.nan  # token 1 of robot 1: a real limb's first joint
+        with pytest.raises(ModumorphError) as excinfo:
+            envs.step(action)
+        message = str(excinfo.value)
+        assert "\n" not in message and "env 3 (robot 1) failed in step" in message
+        assert "action is not finite (nan at token 1, joint slot 0)" in message
+        assert envs.closed
+        envs.close()
 
 
 def _wrap_robot(robot_id: int, factory, robot: int):

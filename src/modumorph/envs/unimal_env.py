@@ -8,7 +8,8 @@ Semantics (reference facts 10): timestep 0.005 s, frame skip 4, 1000-step episod
 ``truncated``, falls and the terrain edge as ``terminated``, uniform reset noise of 0.005 on
 every qpos and qvel entry. A step whose physics goes unstable (non-finite state, or a MuJoCo
 bad-qacc warning) ends the episode with ``info["unstable"] = True`` and zero reward instead of
-raising or returning NaNs.
+raising or returning NaNs. An action that is NaN or infinite on a real joint, or of the wrong
+size, is refused with a one-line error (``ModumorphError``) and nothing is stepped.
 """
 
 from __future__ import annotations
@@ -25,6 +26,7 @@ from gymnasium import spaces
 
 from modumorph.envs.observations import LimbObservation, ProprioWriter
 from modumorph.envs.tasks import Task, TaskConfig, make_task
+from modumorph.errors import ModumorphError
 from modumorph.robots import features as F
 from modumorph.robots.morphology import Morphology, load_morphology
 
@@ -154,6 +156,7 @@ class UnimalEnv(gym.Env):
         self.observation_space = observation_space(cfg.num_tokens, self.task.uses_height_map)
         self.action_space = action_space(cfg.num_tokens)
         self._action_shape = self.action_space.shape
+        self._action_size = int(np.prod(self._action_shape))
         self._obs_layout = tuple(
             (key, sub.shape, sub.dtype) for key, sub in self.observation_space.spaces.items()
         )
@@ -292,17 +295,33 @@ class UnimalEnv(gym.Env):
         return {key: np.empty(shape, dtype) for key, shape, dtype in self._obs_layout}
 
     def _apply_action(self, action, finite: bool = False) -> None:
-        """Controls from the (S, 2) action: real joint slots only, non-finite values
-        clipped (a NaN control would poison the state) unless ``finite`` says there are
-        none."""
+        """Controls from the (S, 2) action: real joint slots only (padded slots are ignored,
+        whatever they hold). A NaN or infinite command on a real joint is refused: the
+        physics would otherwise run on a silently replaced value (a diverged policy outputs
+        NaN everywhere, and its returns would look real). ``finite`` says the caller checked
+        every entry already."""
         b = self.obs_builder
         action = np.asarray(action)
         if action.shape != self._action_shape:
-            action = action.reshape(self._action_shape)  # raises if the size differs
+            if action.size != self._action_size:
+                raise ModumorphError(
+                    f"{self.morphology.name}: action must have shape {self._action_shape} "
+                    f"(tokens x joint slots; padded slots are ignored), got {action.shape}"
+                )
+            action = action.reshape(self._action_shape)
         ctrl = self._ctrl
         ctrl[:] = action.reshape(-1)[b.ctrl_flat]  # float64, as data.ctrl
         if not finite and not math.isfinite(np.add.reduce(ctrl)):
-            np.nan_to_num(ctrl, copy=False, nan=0.0, posinf=1.0, neginf=-1.0)
+            bad = int(b.ctrl_flat[np.flatnonzero(~np.isfinite(ctrl))[0]])
+            value = action.reshape(-1)[bad]
+            ctrl[:] = 0.0  # no NaN left in the model's controls
+            if ctrl is not self._ctrl_view:
+                self._ctrl_view[b.ctrl_ids] = ctrl
+            raise ModumorphError(
+                f"{self.morphology.name}: action is not finite ({value} at token "
+                f"{bad // F.JOINT_SLOTS}, joint slot {bad % F.JOINT_SLOTS}); a policy whose "
+                "weights diverged outputs NaN"
+            )
         if ctrl is not self._ctrl_view:
             self._ctrl_view[b.ctrl_ids] = ctrl
 

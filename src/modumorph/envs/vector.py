@@ -38,6 +38,7 @@ from __future__ import annotations
 import multiprocessing as mp
 import os
 import pickle
+import signal
 import time
 import weakref
 from collections.abc import Callable, Sequence
@@ -332,8 +333,7 @@ class MultiRobotVectorEnv(VectorEnv):
             else:
                 self._conns[index].send(message)
         except (OSError, ValueError):
-            code = self._procs[index].exitcode
-            self._fail(f"{self._describe_worker(index)} is gone (exit code {code})")
+            self._fail(f"{self._describe_worker(index)} is gone ({_exit_text(self._procs[index])})")
 
     def _gather(self, indices: Sequence[int], phase: str, timeout: float | None) -> dict[int, Any]:
         """Wait for one reply from each worker in ``indices``; fail fast on error or death."""
@@ -382,10 +382,9 @@ class MultiRobotVectorEnv(VectorEnv):
         try:
             raw = self._conns[index].recv_bytes()
         except (EOFError, OSError):
-            self._procs[index].join(timeout=1.0)
             errors.append(
                 f"{self._describe_worker(index)} died during {phase} "
-                f"(exit code {self._procs[index].exitcode})"
+                f"({_exit_text(self._procs[index])})"
             )
             return
         if raw == _STEPPED:
@@ -494,7 +493,10 @@ class MultiRobotVectorEnv(VectorEnv):
         actions = np.asarray(actions)
         expected = self._buf["action"].shape
         if actions.shape != expected:
-            raise ValueError(f"vector env: actions must have shape {expected}, got {actions.shape}")
+            raise ModumorphError(
+                f"vector env: actions must have shape {expected} (num_envs x the env's action "
+                f"shape {tuple(self.single_action_space.shape)}), got {actions.shape}"
+            )
         np.copyto(self._buf["action"], actions, casting="same_kind")
         if self.num_workers > 0:
             for index in range(self.num_workers):
@@ -612,6 +614,22 @@ class MultiRobotVectorEnv(VectorEnv):
         """Stop the workers and close every env; idempotent, also runs on GC and exit."""
         self._pending = None
         self._finalizer()
+
+
+def _exit_text(proc: Any) -> str:
+    """How a worker ended, for error messages: its exit code, or the signal that killed it
+    (an OOM kill or ``kill -9`` is SIGKILL), rather than a bare exit code of -9 or None."""
+    proc.join(timeout=2.0)  # its pipe closed as it died: the exit status follows at once
+    code = proc.exitcode
+    if code is None:
+        return "its pipe closed but the process has not exited yet"
+    if code < 0:
+        try:
+            name = signal.Signals(-code).name
+        except ValueError:
+            name = f"signal {-code}"
+        return f"killed by {name}"
+    return f"exit code {code}"
 
 
 def _readonly(array: np.ndarray) -> np.ndarray:
