@@ -110,7 +110,10 @@ def test_bad_input(tiny_suite, tmp_path, capsys):
     # a corrupt checkpoint and a checkpoint of another method
     (out / "checkpoint.pt").write_bytes(b"not a checkpoint")
     assert main(["train", "--resume", str(out), "--no-progress", "--no-eval"]) == 2
-    assert "corrupt or unreadable checkpoint" in capsys.readouterr().err
+    assert (
+        "not a PyTorch checkpoint file (it starts with 'not a checkpoint')"
+        in capsys.readouterr().err
+    )
     run, cfg = RunDir.open(out, with_logger=False)
     other = _cfg(tiny_suite, method="metamorph")
     trainer = Trainer(other, open_suite(tiny_suite), RunDir.create(tmp_path / "o", other), False)

@@ -1,8 +1,8 @@
 """A trained run as an evaluator needs it: the policy with its weights, frozen normalisers.
 
 Everything that can be wrong with a run directory (no config, no checkpoint, a corrupt or
-foreign checkpoint, weights that do not fit the saved config) is found here, before any env
-is built, and reported as one line naming the file.
+foreign checkpoint, weights that do not fit the saved config, weights or statistics that are
+not finite) is found here, before any env is built, and reported as one line naming the file.
 """
 
 from __future__ import annotations
@@ -11,7 +11,6 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-import torch
 
 from modumorph.errors import ModumorphError
 from modumorph.policies.actor_critic import ActorCritic
@@ -50,12 +49,20 @@ def load_run_policy(run_dir: str | Path) -> LoadedRun:
     ckpt_path = run.path / CHECKPOINT
     if not ckpt_path.is_file():
         raise ModumorphError(f"{run.path}: no checkpoint ({CHECKPOINT}); train the run first")
-    from modumorph.training.checkpoint import load_checkpoint
+    from modumorph.training.checkpoint import first_non_finite, load_checkpoint
 
     state = load_checkpoint(ckpt_path)
     for key in ("model", "obs_norm"):
         if key not in state:
             raise ModumorphError(f"{ckpt_path}: not a training checkpoint (no '{key}' entry)")
+        # A diverged run's weights act NaN, which an env would not catch on every path:
+        # refuse them rather than print returns that look real.
+        bad = first_non_finite(state[key]) if isinstance(state[key], dict) else None
+        if bad is not None:
+            raise ModumorphError(
+                f"{ckpt_path}: {key} entry {bad} holds NaN or infinite values (the training "
+                "diverged); evaluate an earlier checkpoint or retrain with other settings"
+            )
     for key, expected in (("method", cfg.method), ("task", cfg.task)):
         if key in state and state[key] != expected:
             raise ModumorphError(
@@ -90,23 +97,9 @@ def load_run_policy(run_dir: str | Path) -> LoadedRun:
 
 def _load_weights(policy: ActorCritic, weights, ckpt_path: Path, cfg_path: Path) -> None:
     """Strict load with a one-line message naming the first mismatching parameter."""
-    if not isinstance(weights, dict):
-        raise ModumorphError(f"{ckpt_path}: 'model' entry is not a state dict")
-    expected = policy.state_dict()
-    problem = None
-    missing = [k for k in expected if k not in weights]
-    unexpected = [k for k in weights if k not in expected]
-    if missing:
-        problem = f"parameter {missing[0]} is missing ({len(missing)} missing in all)"
-    elif unexpected:
-        problem = f"unexpected parameter {unexpected[0]} ({len(unexpected)} in all)"
-    else:
-        for key, tensor in expected.items():
-            got = weights[key]
-            if not isinstance(got, torch.Tensor) or got.shape != tensor.shape:
-                got_shape = tuple(got.shape) if isinstance(got, torch.Tensor) else type(got)
-                problem = f"{key} has shape {got_shape}, the config gives {tuple(tensor.shape)}"
-                break
+    from modumorph.training.checkpoint import weights_problem
+
+    problem = weights_problem(policy.state_dict(), weights)
     if problem is None:
         try:
             policy.load_state_dict(weights)
