@@ -8,11 +8,26 @@ mean 0 and variance 1.
 
 State is plain numpy (float64) so it can be checkpointed and merged across ranks exactly
 (:func:`sync_statistics`, once per iteration in distributed runs).
+
+Unstable physics is kept out of the statistics. One robot whose physics blows up (a huge
+gear, a broken model) produces observations of 1e8 and more in the steps before the env ends
+its episode as ``unstable``; merged into the shared per-(slot, feature) statistics they would
+squash every other robot's normalised observations to zero. So the observation normaliser
+remembers its last ``lookback`` updates, and :meth:`ObsNormalizer.forget` replays them without
+the rows of an episode that ended unstable. Stable runs are unchanged bit for bit (nothing is
+ever replayed), and the replay is exact: the statistics are what they would have been had
+those rows never been seen.
 """
 
 from __future__ import annotations
 
+from collections import deque
+
 import numpy as np
+
+# Updates (vector env steps) an unstable episode's observations are taken back from: physics
+# that blows up does so within a few steps of the episode's start or of what set it off.
+UNSTABLE_LOOKBACK = 64
 
 
 def merge_moments(mean, var, count, b_mean, b_var, b_count):
@@ -81,6 +96,15 @@ class RunningMeanStd:
         self.count = np.asarray(state["count"], dtype=np.float64).copy()
         self._start_delta()
 
+    def snapshot(self) -> tuple:
+        """Everything an update changes (statistics and delta), to :meth:`restore` later."""
+        return (self.mean.copy(), self.var.copy(), self.count.copy(),
+                tuple(x.copy() for x in self._delta))  # fmt: skip
+
+    def restore(self, snap: tuple) -> None:
+        self.mean, self.var, self.count = (x.copy() for x in snap[:3])
+        self._delta = tuple(x.copy() for x in snap[3])
+
 
 def sync_statistics(rms: RunningMeanStd, dist, what: str) -> None:
     """Collective: every rank ends with the statistics of all ranks' data (bit-identical)."""
@@ -94,15 +118,32 @@ def sync_statistics(rms: RunningMeanStd, dist, what: str) -> None:
 class ObsNormalizer:
     """Normalises ``proprioceptive`` (B, S, F) per (slot, feature) over real limbs only."""
 
-    def __init__(self, num_tokens: int, num_features: int, clip: float = 10.0, eps: float = 1e-8):
+    def __init__(
+        self,
+        num_tokens: int,
+        num_features: int,
+        clip: float = 10.0,
+        eps: float = 1e-8,
+        lookback: int = 0,
+    ):
+        """``lookback``: how many recent updates :meth:`forget` can take rows back from
+        (0: none, as for a frozen evaluation normaliser)."""
         self.rms = RunningMeanStd((num_tokens, num_features), count_shape=(num_tokens,))
         self.clip = clip
         self.eps = eps
         self.frozen = False
+        # (statistics before the update, its rows, its mask, rows taken back) per update.
+        self._recent: deque = deque(maxlen=lookback) if lookback > 0 else deque(maxlen=0)
+        self._replaying = False
 
     def update(self, proprio: np.ndarray, limb_mask: np.ndarray) -> None:
         if self.frozen:
             return
+        if self._recent.maxlen and not self._replaying:
+            excluded = np.zeros(len(proprio), dtype=bool)
+            self._recent.append(
+                (self.rms.snapshot(), np.array(proprio), np.array(limb_mask), excluded)
+            )
         x = proprio.reshape(-1, *self.rms.mean.shape).astype(np.float64)
         m = limb_mask.reshape(-1, self.rms.mean.shape[0]).astype(np.float64)
         count = m.sum(axis=0)  # (S,)
@@ -110,6 +151,37 @@ class ObsNormalizer:
         mean = (x * m[..., None]).sum(axis=0) / safe
         var = (((x - mean) ** 2) * m[..., None]).sum(axis=0) / safe
         self.rms.update_moments(mean, var, count)
+
+    def forget(self, steps_back: np.ndarray) -> int:
+        """Take rows back out of the statistics: row ``i`` of each of the last
+        ``steps_back[i]`` updates (0: keep the row), as far back as ``lookback`` reaches.
+        The statistics become exactly those of the remembered updates without these rows.
+        Returns how many row observations were taken back."""
+        steps_back = np.asarray(steps_back, dtype=np.int64)
+        depth = min(int(steps_back.max(initial=0)), len(self._recent))
+        if depth <= 0 or self.frozen:
+            return 0
+        replay = [self._recent.pop() for _ in range(depth)][::-1]  # oldest first
+        self.rms.restore(replay[0][0])
+        taken = 0
+        self._replaying = True
+        try:
+            for age, (_, proprio, mask, excluded) in zip(range(depth, 0, -1), replay, strict=True):
+                drop = (steps_back >= age) & ~excluded
+                taken += int(drop.sum())
+                excluded |= drop
+                self._recent.append((self.rms.snapshot(), proprio, mask, excluded))
+                keep = ~excluded
+                if keep.any():
+                    self.update(proprio[keep], mask[keep])
+        finally:
+            self._replaying = False
+        return taken
+
+    def commit(self) -> None:
+        """Forget the remembered updates (their rows stay in the statistics): at the end of
+        an iteration, before the statistics are merged across ranks or checkpointed."""
+        self._recent.clear()
 
     def normalize(self, proprio: np.ndarray, limb_mask: np.ndarray) -> np.ndarray:
         """Normalised float32 copy; padded tokens stay exactly zero."""

@@ -5,19 +5,30 @@ KL check *before* any backward pass (a minibatch over the threshold is not appli
 of the update is abandoned), then the clipped policy loss, the clipped value loss and one Adam
 step after gradient-norm clipping. Statistics of every epoch are kept, including the
 distribution of the probability ratio, for the paper's dropout analysis (``fig:dropout``).
+A non-finite gradient norm stops the update before its step (:class:`NonFiniteError`).
 """
 
 from __future__ import annotations
 
 import contextlib
+import math
 from dataclasses import dataclass, field
 
 import numpy as np
 import torch
 
+from modumorph.errors import ModumorphError
 from modumorph.training.config import PPOConfig
 
 RATIO_BINS = np.linspace(0.0, 2.0, 41)  # histogram bins of the probability ratio per epoch
+
+
+class NonFiniteError(ModumorphError):
+    """A loss, gradient or parameter became NaN or infinite: the update diverged.
+
+    Raised before the optimizer steps on a non-finite gradient (a NaN loss gives NaN
+    gradients), so the parameters stay those of the last finite step; the trainer then stops
+    with the iteration named and keeps the checkpoint of the last finite iteration."""
 
 
 @dataclass
@@ -124,7 +135,13 @@ def ppo_update(
             loss.backward()
             if dist is not None:
                 dist.average_gradients(params)
-            grad_norm = torch.nn.utils.clip_grad_norm_(params, cfg.max_grad_norm)
+            grad_norm = float(torch.nn.utils.clip_grad_norm_(params, cfg.max_grad_norm))
+            if not math.isfinite(grad_norm):  # the same on every rank: gradients are averaged
+                raise NonFiniteError(
+                    f"non-finite gradient (norm {grad_norm}) in the PPO update at epoch {epoch}, "
+                    f"minibatch {k} (policy loss {policy_loss.item():.4g}, value loss "
+                    f"{value_loss.item():.4g}, entropy {ent.item():.4g}); no step was taken"
+                )
             optimizer.step()
             with torch.no_grad():
                 r = ratio.detach().float()
@@ -134,7 +151,7 @@ def ppo_update(
             sums["value_loss"] += value_loss.item()
             sums["entropy"] += ent.item()
             sums["kl"] += float(kl)
-            stats.grad_norm = float(grad_norm)
+            stats.grad_norm = grad_norm
             stats.minibatches += 1
         stats.ratio_hist.append(hist)
         if stats.early_stop_epoch is not None:

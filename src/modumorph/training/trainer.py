@@ -31,6 +31,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from modumorph.config import to_dict
 from modumorph.envs.factory import suite_env_factory
 from modumorph.envs.sampling import make_sampler
 from modumorph.envs.unimal_env import EnvConfig
@@ -39,14 +40,24 @@ from modumorph.errors import ModumorphError
 from modumorph.policies.actor_critic import ActorCritic
 from modumorph.robots.morphology import load_morphology
 from modumorph.robots.suites import Suite
-from modumorph.training.checkpoint import host_copy
+from modumorph.training.checkpoint import (
+    CheckpointWriteError,
+    first_non_finite,
+    host_copy,
+    weights_problem,
+)
 from modumorph.training.config import TrainConfig
 from modumorph.training.distributed import DistContext, RankLostError, rank_seed
 from modumorph.training.gae import compute_gae
-from modumorph.training.normalize import ObsNormalizer, RewardScaler, sync_statistics
+from modumorph.training.normalize import (
+    UNSTABLE_LOOKBACK,
+    ObsNormalizer,
+    RewardScaler,
+    sync_statistics,
+)
 from modumorph.training.placement import check_bf16, check_layout, single_process
-from modumorph.training.ppo import learning_rate, ppo_update
-from modumorph.training.run_dir import RunDir
+from modumorph.training.ppo import NonFiniteError, learning_rate, ppo_update
+from modumorph.training.run_dir import CONFIG, RunDir, os_error_text
 from modumorph.training.shards import ShardSampler, robot_cost, shard_robots
 from modumorph.training.stop import StopSignal
 
@@ -59,6 +70,28 @@ class TrainResult:
     env_steps: int
     interrupted: bool
     mean_returns: list[float] = field(default_factory=list)
+    # robot -> (episodes that ended unstable, episodes), for robots that went unstable
+    unstable: dict[str, tuple[int, int]] = field(default_factory=dict)
+
+
+def resume_config(cfg: TrainConfig) -> dict:
+    """The part of a config that a resumed run must share with its checkpoint: all of it
+    except where and how fast it runs (the overrides ``--resume`` accepts)."""
+    from modumorph.training.command import RESUME_OVERRIDES
+
+    return {k: v for k, v in to_dict(cfg).items() if k not in RESUME_OVERRIDES}
+
+
+def _changes(old: dict, new: dict, where: str = "") -> list[str]:
+    """Dotted keys whose values differ, as ``key: old -> new``."""
+    out = []
+    for key in sorted(set(old) | set(new)):
+        a, b = old.get(key), new.get(key)
+        if isinstance(a, dict) and isinstance(b, dict):
+            out += _changes(a, b, f"{where}{key}.")
+        elif a != b:
+            out.append(f"{where}{key}: {a!r} -> {b!r}")
+    return out
 
 
 class Trainer:
@@ -98,7 +131,9 @@ class Trainer:
             eps=ppo.adam_eps,
             weight_decay=ppo.weight_decay,
         )
-        self.obs_norm = ObsNormalizer(cfg.num_tokens, cfg.policy.obs_dim, clip=ppo.obs_clip)
+        self.obs_norm = ObsNormalizer(
+            cfg.num_tokens, cfg.policy.obs_dim, clip=ppo.obs_clip, lookback=UNSTABLE_LOOKBACK
+        )
         self.reward_scaler = RewardScaler(ppo.num_envs, ppo.gamma, clip=ppo.reward_clip)
         for rms in (self.obs_norm.rms, self.reward_scaler.rms):
             rms.track_delta = self.dist.enabled  # merged across ranks every iteration
@@ -119,7 +154,10 @@ class Trainer:
         self.env_steps = 0
         self.episode_returns: list[float] = []
         self.episode_lengths: list[int] = []
-        self._robot_iter: dict[int, list[tuple[float, int]]] = {}
+        self._robot_iter: dict[int, list[tuple[float, int, bool]]] = {}
+        self.unstable: dict[str, list[int]] = {}  # robot -> [unstable episodes, episodes]
+        self._saved_iteration: int | None = None  # iteration of the checkpoint on disk
+        self._doing = 1  # the iteration under way
         self._staging: dict[tuple, torch.Tensor] = {}
         self._stop = StopSignal()
         self._latest: dict = {}  # the snapshot after the last completed update (train())
@@ -163,6 +201,7 @@ class Trainer:
             "generator": self.generator.get_state(),
             "episode_returns": list(self.episode_returns[-1000:]),
             "world_size": self.dist.world_size,
+            "config": resume_config(self.cfg),  # a hand-edited config.yaml is refused on resume
             **(
                 {"cuda_rng": torch.cuda.get_rng_state(self.device)}
                 if self.device.type == "cuda"
@@ -178,10 +217,28 @@ class Trainer:
                 )
         if list(state.get("robots", [])) != list(self.suite.names):
             raise ModumorphError("checkpoint was trained on a different robot suite")
+        saved = state.get("config")  # absent in checkpoints of older versions
+        if isinstance(saved, dict):
+            changed = _changes(saved, resume_config(self.cfg))
+            if changed:
+                where = self.run.path / CONFIG if self.run is not None else CONFIG
+                more = f" and {len(changed) - 1} more" if len(changed) > 1 else ""
+                raise ModumorphError(
+                    f"{where}: changed since the checkpoint was written ({changed[0]}{more}); "
+                    "restore it to resume, or start a new run with the new settings"
+                )
+        problem = weights_problem(self.policy.state_dict(), state["model"])
+        if problem is not None:
+            raise ModumorphError(f"checkpoint does not fit this model ({problem})")
+        bad = first_non_finite({k: state[k] for k in ("model", "obs_norm") if k in state})
+        if bad is not None:
+            raise ModumorphError(
+                f"checkpoint holds NaN or infinite values ({bad}): the run diverged"
+            )
         try:
             self.policy.load_state_dict(state["model"])
         except RuntimeError as exc:
-            first = str(exc).splitlines()[0]
+            first = " ".join(str(exc).split())
             raise ModumorphError(f"checkpoint does not fit this model ({first})") from None
         self.optimizer.load_state_dict(state["optimizer"])
         self.obs_norm.load_state_dict(state["obs_norm"])
@@ -203,9 +260,14 @@ class Trainer:
             self._reset_seed = seed  # reseeds the env streams and this rank's sampler draws
         self.env_steps = int(state["env_steps"])
         self.episode_returns = list(state.get("episode_returns", []))
+        self._saved_iteration = self.iteration
 
     def save(self) -> Path | None:
-        return self.run.save_checkpoint(self.state_dict()) if self.run is not None else None
+        if self.run is None:
+            return None
+        path = self.run.save_checkpoint(self.state_dict())
+        self._saved_iteration = self.iteration
+        return path
 
     # -- observations ---------------------------------------------------------------------------
     def _torch_obs(self, obs: dict[str, np.ndarray], update: bool) -> dict[str, torch.Tensor]:
@@ -289,7 +351,9 @@ class Trainer:
             if trunc[t].any() and ppo.bootstrap_truncated:
                 final_values[t] = self._final_values(infos, trunc[t])
             rewards[t] = self.reward_scaler(reward.astype(np.float64), terminated | truncated)
-            self._record_episodes(infos)
+            unstable = self._record_episodes(infos)
+            if unstable is not None:  # its episode's observations leave the statistics
+                self.obs_norm.forget(np.where(unstable, infos["episode"]["l"], 0))
             obs = self._torch_obs(next_obs, update=True)
             robot_ids = self._robot_ids(infos["robot_id"])
             t_sim += t2 - t1
@@ -298,6 +362,7 @@ class Trainer:
         with torch.inference_mode():
             last_values = stepper.value(obs, robot_ids).cpu().numpy()
         torch.set_num_threads(update_threads)
+        self.obs_norm.commit()  # before the statistics are merged across ranks and saved
         adv, ret = compute_gae(
             rewards, values.cpu().numpy(), term, trunc, final_values, last_values,
             ppo.gamma, ppo.gae_lambda, ppo.bootstrap_truncated,
@@ -329,31 +394,47 @@ class Trainer:
         self.policy.train(training)
         return out
 
-    def _record_episodes(self, infos: dict) -> None:
+    def _record_episodes(self, infos: dict) -> np.ndarray | None:
+        """Note the finished episodes; returns which envs' episodes ended with unstable
+        physics (None if none did)."""
         if "_episode" not in infos:
-            return
+            return None
         ep = infos["episode"]
+        unstable = None
+        if "_unstable" in infos:  # an info entry of the finished steps that had it
+            unstable = infos["_unstable"] & infos["unstable"].astype(bool)
         for i in np.flatnonzero(infos["_episode"]):
             r, length = float(ep["r"][i]), int(ep["l"][i])
             rid = int(self.shard[int(ep["robot_id"][i])])  # suite-wide id
-            self._robot_iter.setdefault(rid, []).append((r, length))
+            bad = bool(unstable is not None and unstable[i])
+            self._robot_iter.setdefault(rid, []).append((r, length, bad))
+        return unstable if unstable is not None and unstable.any() else None
 
-    def _gather_episodes(self) -> tuple[list[float], list[int], dict]:
-        """This iteration's finished episodes of every rank: returns, lengths, per robot."""
+    def _gather_episodes(self) -> tuple[list[float], list[int], dict, dict]:
+        """This iteration's finished episodes of every rank: returns, lengths, per robot,
+        and how many episodes of each robot that went unstable ended so."""
         mine = self._robot_iter
         self._robot_iter = {}
-        merged: dict[int, list[tuple[float, int]]] = {}
+        merged: dict[int, list[tuple[float, int, bool]]] = {}
         for part in self.dist.gather(mine, "the episode statistics gather"):
             for rid, eps in part.items():
                 merged.setdefault(rid, []).extend(eps)
-        returns = [r for rid in sorted(merged) for r, _ in merged[rid]]
-        lengths = [n for rid in sorted(merged) for _, n in merged[rid]]
+        returns = [r for rid in sorted(merged) for r, _, _ in merged[rid]]
+        lengths = [n for rid in sorted(merged) for _, n, _ in merged[rid]]
         names = self.suite.names
         robots = {
-            names[rid]: [float(np.mean([r for r, _ in eps])), float(np.mean([n for _, n in eps]))]
+            names[rid]: [float(np.mean([e[0] for e in eps])), float(np.mean([e[1] for e in eps]))]
             for rid, eps in sorted(merged.items())
         }
-        return returns, lengths, robots
+        unstable = {}
+        for rid, eps in sorted(merged.items()):
+            bad = sum(e[2] for e in eps)
+            total = self.unstable.setdefault(names[rid], [0, 0])
+            total[0] += bad
+            total[1] += len(eps)
+            if bad:
+                unstable[names[rid]] = bad
+        return returns, lengths, robots, unstable
 
     # -- the run --------------------------------------------------------------------------------
     def train(self) -> TrainResult:
@@ -372,6 +453,7 @@ class Trainer:
         try:
             with self._stop:
                 while self.iteration < total:
+                    self._doing = self.iteration + 1  # named by a failure, its save included
                     boundary = cfg.deterministic and self.iteration % cfg.checkpoint_every == 0
                     if obs is None or boundary:
                         obs, robot_ids = self._reset_envs()
@@ -399,8 +481,22 @@ class Trainer:
                     f"{path} (continue with: modumorph train --resume {self.run.path})"
                 ) from None
             raise
+        except (ModumorphError, OSError) as exc:
+            # Input or environment (a diverged update, a full disk, a broken robot): one line
+            # naming the iteration and saying what of the completed work is on disk.
+            if isinstance(exc, CheckpointWriteError):
+                text = f"cannot write {exc.path} ({exc.reason})"
+            else:
+                text = str(exc) if isinstance(exc, ModumorphError) else _os_error_line(exc)
+            if isinstance(exc, NonFiniteError):
+                text += "; the training diverged (lower ppo.lr, check the ppo settings)"
+            note = self._after_failure(retry_save=not isinstance(exc, CheckpointWriteError))
+            raise ModumorphError(f"iteration {self._doing}: {text}{note}") from None
         except Exception:
-            self._save_snapshot(self._latest)  # whatever failed, the completed work is kept
+            try:  # whatever failed, the completed work is kept
+                self._save_snapshot(self._latest)
+            except ModumorphError:
+                pass  # the failure itself is what the traceback must show
             raise
         finally:
             if bar is not None:
@@ -408,7 +504,40 @@ class Trainer:
             self.envs.close()
             if self.run is not None:
                 self.run.logger.close()
-        return TrainResult(self.iteration, self.env_steps, interrupted, curve)
+        if self.unstable and self.dist.is_main:
+            counts = ", ".join(
+                f"{name} in {bad} of {n} episodes"
+                for name, (bad, n) in sorted(self.unstable.items())
+                if bad
+            )
+            if counts:
+                print(f"unstable physics: {counts} (their observations were kept out of the "
+                      "normaliser; see 'unstable' in metrics.jsonl)")  # fmt: skip
+        unstable = {k: (v[0], v[1]) for k, v in self.unstable.items() if v[0]}
+        return TrainResult(self.iteration, self.env_steps, interrupted, curve, unstable)
+
+    def _after_failure(self, retry_save: bool) -> str:
+        """Save the state after the last completed update, if possible; returns what is on
+        disk now, as the end of a one-line error ("" on ranks that do not write)."""
+        if self.run is None:
+            return ""
+        done = self._latest["iteration"]
+        resume = f"modumorph train --resume {self.run.path}"
+        if retry_save:
+            try:
+                path = self._save_snapshot(self._latest)
+                return f"; the state after iteration {done} is saved in {path} (continue with: {resume})"
+            except CheckpointWriteError as exc:
+                reason = f"; saving the state after iteration {done} failed too ({exc.reason})"
+        else:
+            self.iteration, self.env_steps = done, self._latest["env_steps"]
+            reason = ""
+        if self._saved_iteration is None:
+            return f"{reason}; no checkpoint was written"
+        return (
+            f"{reason}; the checkpoint of iteration {self._saved_iteration} in {self.run.path} "
+            f"is kept (free space if the disk is full, then continue with: {resume})"
+        )
 
     def _stop_requested(self) -> bool:
         """Whether a stop signal has arrived. With several ranks the stop waits for the end of
@@ -419,6 +548,7 @@ class Trainer:
             self._saved_for_stop = True
             if self.run is not None:
                 self.run.save_checkpoint(self._latest)
+                self._saved_iteration = self._latest["iteration"]
         return self._stop.requested
 
     def _snapshot(self) -> dict:
@@ -432,7 +562,19 @@ class Trainer:
         self.iteration, self.env_steps = snapshot["iteration"], snapshot["env_steps"]
         if self.run is None:
             return None
-        return self.run.save_checkpoint(snapshot)
+        path = self.run.save_checkpoint(snapshot)
+        self._saved_iteration = snapshot["iteration"]
+        return path
+
+    def _check_finite_parameters(self) -> None:
+        """Every parameter still finite after the update (one device sync for all); a huge
+        step can overflow a weight even where every gradient was finite."""
+        params = [p for p in self.policy.parameters() if p.requires_grad]
+        if bool(torch.stack([torch.isfinite(p).all() for p in params]).all()):
+            return
+        for name, p in self.policy.named_parameters():
+            if not bool(torch.isfinite(p).all()):
+                raise NonFiniteError(f"parameter {name} is not finite after the PPO update")
 
     def _normalise_advantages(self, batch: dict) -> None:
         """Buffer-wide, as the reference; over all ranks' buffers in a distributed run."""
@@ -461,11 +603,12 @@ class Trainer:
             self.policy, self.optimizer, batch, self.ppo, self.generator, cfg.bf16, dist=dist
         )
         self.policy.clear_cache()
+        self._check_finite_parameters()
         t_upd = time.perf_counter() - t0
         sync_statistics(self.obs_norm.rms, dist, "the observation statistics merge")
         sync_statistics(self.reward_scaler.rms, dist, "the return statistics merge")
         self.envs.end_iteration()  # with shards: merges the sampler's episode statistics
-        recent, lengths, robots = self._gather_episodes()
+        recent, lengths, robots, unstable = self._gather_episodes()
         self.episode_returns.extend(recent)
         self.episode_lengths.extend(lengths)
         self.iteration += 1
@@ -492,6 +635,7 @@ class Trainer:
             "mean_return": float(np.mean(recent)) if recent else float("nan"),
             "mean_length": float(np.mean(lengths)) if lengths else float("nan"),
             "episodes": len(recent),
+            "unstable_episodes": sum(unstable.values()),
             "lr": lr,
             "explained_variance": float(1 - var_err / var) if var > 0 else 0.0,
             **stats.as_row(),
@@ -501,7 +645,7 @@ class Trainer:
             "time_update": t_upd,
         }
         if self.run is not None:
-            extras = {"ratio_hist": stats.ratio_hist, "robots": robots,
+            extras = {"ratio_hist": stats.ratio_hist, "robots": robots, "unstable": unstable,
                       "sampler_p": self.envs.sampler.probabilities()}  # fmt: skip
             self.run.logger.log(row, extras)
         # Keep the episode history bounded (the checkpoint stores the last 1000 returns).
@@ -509,6 +653,11 @@ class Trainer:
         del self.episode_lengths[: max(0, len(self.episode_lengths) - 1000)]
         row["_obs"], row["_robot_ids"], row["_stop"] = obs, robot_ids, bool(moments[10] > 0)
         return row
+
+
+def _os_error_line(exc: OSError) -> str:
+    where = f"{exc.filename}: " if exc.filename else ""
+    return f"{where}{os_error_text(exc)}"
 
 
 def _progress(total: int, done: int, enabled: bool):
@@ -550,9 +699,10 @@ def train(
     if state is not None:
         try:
             trainer.load_state_dict(state)
+            if run is not None and run.logger is not None:  # rows past the checkpoint are redone
+                for note in run.logger.truncate_after(trainer.iteration, trainer.env_steps):
+                    print(f"note: {note}")
         except BaseException:
             trainer.envs.close()  # a checkpoint that does not fit must not leave workers behind
             raise
-        if run is not None and run.logger is not None:
-            run.logger.truncate_after(trainer.iteration)  # rows past the checkpoint are redone
     return trainer.train()
