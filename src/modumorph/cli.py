@@ -1,7 +1,8 @@
 """The ``modumorph`` command: one CLI with subcommands, ``--help`` on every level.
 
-Input errors (``ModumorphError``) are printed as one line and exit with status 2; nothing the
-user can cause ends in a traceback. Heavy modules are imported inside the handlers so that
+Input errors (``ModumorphError``) are printed as one line and exit with status 2, and so are
+files the system refuses (``OSError``: a read-only or full output location); nothing the user
+can cause ends in a traceback. Heavy modules are imported inside the handlers so that
 ``--help`` stays instant.
 """
 
@@ -18,6 +19,12 @@ from modumorph.errors import ModumorphError
 def _robots_generate(args) -> int:
     from modumorph.robots.generate import generate_suite
 
+    existing = sorted((Path(args.out) / "xml").glob("*.xml"))
+    if existing and not args.force:
+        raise ModumorphError(
+            f"{args.out}: already holds a suite ({len(existing)} robots); choose another --out, "
+            "or add --force to write into it (robots of the same name are replaced)"
+        )
     paths = generate_suite(Path(args.out), count=args.count, seed=args.seed, prefix=args.prefix)
     print(f"wrote {len(paths)} robots to {args.out}")
     return 0
@@ -106,6 +113,7 @@ def build_parser() -> argparse.ArgumentParser:
     gen.add_argument("--seed", type=int, default=0, help="random seed (same seed, same files)")
     gen.add_argument("--out", required=True, help="output suite directory (xml/, metadata/)")
     gen.add_argument("--prefix", default="gen", help="robot name prefix")
+    gen.add_argument("--force", action="store_true", help="write into an existing suite")
     gen.set_defaults(handler=_robots_generate)
 
     vary = rsub.add_parser("vary", help="write kinematics and dynamics variants of a suite")
@@ -144,7 +152,7 @@ def build_parser() -> argparse.ArgumentParser:
     tr.add_argument("--out", help="run directory")
     tr.add_argument("--seed", type=int)
     tr.add_argument("--config", help="YAML config file")
-    tr.add_argument("--preset", default="cpu", help="paper, cpu (default) or smoke")
+    tr.add_argument("--preset", help="paper, cpu (default) or smoke")
     tr.add_argument("--single-robot", choices=["sr-fair", "sr-10m"], help="single-robot budget")
     tr.add_argument("--resume", metavar="RUN_DIR", help="continue the run in RUN_DIR")
     tr.add_argument("--force", action="store_true", help="overwrite a run in --out")
@@ -173,22 +181,45 @@ def _version() -> str:
     return f"modumorph {__version__}"
 
 
+def _parse(parser: argparse.ArgumentParser, argv: list[str] | None) -> argparse.Namespace:
+    """Parse ``argv``; ``train``'s KEY=VALUE overrides may come before, between or after its
+    flags (argparse alone takes only the first run of positionals)."""
+    args, extra = parser.parse_known_args(argv)
+    if extra and getattr(args, "command", None) == "train":
+        overrides = [x for x in extra if "=" in x and not x.startswith("-")]
+        args.overrides = [*args.overrides, *overrides]
+        extra = [x for x in extra if x not in overrides]
+    if extra:
+        parser.error(f"unrecognized arguments: {' '.join(extra)}")
+    return args
+
+
+def _os_error(exc: OSError) -> str:
+    """One line for a file the system refused (read-only, full disk, not a directory)."""
+    reason = exc.strerror or str(exc) or type(exc).__name__
+    files = " -> ".join(str(f) for f in (exc.filename, exc.filename2) if f is not None)
+    return f"{files}: {reason}" if files else reason
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
-    args = parser.parse_args(argv)
+    args = _parse(parser, argv)
     try:
         return int(args.handler(args) or 0)
     except ModumorphError as exc:
         print(f"modumorph: error: {exc}", file=sys.stderr)
         return 2
-    except KeyboardInterrupt:
-        print("modumorph: interrupted", file=sys.stderr)
-        return 130
     except BrokenPipeError:  # e.g. `modumorph robots inspect DIR | head`
         import os
 
         os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
         return 0
+    except OSError as exc:  # where files go is the user's choice: a one-line error too
+        print(f"modumorph: error: {_os_error(exc)}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("modumorph: interrupted", file=sys.stderr)
+        return 130
 
 
 if __name__ == "__main__":

@@ -49,6 +49,18 @@ def unknown_key_error(key: str, options: list[str], where: str = "") -> ConfigEr
     )
 
 
+def _number(text: str) -> Any:
+    """``"1e-5"`` -> 1e-05: YAML 1.1 (PyYAML) reads exponents without a dot as strings, in
+    config files and overrides alike. Anything else is returned unchanged."""
+    try:
+        number = float(text)
+    except ValueError:
+        return text
+    if number.is_integer() and not any(c in text.lower() for c in ".en"):
+        return int(number)
+    return number
+
+
 def _coerce(value: Any, hint: Any, key: str) -> Any:
     """Check and convert a YAML/CLI value to the field's declared type."""
     origin = typing.get_origin(hint)
@@ -77,6 +89,8 @@ def _coerce(value: Any, hint: Any, key: str) -> Any:
         if not isinstance(value, bool):
             raise ConfigError(f"{key}: expected true or false, got {value!r}")
         return value
+    if hint in (int, float) and isinstance(value, str):
+        value = _number(value)  # YAML reads 1e-5 (no dot) as a string
     if hint is int:
         if isinstance(value, bool) or not isinstance(value, int | float) or int(value) != value:
             raise ConfigError(f"{key}: expected an integer, got {value!r}")

@@ -83,3 +83,22 @@ def test_bf16_follows_the_learner_device(monkeypatch):
         check_bf16(resolve_train_config("cpu", {"bf16": True}), gpu)
     check_bf16(resolve_train_config("cpu", {"bf16": False}), gpu)
     check_bf16(resolve_train_config("cpu", {"bf16": True}), torch.device("cpu"))
+
+
+def test_exponents_without_a_dot_are_numbers_and_ranges_are_checked(tmp_path):
+    """PyYAML reads ``1e-5`` as a string; a number field takes it as the number it is.
+    Values that can only crash or diverge later are refused here, naming the field."""
+    from modumorph.config import load_yaml
+
+    (tmp_path / "c.yaml").write_text("ppo:\n  lr: 3e-4\n  adam_eps: 1e-8\ntotal_steps: 2e5\n")
+    cfg = resolve_train_config(
+        "smoke", load_yaml(tmp_path / "c.yaml"), parse_overrides(["seed=1e3"])
+    )
+    assert (cfg.ppo.lr, cfg.ppo.adam_eps, cfg.total_steps, cfg.seed) == (3e-4, 1e-8, 200000, 1000)
+    for layer, field in (({"ppo": {"gamma": 1.5}}, "ppo.gamma"), ({"ppo": {"lr": 0}}, "ppo.lr"),
+                         ({"ppo": {"warmup_factor": 2}}, "ppo.warmup_factor"),
+                         ({"total_steps": 0}, "total_steps"), ({"ppo": 3}, "ppo")):  # fmt: skip
+        with pytest.raises(ConfigError, match=f"^{field}: expected"):
+            resolve_train_config("smoke", layer)
+    with pytest.raises(ConfigError, match="method: expected a string"):
+        resolve_train_config("smoke", {"method": 1e3})

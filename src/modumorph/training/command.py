@@ -63,11 +63,15 @@ def _resumed_config(args) -> TrainConfig:
     """The saved config of ``--resume``, with the overrides that do not change the run."""
     layer = parse_overrides(args.overrides)
     changed = sorted(set(layer) - set(RESUME_OVERRIDES)) + sorted(_flag_layer(args))
-    if args.config or changed:
+    # Options that would be ignored by a resume are refused, not silently dropped.
+    flags = [f"--{name.replace('_', '-')}" for name in ("config", "preset", "out", "force",
+             "dry_run") if getattr(args, name, None)]  # fmt: skip
+    if flags or changed:
         allowed = ", ".join(f"{key}=..." for key in RESUME_OVERRIDES)
-        got = f" (got {', '.join(changed)})" if changed else " (got --config)"
+        got = ", ".join(flags + changed)
         raise ModumorphError(
-            f"--resume continues a run with its saved config; only {allowed} may be given{got}"
+            f"--resume continues a run with its saved config; only {allowed}, --no-eval and "
+            f"--no-progress may be given (got {got})"
         )
     _, cfg = RunDir.open(args.resume, with_logger=False)
     threads = layer.get("torch_threads", cfg.torch_threads)
@@ -84,6 +88,7 @@ def _resumed_config(args) -> TrainConfig:
 def run_train(args) -> int:
     """The command. Under ``torchrun`` every rank runs it; rank 0 alone writes and prints."""
     main_rank = int(os.environ.get("RANK", "0")) == 0
+    preset = args.preset or "cpu"
     if args.resume:
         cfg = _resumed_config(args)
     else:
@@ -92,9 +97,9 @@ def run_train(args) -> int:
             layers.append(load_yaml(args.config))
         layers.append(_flag_layer(args))
         layers.append(parse_overrides(args.overrides))
-        cfg = resolve_train_config(args.preset, *layers)
+        cfg = resolve_train_config(preset, *layers)
         if args.single_robot and cfg.method == "modumorph" and not args.method:
-            cfg = resolve_train_config(args.preset, *layers, {"method": "mlp"})
+            cfg = resolve_train_config(preset, *layers, {"method": "mlp"})
         if args.dry_run:
             import yaml
 
@@ -113,6 +118,7 @@ def run_train(args) -> int:
     from modumorph.training.trainer import train
 
     dist = init_distributed(learner_device(cfg), cfg.dist_timeout_s)
+    run = None
     try:
         batch = check_layout(cfg, dist.world_size).batch_size * dist.world_size
         run = _open_run(args, cfg, dist)
@@ -124,11 +130,23 @@ def run_train(args) -> int:
         result = train(cfg, run, suite, resume=bool(args.resume),
                        progress=not args.no_progress, dist=dist)  # fmt: skip
     except BaseException as exc:
+        if run is not None:
+            run.close()
         if dist.broken:
             _leave_broken_group(exc)
         raise
     finally:
         dist.close()  # a no-op once the group is broken
+    try:  # the run stays locked until its evaluation is written too
+        return _finish(args, cfg, run, dist, result)
+    finally:
+        if run is not None:
+            run.close()
+
+
+def _finish(args, cfg: TrainConfig, run: RunDir | None, dist, result) -> int:
+    """Report the end of training and, unless ``--no-eval`` (given now or when the run was
+    started), evaluate zero-shot."""
     if result.interrupted:
         if dist.is_main:
             print(f"interrupted at iteration {result.iterations}; checkpoint saved in {run.path} "
@@ -143,7 +161,7 @@ def run_train(args) -> int:
         k = max(1, len(curve) // 5)
         print(f"mean return: first iterations {np.mean(curve[:k]):.1f}, "
               f"last iterations {np.mean(curve[-k:]):.1f}")  # fmt: skip
-    if cfg.eval_robots and not args.no_eval:
+    if cfg.eval_robots and not (args.no_eval or run.options.get("no_eval")):
         _evaluate(cfg, run)
     return 0
 
@@ -175,8 +193,9 @@ def _open_run(args, cfg: TrainConfig, dist) -> RunDir | None:
         try:
             if args.resume:
                 run, _ = RunDir.open(args.resume)
-            else:
-                run = RunDir.create(args.out, cfg, force=args.force)
+            else:  # remembered, so that a resumed run does not evaluate either
+                options = {"no_eval": True} if args.no_eval else None
+                run = RunDir.create(args.out, cfg, force=args.force, options=options)
         except ModumorphError as exc:
             problem = str(exc)
     problem = dist.broadcast(problem, "the run directory check")

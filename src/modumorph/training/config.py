@@ -9,6 +9,7 @@ defaults to the paper's value for that method and task (``table:ES``).
 from __future__ import annotations
 
 import dataclasses
+import math
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -18,6 +19,22 @@ from modumorph.envs.tasks import TASK_NAMES
 from modumorph.errors import ConfigError
 from modumorph.policies.config import PolicyConfig
 from modumorph.policies.presets import make_config, resolve_method, resolve_task
+
+
+def _check_ranges(cfg, prefix: str, rules: tuple) -> None:
+    """``(field, low, high, low_included)`` per rule: each value (unless None) must be a
+    finite number in the range; high is always included. One line naming the field."""
+    for name, low, high, closed in rules:
+        value = getattr(cfg, name)
+        if value is None:
+            continue
+        ok = isinstance(value, int | float) and not isinstance(value, bool)
+        ok = ok and math.isfinite(value) and (value >= low if closed else value > low)
+        ok = ok and (high is None or value <= high)
+        if not ok:
+            lo = f"{'>=' if closed else '>'} {low}"
+            want = f"a number {lo}" + (f" and <= {high}" if high is not None else "")
+            raise ConfigError(f"{prefix}{name}: expected {want}, got {value!r}")
 
 
 @dataclass(frozen=True)
@@ -64,6 +81,16 @@ class PPOConfig:
         for name in ("num_envs", "rollout_steps", "epochs", "minibatch_size"):
             if getattr(self, name) < 1:
                 raise ConfigError(f"ppo.{name}: must be at least 1")
+        # Values that make the update diverge (NaN weights) or crash later, refused up front.
+        _check_ranges(self, "ppo.", (
+            ("lr", 0, None, False), ("adam_eps", 0, None, False), ("weight_decay", 0, None, True),
+            ("min_lr", 0, 1, True), ("warmup_iters", 0, None, True),
+            ("warmup_factor", 0, 1, True), ("gamma", 0, 1, False), ("gae_lambda", 0, 1, True),
+            ("clip_eps", 0, None, False), ("value_clip", 0, None, False),
+            ("value_coef", 0, None, True), ("entropy_coef", 0, None, True),
+            ("max_grad_norm", 0, None, False), ("kl_threshold", 0, None, False),
+            ("obs_clip", 0, None, False), ("reward_clip", 0, None, False),
+        ))  # fmt: skip
         if self.minibatch_size > self.num_envs * self.rollout_steps:
             raise ConfigError(
                 f"ppo.minibatch_size={self.minibatch_size} exceeds the batch of "
@@ -103,6 +130,18 @@ class TrainConfig:
     def __post_init__(self):
         if not self.dist_timeout_s > 0:
             raise ConfigError(f"dist_timeout_s: expected seconds > 0, got {self.dist_timeout_s}")
+        # Checked here, before any folder is made: a bad value must not cost a run directory
+        # (nor a whole training run, for eval_episodes).
+        _check_ranges(self, "", (
+            ("total_steps", 1, None, True), ("eval_episodes", 1, None, True),
+            ("num_tokens", 1, None, True), ("workers", 0, None, True),
+            ("checkpoint_every", 1, None, True), ("torch_threads", 0, None, True),
+            ("seed", 0, 2**32 - 1, True), ("dist_timeout_s", 0, None, False),
+        ))  # fmt: skip
+        for name in ("ppo", "policy"):
+            value = getattr(self, name)
+            if not dataclasses.is_dataclass(value):
+                raise ConfigError(f"{name}: expected a mapping of {name} settings, got {value!r}")
 
     @property
     def iterations(self) -> int:
@@ -186,6 +225,16 @@ def learner_supports_bf16(device: str = "auto") -> bool:
     return torch.cuda.get_device_capability(learner.index)[0] >= 8
 
 
+def _section(value, name: str) -> dict:
+    """A nested section (``ppo``, ``policy``) as a dict; ``ppo=3`` is a one-line error."""
+    if value is None:
+        return {}
+    if not isinstance(value, dict):
+        raise ConfigError(f"{name}: expected a mapping of {name} settings (e.g. {name}.KEY=VALUE), "
+                          f"got {value!r}")  # fmt: skip
+    return dict(value)
+
+
 def merge(base: dict, extra: dict) -> dict:
     """Deep merge of nested dicts (extra wins)."""
     out = dict(base)
@@ -212,8 +261,8 @@ def resolve_train_config(preset: str = "paper", *layers: dict) -> TrainConfig:
         # The CPU preset uses bf16 where the learner's device has it natively.
         device = "cpu" if raw.get("deterministic") else str(raw.get("device", "auto"))
         raw["bf16"] = learner_supports_bf16(device)  # deterministic runs learn on the CPU
-    policy_overrides = dict(raw.pop("policy", {}) or {})
-    ppo_raw = dict(raw.pop("ppo", {}) or {})
+    policy_overrides = _section(raw.pop("policy", {}), "policy")
+    ppo_raw = _section(raw.pop("ppo", {}), "ppo")
     top = from_dict(TrainConfig, raw)
     method = resolve_method(top.method)
     task = resolve_task(top.task)
@@ -235,8 +284,8 @@ def resolve_train_config(preset: str = "paper", *layers: dict) -> TrainConfig:
 def config_from_saved(data: dict) -> TrainConfig:
     """Rebuild the exact config saved in a run directory's ``config.yaml``."""
     data = dict(data)
-    policy = data.pop("policy", {}) or {}
-    ppo = data.pop("ppo", {}) or {}
+    policy = _section(data.pop("policy", {}), "policy")
+    ppo = _section(data.pop("ppo", {}), "ppo")
     top = from_dict(TrainConfig, data)
     hm = policy.get("height_map")
     pol = from_dict(PolicyConfig, {k: v for k, v in policy.items() if k != "height_map"})
