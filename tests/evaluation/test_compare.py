@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import csv
 import io
+import json
 import os
 from pathlib import Path
 
@@ -129,22 +130,53 @@ def test_compare_command_on_run_directories(tmp_path, capsys):
     assert float(rows["modumorph"]["mean"]) == 1490.0 and rows["modumorph"]["best"] == "true"
     assert rows["fa"]["not_significantly_different"] == "true"
     assert main(["compare", *runs]) == 0
-    assert "**1490 ± 49**" in capsys.readouterr().out
-    # a newer evaluation is the default; --eval picks the older one
+    out = capsys.readouterr().out
+    assert "**1490 ± 49**" in out
+    assert "- FT: evaluation test_paper, paper" in out  # which evaluation the column used
+    # a second evaluation, even a newer one, is never picked silently: --eval chooses
     newest = Path(runs[0])
     _evaluation(newest, "later", [0.0, 0.0], episodes=3)
     os.utime(newest / "evaluation" / "later" / "returns.json", (2e9, 2e9))
     assert main(["compare", *runs]) == 2
-    assert "evaluated differently" in capsys.readouterr().err
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1
+    assert "2 complete evaluations on it (later, test_paper); choose one with --eval" in err
     assert main(["compare", *runs, "--eval", "test_paper"]) == 0
     capsys.readouterr()
     # a run without any evaluation: one line naming it
     bare = fake_run(tmp_path / "bare", checkpoint=False)
-    assert main(["compare", *runs, str(bare)]) == 2
+    assert main(["compare", *runs[1:], str(bare)]) == 2
     err = capsys.readouterr().err.strip()
     assert len(err.splitlines()) == 1 and "bare: no evaluation" in err
     assert main(["compare", runs[0], "--eval", "nope"]) == 2
     assert "no evaluation named 'nope'" in capsys.readouterr().err
+
+
+def test_the_default_is_the_evaluation_on_the_runs_own_test_split(tmp_path, capsys):
+    """Without --eval, a run with a test split scores on it, whatever else it was evaluated
+    on and however recently; an incomplete evaluation there is never used."""
+    from modumorph.evaluation.compare import run_score
+
+    suite = tmp_path / "robots"
+    run = fake_run(tmp_path / "run", checkpoint=False, eval_robots=str(suite))
+    (suite / "xml").mkdir(parents=True)
+    (suite / "xml" / "r.xml").write_text("<mujoco/>")
+    _evaluation(run, "own", [10.0, 20.0])
+    _evaluation(run, "elsewhere", [1.0, 1.0])
+    for name, path in (("own", suite), ("elsewhere", tmp_path / "other")):
+        data = json.loads((run / "evaluation" / name / "returns.json").read_text())
+        data["suite"] = str(path.resolve())
+        (run / "evaluation" / name / "returns.json").write_text(json.dumps(data))
+    os.utime(run / "evaluation" / "elsewhere" / "returns.json", (2e9, 2e9))  # newer
+    score = run_score(run)
+    assert score.evaluation == "own" and score.score == 15.0
+    data["suite"] = str(suite.resolve())  # now both are on the test split: ambiguous
+    (run / "evaluation" / "elsewhere" / "returns.json").write_text(json.dumps(data))
+    with pytest.raises(ModumorphError, match=r"2 complete evaluations on its test split"):
+        run_score(run)
+    data.update(complete=False)  # an incomplete one is not a candidate
+    (run / "evaluation" / "elsewhere" / "returns.json").write_text(json.dumps(data))
+    assert run_score(run).evaluation == "own"
 
 
 def test_the_training_commands_zero_shot_json_is_read(tmp_path):

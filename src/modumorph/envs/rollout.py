@@ -14,12 +14,15 @@ import numpy as np
 from modumorph.envs.factory import suite_env_factory
 from modumorph.envs.tasks import task_config
 from modumorph.envs.vector import MultiRobotVectorEnv
+from modumorph.robots.morphology import load_morphology
 from modumorph.robots.suites import resolve_suite
 
 
 def random_rollout(args) -> int:
     task_config(args.task)  # unknown task names fail here, before any worker starts
     suite = resolve_suite(args.robots)
+    for path in suite.paths:  # a broken robot is named now, not when an episode draws it
+        load_morphology(path, require_metadata=False)
     make_env, num_robots = suite_env_factory(suite, args.task)
     rng = np.random.default_rng(args.seed)
     returns: dict[int, list[float]] = {}

@@ -70,7 +70,8 @@ def register(subparsers) -> None:
     cmp.add_argument("runs", nargs="+", metavar="RUN_DIR", help="training run directories")
     cmp.add_argument("--by", default="method", help="config key to group by (default method)")
     cmp.add_argument("--eval", dest="evaluation", metavar="NAME",
-                     help="which evaluation of each run (default: the most recent complete one)")  # fmt: skip
+                     help="which evaluation of each run (default: the complete one on the "
+                     "run's own test split; ambiguity is an error, never a silent pick)")  # fmt: skip
     cmp.add_argument("--format", choices=["md", "latex", "csv"], default="md")
     cmp.add_argument("--out", metavar="FILE", help="write the table here (default: stdout)")
     cmp.add_argument("--alpha", type=float, default=0.05, help="significance level (0.05)")

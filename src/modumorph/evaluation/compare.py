@@ -5,8 +5,10 @@ of the per-seed suite mean return; the best method per task is bold, and the met
 significantly different from it (Welch's t-test, p >= 0.05) are underlined in LaTeX and marked
 † in Markdown. Each run contributes the suite mean of one of its evaluations
 (``evaluation/<name>/returns.json``; or the ``zero_shot.json`` that ``modumorph train``
-writes). Runs of one task must have been evaluated the same way (same protocol and robots):
-mixing them is refused, because it would compare different things.
+writes): the one named by ``--eval``, else the one on the run's own test split, and the notes
+under the table say which one each column used. Runs of one task must have been evaluated the
+same way (same protocol and robots): mixing them is refused, because it would compare
+different things.
 """
 
 from __future__ import annotations
@@ -74,13 +76,13 @@ def _candidates(run_dir: Path) -> dict[str, Path]:
     return found
 
 
-def _load(path: Path, name: str) -> tuple[float, str, bool, str]:
-    """(suite mean, signature, complete, status) of one evaluation file or folder."""
+def _load(path: Path, name: str) -> tuple[float, str, bool, str, str]:
+    """(suite mean, signature, complete, status, suite path) of one evaluation file or folder."""
     if path.suffix == ".json":  # the training command's summary
         try:
             data = json.loads(path.read_text(encoding="utf-8"))
             return float(data["mean"]), f"{data['protocol']} on {Path(data['suite']).name} " \
-                f"({len(data['returns'])} robots)", True, ""  # fmt: skip
+                f"({len(data['returns'])} robots)", True, "", str(data["suite"])  # fmt: skip
         except (OSError, ValueError, KeyError, TypeError) as exc:
             raise ModumorphError(f"{path}: unreadable evaluation ({exc})") from None
     data = read_evaluation(path)
@@ -88,11 +90,65 @@ def _load(path: Path, name: str) -> tuple[float, str, bool, str]:
     signature = f"{protocol} on {data.get('suite_name')} ({data['num_robots']} robots)"
     status = f"{data['num_evaluated']} of {data['num_robots']} robots"
     mean = data["suite_mean"]
-    return (float("nan") if mean is None else float(mean)), signature, data["complete"], status
+    mean = float("nan") if mean is None else float(mean)
+    return mean, signature, data["complete"], status, str(data.get("suite", ""))
+
+
+def own_test_suites(cfg) -> list[Path]:
+    """Where the run's own held-out robots are: its ``eval_robots`` and, for a training
+    suite folder named ``train``, the sibling ``test`` folder. Resolved without building
+    anything (the embedded default suite is not generated just to compare)."""
+    from modumorph.robots.suites import DEFAULT_SUITE_VERSION, cache_dir, resolve_suite
+
+    roots = []
+    specs = [cfg.eval_robots] if cfg.eval_robots else []
+    robots = Path(str(cfg.robots)).expanduser()
+    if robots.name == "train":
+        specs.append(str(robots.parent / "test"))
+    for spec in specs:
+        spec = str(spec)
+        if spec == "default" or spec.startswith("default:"):
+            split = spec.split(":", 1)[1] if ":" in spec else "train"
+            roots.append(cache_dir() / f"default-suite-{DEFAULT_SUITE_VERSION}" / split)
+            continue
+        try:
+            roots.append(resolve_suite(spec).root)
+        except ModumorphError:
+            continue  # gone or renamed: no evaluation can be on it
+    return [r.resolve() for r in roots]
+
+
+def _default_evaluation(run: Path, cfg, found: dict[str, Path]) -> str:
+    """The evaluation ``compare`` uses without ``--eval``: the one complete evaluation on the
+    run's own test split (or the run's only complete evaluation when it has no test split);
+    anything ambiguous is refused with the names to choose from, never picked silently."""
+    loaded = {n: _load(p, n) for n, p in found.items()}
+    complete = sorted(n for n, info in loaded.items() if info[2])
+    names = ", ".join(sorted(found))
+    if not complete:
+        raise ModumorphError(f"{run}: no complete evaluation (has: {names})")
+    own = own_test_suites(cfg)
+    if own:
+        mine = [n for n in complete if loaded[n][4] and Path(loaded[n][4]).resolve() in own]
+        where = f"its test split {own[0]}"
+    else:
+        mine, where = complete, "it"
+    if len(mine) == 1:
+        return mine[0]
+    if not mine:
+        raise ModumorphError(
+            f"{run}: no complete evaluation on {where} (has: {names}); choose one with "
+            "--eval NAME or run: modumorph evaluate"
+        )
+    raise ModumorphError(
+        f"{run}: {len(mine)} complete evaluations on {where} ({', '.join(mine)}); choose one "
+        "with --eval NAME"
+    )
 
 
 def run_score(run_dir: str | Path, evaluation: str | None = None, by: str = "method") -> RunScore:
-    """The score of one run from its chosen (default: most recent complete) evaluation."""
+    """The score of one run from its chosen evaluation (default: see
+    :func:`_default_evaluation`)."""
     run, cfg = RunDir.open(run_dir, with_logger=False)
     found = _candidates(run.path)
     if not found:
@@ -106,24 +162,14 @@ def run_score(run_dir: str | Path, evaluation: str | None = None, by: str = "met
             )
         name = evaluation
     else:
-        complete = {n: p for n, p in found.items() if _load(p, n)[2]}
-        if not complete:
-            raise ModumorphError(
-                f"{run.path}: no complete evaluation (has: {', '.join(sorted(found))})"
-            )
-        name = max(complete, key=lambda n: (_mtime(complete[n]), n))
-    score, signature, complete_flag, status = _load(found[name], name)
+        name = _default_evaluation(run.path, cfg, found)
+    score, signature, complete_flag, status, _ = _load(found[name], name)
     if not complete_flag:
         raise ModumorphError(
             f"{run.path}: evaluation {name!r} is incomplete ({status}); rerun the same "
             "modumorph evaluate command to finish it"
         )
     return RunScore(run.path, _group_value(cfg, by), cfg.task, cfg.seed, name, score, signature)
-
-
-def _mtime(path: Path) -> float:
-    file = path if path.suffix == ".json" else path / "returns.json"
-    return file.stat().st_mtime
 
 
 @dataclass
@@ -231,7 +277,13 @@ def _notes(table: Table, untested: list[str]) -> list[str]:
     elif untested:
         notes.append(f"No significance test (fewer than 2 seeds) for: {', '.join(untested)}.")
     for task in table.tasks:
-        notes.append(f"{TASK_LABELS.get(task, task)}: {table.signatures[task]}.")
+        scores = [s for c in table.cells.values() if c.task == task for s in c.scores]
+        used = sorted({s.evaluation for s in scores})
+        if len(used) == 1:
+            which = f"evaluation {used[0]}"
+        else:
+            which = "evaluations " + ", ".join(f"{s.run.name}: {s.evaluation}" for s in scores)
+        notes.append(f"{TASK_LABELS.get(task, task)}: {which}, {table.signatures[task]}.")
     return notes
 
 

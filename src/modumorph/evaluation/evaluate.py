@@ -20,6 +20,7 @@ import csv
 import io
 import json
 import os
+import shutil
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -228,6 +229,7 @@ def evaluate_to(
     old = directory / RETURNS_JSON
     if old.is_file():
         _check_header(read_evaluation(old), header, directory)
+    fresh = not directory.exists()
     directory.mkdir(parents=True, exist_ok=True)
     done = read_progress(directory / PROGRESS)
     ev = Evaluation(directory, header, tuple(names), {n: done[n] for n in names if n in done},
@@ -249,9 +251,26 @@ def evaluate_to(
 
     try:
         rollout_robots(policy, obs_norm, make_env, env_names, protocol, workers, todo, record)
-    finally:
+    except Exception:
+        if fresh and not ev.results:  # nothing to continue: leave no incomplete folder
+            shutil.rmtree(directory, ignore_errors=True)
+        else:  # finished robots stay, marked incomplete, for a rerun to continue
+            write_files(ev)
+        raise
+    except BaseException:
         write_files(ev)
+        raise
+    write_files(ev)
     return ev
+
+
+def check_robots(suite: Suite) -> None:
+    """Load (and compile) every robot before the first episode: a broken robot file is a
+    one-line error naming it up front, not a failure when the evaluation reaches it."""
+    from modumorph.robots.morphology import load_morphology
+
+    for path in suite.paths:
+        load_morphology(path, require_metadata=False)
 
 
 def _check_header(old: dict, new: dict, directory: Path) -> None:
@@ -303,6 +322,7 @@ def evaluate_run(
     names = tuple(suite.names if names is None else names)
     subset = Suite(suite.root, names)
     check_tokens(subset, cfg.num_tokens)
+    check_robots(subset)
     if cfg.policy.node_wise and names != tuple(loaded.robots):
         raise ModumorphError(
             f"{loaded.path}: {cfg.method} has node-wise parameters per training robot and can "

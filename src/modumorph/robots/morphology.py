@@ -157,7 +157,7 @@ def morphology_from_xml(
         spec = mujoco.MjSpec.from_string(xml)
         model = spec.compile()
     except Exception as exc:  # mujoco raises ValueError with a multi-line message
-        first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+        first = " ".join(str(exc).split()) or type(exc).__name__  # all of it: line numbers
         raise RobotFileError(where, f"malformed MJCF ({first})") from None
     return _from_model(model, xml, name, where, metadata or {}, source)
 

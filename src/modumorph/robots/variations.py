@@ -540,7 +540,7 @@ def _compile(xml: str, where) -> mujoco.MjModel:
     try:
         return mujoco.MjModel.from_xml_string(xml)
     except Exception as exc:  # mujoco raises ValueError with a multi-line message
-        first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+        first = " ".join(str(exc).split()) or type(exc).__name__  # all of it: line numbers
         raise RobotFileError(where, f"malformed MJCF ({first})") from None
 
 
