@@ -118,10 +118,11 @@ def run_train(args) -> int:
     from modumorph.training.trainer import train
 
     dist = init_distributed(learner_device(cfg), cfg.dist_timeout_s)
-    run = None
+    run = lock = None
     try:
         batch = check_layout(cfg, dist.world_size).batch_size * dist.world_size
         run = _open_run(args, cfg, dist)
+        lock = run.hold() if run is not None else None  # until the evaluation is written
         if dist.is_main:
             ranks = f" on {dist.world_size} ranks ({dist.backend})" if dist.enabled else ""
             print(f"run {run.path}: {cfg.method} on {cfg.task}, {len(suite)} robots from "
@@ -130,18 +131,19 @@ def run_train(args) -> int:
         result = train(cfg, run, suite, resume=bool(args.resume),
                        progress=not args.no_progress, dist=dist)  # fmt: skip
     except BaseException as exc:
-        if run is not None:
-            run.close()
+        for handle in (run, lock):
+            if handle is not None:
+                handle.close()
         if dist.broken:
             _leave_broken_group(exc)
         raise
     finally:
         dist.close()  # a no-op once the group is broken
-    try:  # the run stays locked until its evaluation is written too
+    try:
         return _finish(args, cfg, run, dist, result)
     finally:
-        if run is not None:
-            run.close()
+        if lock is not None:
+            lock.close()
 
 
 def _finish(args, cfg: TrainConfig, run: RunDir | None, dist, result) -> int:

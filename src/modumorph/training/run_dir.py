@@ -133,8 +133,13 @@ class RunDir:
             raise ModumorphError(f"{file}: run options must be a JSON object")
         return data
 
+    def hold(self) -> RunDir:
+        """A second handle on this run's lock (no logger), for a caller that must keep the
+        run locked after the trainer has closed it (the command, through the evaluation)."""
+        return RunDir(self.path, None, _acquire(self.path) if self._lock else None)
+
     def close(self) -> None:
-        """Close the logs and give the lock back (idempotent)."""
+        """Close the logs and give this handle's share of the lock back (idempotent)."""
         if self.logger is not None:
             self.logger.close()
         if self._finalizer is not None:

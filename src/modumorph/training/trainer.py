@@ -503,7 +503,7 @@ class Trainer:
                 bar.close()
             self.envs.close()
             if self.run is not None:
-                self.run.logger.close()
+                self.run.close()  # the logs, and the lock: the run is free for another writer
         if self.unstable and self.dist.is_main:
             counts = ", ".join(
                 f"{name} in {bad} of {n} episodes"
