@@ -11,7 +11,10 @@ Files of one evaluation (``RUN_DIR/evaluation/<name>/``, format in ``docs/evalua
   the start, at the end and on interruption, so a reader never sees a torn file.
 
 An existing evaluation is continued only if its header matches (same protocol, task,
-checkpoint and suite); anything else is a one-line error, never a silent mix.
+checkpoint and suite); anything else is a one-line error, never a silent mix. Every robot is
+loaded before the first episode, so a broken robot file is named up front; an evaluation that
+fails before any robot finished leaves no folder, one that fails later keeps its finished
+robots (``complete: false``) for a rerun to continue, and ``compare`` never scores it.
 """
 
 from __future__ import annotations

@@ -83,10 +83,11 @@ def resume_config(cfg: TrainConfig) -> dict:
 
 
 def _changes(old: dict, new: dict, where: str = "") -> list[str]:
-    """Dotted keys whose values differ, as ``key: old -> new``."""
+    """Dotted keys whose values differ, as ``key: old -> new``. Only keys both sides have:
+    a setting added (or removed) by a newer version of the code is not an edit."""
     out = []
-    for key in sorted(set(old) | set(new)):
-        a, b = old.get(key), new.get(key)
+    for key in sorted(set(old) & set(new)):
+        a, b = old[key], new[key]
         if isinstance(a, dict) and isinstance(b, dict):
             out += _changes(a, b, f"{where}{key}.")
         elif a != b:
