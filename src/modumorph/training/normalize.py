@@ -16,7 +16,9 @@ squash every other robot's normalised observations to zero. So the observation n
 remembers its last ``lookback`` updates, and :meth:`ObsNormalizer.forget` replays them without
 the rows of an episode that ended unstable. Stable runs are unchanged bit for bit (nothing is
 ever replayed), and the replay is exact: the statistics are what they would have been had
-those rows never been seen.
+those rows never been seen. The trainer commits the remembered updates at the end of each
+iteration's rollout, so an episode's rows are taken back as far as its last ``lookback`` steps
+within the iteration in which it blew up.
 """
 
 from __future__ import annotations
