@@ -250,8 +250,9 @@ def test_training_sees_the_start_pose_context_and_the_chosen_statistics(tiny_sui
         np.testing.assert_allclose(obs["context"][:, 0, 0], expected, atol=0.01)
         trainer.train()
         count = trainer.obs_norm.rms.count[slot]  # from its initial 1e-4
-        # padded zeros counted: 2 envs x (the reset observation + 64 steps)
-        assert count == pytest.approx(130 if padded else 0, abs=1e-3), count
+        # padded zeros counted: 2 envs x (the reset observation + 63 steps); the 64th step's
+        # observation enters the statistics when a next iteration starts
+        assert count == pytest.approx(128 if padded else 0, abs=1e-3), count
 
 
 @pytest.mark.parametrize("task, steps", [("ft", 1_000_000), ("incline", 1_000_000),

@@ -158,6 +158,9 @@ class Trainer:
         self.episode_lengths: list[int] = []
         self._robot_iter: dict[int, list[tuple[float, int, bool]]] = {}
         self.unstable: dict[str, list[int]] = {}  # robot -> [unstable episodes, episodes]
+        # The raw observation of the last step of the previous iteration, not yet counted in
+        # the observation statistics (see _collect).
+        self._pending_obs: dict[str, np.ndarray] | None = None
         self._saved_iteration: int | None = None  # iteration of the checkpoint on disk
         self._doing = 1  # the iteration under way
         self._staging: dict[tuple, torch.Tensor] = {}
@@ -303,6 +306,7 @@ class Trainer:
         if seed is None:
             seed, self._reset_seed = self._reset_seed, None
         obs, info = self.envs.reset(seed=seed)
+        self._pending_obs = None  # fresh episodes: the last iteration's observation is gone
         self.reward_scaler.returns[:] = 0.0
         return self._torch_obs(obs, update=True), self._robot_ids(info["robot_id"])
 
@@ -313,6 +317,8 @@ class Trainer:
     # -- one iteration --------------------------------------------------------------------------
     def _collect(self, obs, robot_ids):
         cfg, ppo, dev = self.cfg, self.ppo, self.device
+        if self._pending_obs is not None:  # the last iteration's final observation
+            obs, self._pending_obs = self._torch_obs(self._pending_obs, update=True), None
         T, N = ppo.rollout_steps, ppo.num_envs
         buf_obs = {k: torch.zeros((T, *v.shape), dtype=v.dtype, device=dev) for k, v in obs.items()}
         actions = torch.zeros((T, N, cfg.num_tokens, 2), device=dev)
@@ -356,7 +362,12 @@ class Trainer:
             unstable = self._record_episodes(infos)
             if unstable is not None:  # its episode's observations leave the statistics
                 self.obs_norm.forget(np.where(unstable, infos["episode"]["l"], 0))
-            obs = self._torch_obs(next_obs, update=True)
+            if t == T - 1:
+                # Its rows enter the statistics when the next iteration starts, so that an
+                # episode that goes unstable right after the iteration's end (its rows
+                # committed, then merged and saved) can still take it back.
+                self._pending_obs = {k: np.array(v) for k, v in next_obs.items()}
+            obs = self._torch_obs(next_obs, update=t < T - 1)
             robot_ids = self._robot_ids(infos["robot_id"])
             t_sim += t2 - t1
             t_inf += t1 - t0 + (time.perf_counter() - t2)
