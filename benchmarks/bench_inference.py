@@ -1,4 +1,4 @@
-"""Rollout inference benchmark: the per-batch memo path against the per-env-slot fast path.
+"""Rollout inference benchmark: the plain per-batch forward against the per-env-slot fast path.
 
 Usage (from the repository root)::
 
@@ -10,20 +10,20 @@ medians and their ratio are printed, so a noisy or shared machine still gives a 
 * ``policy``: the cpu preset's policy (``--method``, default modumorph) alone on synthetic
   robots (100 robots of 3-11 limbs), ``--envs`` env slots for ``--steps`` steps, where each slot
   ends its episode with probability 1/``--episode`` per step and then draws a new robot (the
-  default suite's episodes are ~50 steps long). ``old``: ``policy.act(obs, robot_ids)`` (batch
-  grouping and the cross-call memo, emptied at the start as the trainer does after every
-  update); ``new``: ``policy.rollout_stepper().act``; ``plain`` (``cache=False``, the
-  reference per-sample path) is timed too and is the yardstick of the max |difference|.
+  default suite's episodes are ~50 steps long). ``old``: ``policy.act(obs, robot_ids)`` (the
+  plain forward, batch grouping by robot); ``new``: ``RolloutStepper(policy).act``; ``plain``
+  (``per_robot_cache=False``, the reference per-sample path) is timed too and is the
+  yardstick of the max |difference|.
 * ``trainer``: ``Trainer._collect`` of the cpu preset (default suite, its 2 env workers, every
-  robot compiled first), once with the stepper and once with ``rollout_stepper`` replaced by
-  the old ``policy.act`` path; the trainer's own ``time_inference`` and ``time_sim`` timers.
-  The parameters do not change between rounds (no update), so the memo is emptied before every
-  old round, as the update does in training.
+  robot compiled first), once with the stepper and once with the trainer's ``RolloutStepper``
+  replaced by the plain ``policy.act`` path; the trainer's own ``time_inference`` and
+  ``time_sim`` timers.
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import statistics
 import sys
@@ -33,11 +33,10 @@ import torch
 
 
 class OldPath:
-    """The rollout stepper's interface over ``policy.act`` with the per-batch memo (HEAD)."""
+    """The rollout stepper's interface over the plain ``policy.act``."""
 
     def __init__(self, policy):
         self.policy = policy
-        policy.clear_cache()
 
     def act(self, obs, robot_ids=None, deterministic=False, dropout_seeds=None):
         return self.policy.act(obs, robot_ids, deterministic, dropout_seeds=dropout_seeds)
@@ -56,12 +55,15 @@ def _config(method: str):
 def bench_policy(args) -> dict:
     from modumorph.policies import random_robots
     from modumorph.policies.actor_critic import ActorCritic
+    from modumorph.policies.rollout import RolloutStepper
 
     torch.set_num_threads(1)  # as the trainer's rollout
     g = torch.Generator().manual_seed(args.seed)
     robots = random_robots(100, generator=g)
     torch.manual_seed(args.seed)
     policy = ActorCritic(_config(args.method).policy)
+    per_sample = ActorCritic(dataclasses.replace(policy.cfg, per_robot_cache=False))
+    per_sample.load_state_dict(policy.state_dict())
     ids = torch.randint(0, robots.num_robots, (args.envs,), generator=g)
     steps = []
     for _ in range(args.steps):
@@ -81,8 +83,8 @@ def bench_policy(args) -> dict:
 
     paths = {
         "old": lambda: OldPath(policy),
-        "new": policy.rollout_stepper,
-        "plain": lambda: _Plain(policy),
+        "new": lambda: RolloutStepper(policy),
+        "plain": lambda: OldPath(per_sample),
     }
     times: dict[str, list[float]] = {k: [] for k in paths}
     outputs = {}
@@ -113,12 +115,8 @@ def bench_policy(args) -> dict:
     }
 
 
-class _Plain(OldPath):
-    def act(self, obs, robot_ids=None, deterministic=False, dropout_seeds=None):
-        return self.policy.act(obs, robot_ids, deterministic, False, dropout_seeds)
-
-
 def bench_trainer(args) -> dict:
+    import modumorph.training.trainer as trainer_module
     from modumorph.robots.suites import resolve_suite
     from modumorph.training.trainer import Trainer
 
@@ -126,22 +124,28 @@ def bench_trainer(args) -> dict:
     trainer = Trainer(cfg, resolve_suite(cfg.robots), None, progress=False)
     try:
         trainer.envs.preload()
-        policy = trainer.policy
-        fast = policy.rollout_stepper
+        fast = trainer_module.RolloutStepper
         obs, robot_ids = trainer._reset_envs()
-        obs, robot_ids, *_ = trainer._collect(obs, robot_ids)  # warm-up
+        warm = trainer._collect(obs, robot_ids)  # warm-up
+        obs, robot_ids = warm.obs, warm.robot_ids
         samples: dict[str, dict[str, list[float]]] = {}
         for _ in range(args.rounds):
             for name in ("old", "new"):
-                policy.rollout_stepper = fast if name == "new" else (lambda: OldPath(policy))
+                trainer_module.RolloutStepper = fast if name == "new" else OldPath
                 t0 = time.perf_counter()
-                obs, robot_ids, _, t_sim, t_inf = trainer._collect(obs, robot_ids)
+                got = trainer._collect(obs, robot_ids)
+                obs, robot_ids, t_sim, t_inf = (
+                    got.obs,
+                    got.robot_ids,
+                    got.time_sim,
+                    got.time_inference,
+                )
                 wall = time.perf_counter() - t0
                 row = samples.setdefault(name, {"inference": [], "sim": [], "wall": []})
                 row["inference"].append(t_inf)
                 row["sim"].append(t_sim)
                 row["wall"].append(wall)
-        del policy.rollout_stepper
+        trainer_module.RolloutStepper = fast
     finally:
         trainer.envs.close()
     steps = cfg.ppo.rollout_steps

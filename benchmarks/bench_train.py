@@ -115,7 +115,6 @@ def time_update(policy, batch, ppo_cfg, epochs: int, bf16: bool, seed: int) -> d
     gen = torch.Generator().manual_seed(seed)
     t0 = time.perf_counter()
     stats = ppo_update(pol, opt, batch, cfg, gen, bf16)
-    pol.clear_cache()
     dt = time.perf_counter() - t0
     return {"seconds": dt, "minibatches": stats.minibatches,
             "s_per_minibatch": dt / max(stats.minibatches, 1),

@@ -24,7 +24,7 @@ def test_log_prob_entropy_and_value(robots, obs_of, perturb):
     want_ent = (dist.entropy() * real).sum((1, 2))
     assert torch.allclose(log_prob, want_lp, atol=1e-5)
     assert torch.allclose(entropy, want_ent, atol=1e-5)
-    tokens = policy.critic(inp.proprio, inp.limb_mask, inp.groups, inp.height_map)[..., 0]
+    tokens = policy.critic(inp)[..., 0]
     limbs = obs["limb_mask"].bool()
     want_v = torch.stack([tokens[i][limbs[i]].mean() for i in range(4)])
     assert torch.allclose(value, want_v, atol=1e-6)

@@ -16,13 +16,14 @@ from modumorph.policies import (
     to_exported_program,
     to_torchscript,
 )
+from tests.policies import per_sample
 
 ATOL = 1e-5
 
 
 def _mean(policy, obs):
     with torch.no_grad():
-        return policy.act(obs, deterministic=True, cache=False)[0]
+        return per_sample(policy).act(obs, deterministic=True)[0]
 
 
 @pytest.mark.parametrize("method", METHODS)

@@ -7,6 +7,7 @@ import torch
 
 from modumorph.errors import ModumorphError
 from modumorph.policies import make_policy
+from tests.policies import per_sample
 
 
 def _policy(**flags):
@@ -36,7 +37,7 @@ def test_outputs_depend_on_the_robot_index(flags, robots, obs_of):
     ids = torch.tensor([2, 5, 2])
     with torch.no_grad():
         mean = policy.act(obs, ids, deterministic=True)[0]
-        plain = policy.act(obs, ids, deterministic=True, cache=False)[0]
+        plain = per_sample(policy).act(obs, ids, deterministic=True)[0]
     assert torch.allclose(mean, plain, atol=1e-5)
     assert torch.allclose(mean[0], mean[2], atol=1e-6)
     assert not torch.allclose(mean[0], mean[1], atol=1e-4)

@@ -10,6 +10,8 @@ import torch
 from modumorph.errors import ModumorphError
 from modumorph.policies import make_policy
 from modumorph.policies.grouping import TokenLayout
+from modumorph.policies.rollout import RolloutStepper
+from tests.policies import per_sample
 
 ATOL = 1e-5
 NODE_WISE = {"node_wise_embed": True, "node_wise_decoder": True, "num_robots": 8}
@@ -28,10 +30,11 @@ def _same(got, want, atol: float = ATOL) -> None:
 
 def _both(stepper, policy, obs, ids, seed: int):
     """The stepper's and the plain path's act on the same random draws."""
+    twin = per_sample(policy)
     torch.manual_seed(seed)
     got = stepper.act(obs, ids)
     torch.manual_seed(seed)
-    want = policy.act(obs, ids, cache=False)
+    want = twin.act(obs, ids)
     return got, want
 
 
@@ -59,7 +62,7 @@ def _count_computes(policy) -> list[int]:
 @pytest.mark.parametrize("task", ["ft", "obstacles"])
 def test_equals_plain_path_across_episode_ends(method, flags, task, robots, obs_of, perturb):
     policy = _policy(method, task, perturb, **flags)
-    stepper = policy.rollout_stepper()
+    stepper = RolloutStepper(policy)
     g = torch.Generator().manual_seed(7)
     ids = torch.tensor([0, 3, 3, 5, 1, 7])
     changed_steps = 0
@@ -68,13 +71,13 @@ def test_equals_plain_path_across_episode_ends(method, flags, task, robots, obs_
             obs = obs_of(ids, seed=t, height_map=task == "obstacles")
             _same(*_both(stepper, policy, obs, ids, seed=t))
             torch.manual_seed(t)
-            cached = policy.act(obs, ids)  # the per-batch memo path agrees too
+            cached = policy.act(obs, ids)  # the per-batch grouped forward agrees too
             torch.manual_seed(t)
             _same(stepper.act(obs, ids), cached)
             torch.manual_seed(t)  # same dropout masks (metamorph) for both values
             value = stepper.value(obs, ids)
             torch.manual_seed(t)
-            _same([value], [policy.value(obs, ids, cache=False)])
+            _same([value], [per_sample(policy).value(obs, ids)])
             # Episode ends: some slots get another robot (seen before or not).
             ends = torch.rand(len(ids), generator=g) < 0.25
             changed_steps += int(ends.any())
@@ -84,7 +87,7 @@ def test_equals_plain_path_across_episode_ends(method, flags, task, robots, obs_
 
 def test_recomputes_only_new_robots(robots, obs_of, perturb):
     policy = _policy("modumorph", perturb=perturb)
-    stepper = policy.rollout_stepper()
+    stepper = RolloutStepper(policy)
     calls = _count_computes(policy)
     with torch.no_grad():
         stepper.act(obs_of([0, 1, 2, 3]), torch.tensor([0, 1, 2, 3]))
@@ -97,23 +100,23 @@ def test_recomputes_only_new_robots(robots, obs_of, perturb):
         ids = torch.tensor([1, 6, 2, 0])
         got = stepper.act(obs_of(ids, seed=3), ids, deterministic=True)
         assert calls == [4, 1]  # robots met earlier in the rollout are copied, not computed
-        want = policy.act(obs_of(ids, seed=3), ids, deterministic=True, cache=False)
+        want = per_sample(policy).act(obs_of(ids, seed=3), ids, deterministic=True)
     _same(got, want)
 
 
 def test_a_reused_id_with_another_body_is_recomputed(robots, obs_of, perturb):
     policy = _policy("modumorph", perturb=perturb)
-    stepper = policy.rollout_stepper()
+    stepper = RolloutStepper(policy)
     with torch.no_grad():
         stepper.act(obs_of([3, 4]), torch.tensor([3, 4]))
         other = obs_of([5, 4])  # robot 5's body under id 3, in the same slot
         got = stepper.act(other, torch.tensor([3, 4]), deterministic=True)
-        want = policy.act(other, None, deterministic=True, cache=False)
+        want = per_sample(policy).act(other, None, deterministic=True)
         _same(got, want)
         # And id 3 in another slot later must not bring back the first body's results.
         moved = obs_of([4, 5])
         got = stepper.act(moved, torch.tensor([4, 3]), deterministic=True)
-        want = policy.act(moved, None, deterministic=True, cache=False)
+        want = per_sample(policy).act(moved, None, deterministic=True)
     _same(got, want)
 
 
@@ -121,7 +124,7 @@ def test_observation_buffers_changed_in_place_are_seen(robots, obs_of, perturb):
     """The trainer's observations may be views of env buffers that the next step overwrites:
     the stored key must be a copy, not the caller's tensor."""
     policy = _policy("fa", perturb=perturb)
-    stepper = policy.rollout_stepper()
+    stepper = RolloutStepper(policy)
     obs = obs_of([1, 2])
     with torch.no_grad():
         stepper.act(obs, None)
@@ -129,31 +132,31 @@ def test_observation_buffers_changed_in_place_are_seen(robots, obs_of, perturb):
             obs[key].copy_(value)  # slot 0 now holds robot 6, no ids to tell
         _same(
             stepper.act(obs, None, deterministic=True),
-            policy.act(obs, None, deterministic=True, cache=False),
+            per_sample(policy).act(obs, None, deterministic=True),
         )
         obs["context"].mul_(1.5)  # same limb masks, other bodies
         _same(
             stepper.act(obs, None, deterministic=True),
-            policy.act(obs, None, deterministic=True, cache=False),
+            per_sample(policy).act(obs, None, deterministic=True),
         )
 
 
 def test_node_wise_tells_robots_apart_by_id_alone(robots, obs_of, perturb):
     """Node-wise parameters read no context: two ids with the same body still differ."""
     policy = _policy("metamorph-star", perturb=perturb, **NODE_WISE)
-    stepper = policy.rollout_stepper()
+    stepper = RolloutStepper(policy)
     obs = obs_of([2, 2])
     with torch.no_grad():
         first = stepper.act(obs, torch.tensor([2, 2]), deterministic=True)
         got = stepper.act(obs, torch.tensor([2, 5]), deterministic=True)
-        want = policy.act(obs, torch.tensor([2, 5]), deterministic=True, cache=False)
+        want = per_sample(policy).act(obs, torch.tensor([2, 5]), deterministic=True)
     _same(got, want)
     assert not torch.allclose(got[0][1], first[0][1], atol=1e-4)
 
 
 def test_parameter_changes_and_batch_size_changes_refresh_everything(robots, obs_of, perturb):
     policy = _policy("modumorph", perturb=perturb)
-    stepper = policy.rollout_stepper()
+    stepper = RolloutStepper(policy)
     ids = torch.tensor([1, 2, 4])
     obs = obs_of(ids)
     with torch.no_grad():
@@ -161,7 +164,7 @@ def test_parameter_changes_and_batch_size_changes_refresh_everything(robots, obs
         for p in policy.parameters():  # in place, as an optimizer step
             p.mul_(1.1)
         after = stepper.act(obs, ids, deterministic=True)
-        _same(after, policy.act(obs, ids, deterministic=True, cache=False))
+        _same(after, per_sample(policy).act(obs, ids, deterministic=True))
         assert not torch.allclose(after[0], before[0], atol=1e-4)
         fresh = make_policy("modumorph", size="small")
         policy.load_state_dict(fresh.state_dict())
@@ -169,35 +172,35 @@ def test_parameter_changes_and_batch_size_changes_refresh_everything(robots, obs
         fewer = obs_of(ids[:2])  # e.g. a subset of the envs
         _same(
             stepper.act(fewer, ids[:2], deterministic=True),
-            policy.act(fewer, ids[:2], deterministic=True, cache=False),
+            per_sample(policy).act(fewer, ids[:2], deterministic=True),
         )
         # Switching between ids and no ids is a new key, not a stale one.
         _same(
             stepper.act(obs, None, deterministic=True),
-            policy.act(obs, None, deterministic=True, cache=False),
+            per_sample(policy).act(obs, None, deterministic=True),
         )
 
 
 def test_autocast_change_refreshes(robots, obs_of, perturb):
     policy = _policy("hn", perturb=perturb)
-    stepper = policy.rollout_stepper()
+    stepper = RolloutStepper(policy)
     ids = torch.tensor([0, 5])
     obs = obs_of(ids)
     with torch.no_grad():
         stepper.act(obs, ids, deterministic=True)
         with torch.autocast("cpu", dtype=torch.bfloat16):
             got = stepper.act(obs, ids, deterministic=True)
-            want = policy.act(obs, ids, deterministic=True, cache=False)
+            want = per_sample(policy).act(obs, ids, deterministic=True)
         _same(got, want, atol=1e-3)
         _same(
             stepper.act(obs, ids, deterministic=True),
-            policy.act(obs, ids, deterministic=True, cache=False),
+            per_sample(policy).act(obs, ids, deterministic=True),
         )
 
 
 def test_checks_inputs_and_gradient_mode(robots, obs_of):
     policy = _policy("modumorph")
-    stepper = policy.rollout_stepper()
+    stepper = RolloutStepper(policy)
     ids = torch.tensor([0, 1])
     with pytest.raises(ModumorphError, match="gradients off"):
         stepper.act(obs_of(ids), ids)
@@ -214,12 +217,12 @@ def test_checks_inputs_and_gradient_mode(robots, obs_of):
         missing = {k: v for k, v in obs_of(ids).items() if k != "context"}
         with pytest.raises(ModumorphError, match="context"):
             stepper.act(missing, ids)
-    plain = _policy("metamorph-star").rollout_stepper()  # nothing per robot, masks still
+    plain = RolloutStepper(_policy("metamorph-star"))  # nothing per robot, masks still
     with torch.no_grad():
         plain.act(obs_of(ids), ids)
         with pytest.raises(ModumorphError, match="real limb"):
             plain.act(bad, ids)
-    node_wise = _policy("metamorph-star", **NODE_WISE).rollout_stepper()
+    node_wise = RolloutStepper(_policy("metamorph-star", **NODE_WISE))
     with torch.no_grad(), pytest.raises(ModumorphError, match="robot_ids"):
         node_wise.act(obs_of(ids), None)
 
@@ -227,7 +230,7 @@ def test_checks_inputs_and_gradient_mode(robots, obs_of):
 def test_no_host_round_trip_in_the_step(robots, obs_of, perturb, monkeypatch):
     """Nothing in the step converts to numpy, which would fail on a CUDA learner."""
     policy = _policy("modumorph", "obstacles", perturb)
-    stepper = policy.rollout_stepper()
+    stepper = RolloutStepper(policy)
 
     def forbidden(*args, **kwargs):
         raise AssertionError("Tensor.numpy() in the rollout step")
@@ -242,13 +245,13 @@ def test_no_host_round_trip_in_the_step(robots, obs_of, perturb, monkeypatch):
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")
 def test_on_cuda_equals_plain_path(robots, obs_of, perturb):
     policy = _policy("modumorph", "obstacles", perturb).cuda()
-    stepper = policy.rollout_stepper()
+    stepper = RolloutStepper(policy)
     with torch.inference_mode():
         for t, ids in enumerate(([0, 1, 2], [0, 4, 2], [3, 4, 2])):
             ids = torch.tensor(ids, device="cuda")
             obs = {k: v.cuda() for k, v in obs_of(ids.cpu(), seed=t, height_map=True).items()}
             got = stepper.act(obs, ids, deterministic=True)
-            want = policy.act(obs, ids, deterministic=True, cache=False)
+            want = per_sample(policy).act(obs, ids, deterministic=True)
             assert all(x.device.type == "cuda" for x in got)
             _same(got, want, atol=1e-4)
 

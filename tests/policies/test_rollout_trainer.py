@@ -7,23 +7,28 @@ from pathlib import Path
 import pytest
 import torch
 
+import modumorph.training.trainer as trainer_module
 from modumorph.robots.generate import generate_suite
 from modumorph.robots.suites import open_suite
 from modumorph.training.config import resolve_train_config
 from modumorph.training.trainer import Trainer
+from tests.policies import per_sample
 
 
 class _PlainStepper:
-    """The stepper's interface over ``cache=False`` (the reference per-sample computation)."""
+    """The stepper's interface over a per-sample copy of the policy (the reference
+    computation): same weights, and the policy's train/eval mode at every call."""
 
     def __init__(self, policy):
-        self.policy = policy
+        self.policy, self.twin = policy, per_sample(policy)
 
     def act(self, obs, robot_ids=None, deterministic=False, dropout_seeds=None):
-        return self.policy.act(obs, robot_ids, deterministic, False, dropout_seeds)
+        self.twin.train(self.policy.training)
+        return self.twin.act(obs, robot_ids, deterministic, dropout_seeds)
 
     def value(self, obs, robot_ids=None, dropout_seeds=None):
-        return self.policy.value(obs, robot_ids, False, dropout_seeds)
+        self.twin.train(self.policy.training)
+        return self.twin.value(obs, robot_ids, dropout_seeds)
 
 
 @pytest.fixture(scope="module")
@@ -33,23 +38,23 @@ def suite(tmp_path_factory) -> Path:
     return root
 
 
-def _collect(suite: Path, method: str, plain: bool) -> dict:
+def _collect(suite: Path, method: str, plain: bool, monkeypatch) -> dict:
     layer = {"robots": str(suite), "method": method, "eval_robots": None, "deterministic": True,
              "ppo": {"num_envs": 4, "rollout_steps": 96}}  # fmt: skip
     trainer = Trainer(resolve_train_config("smoke", layer), open_suite(suite), None, False)
     try:
         if plain:
-            policy = trainer.policy
-            trainer.policy.rollout_stepper = lambda: _PlainStepper(policy)
+            monkeypatch.setattr(trainer_module, "RolloutStepper", _PlainStepper)
         obs, robot_ids = trainer._reset_envs()
-        return trainer._collect(obs, robot_ids)[2]
+        return trainer._collect(obs, robot_ids).storage.batch()
     finally:
         trainer.envs.close()
 
 
 @pytest.mark.parametrize("method", ["modumorph", "metamorph"])
-def test_collect_equals_the_plain_path(suite, method):
-    fast, plain = _collect(suite, method, False), _collect(suite, method, True)
+def test_collect_equals_the_plain_path(suite, method, monkeypatch):
+    fast = _collect(suite, method, False, monkeypatch)
+    plain = _collect(suite, method, True, monkeypatch)
     ids = fast["robot_ids"].view(96, 4)
     assert (ids != ids[:1]).any()  # some env slot changed robot at an episode end
     assert torch.equal(fast["robot_ids"], plain["robot_ids"])

@@ -12,7 +12,7 @@ What is timed:
   holding 32 distinct robots, with the per-robot cache warm (the steady state of a rollout:
   the same robots step after step), ``rollout-cold`` (cache emptied before every call, so only
   per-batch deduplication helps), ``rollout-nocache`` (plain per-sample computation, as the
-  reference does) and ``rollout-slots`` (the trainer's fast path, ``policy.rollout_stepper()``,
+  reference does) and ``rollout-slots`` (the trainer's fast path, ``RolloutStepper(policy)``,
   which keeps each env slot's per-robot work between steps; ``benchmarks/bench_inference.py``
   times it against the memo path with robots changing at episode ends).
 * ``export-bN`` vs ``actor-nocache-bN``: the exported one-robot module against the uncached actor
@@ -30,12 +30,27 @@ import json
 import statistics
 import time
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import torch
 
 from modumorph.policies import METHODS, export_policy, make_policy, random_robots
 from modumorph.policies.actor_critic import ActorCritic
+from modumorph.policies.rollout import RolloutStepper
+
+_PER_SAMPLE: dict[int, ActorCritic] = {}
+
+
+def per_sample(policy: ActorCritic) -> ActorCritic:
+    """A copy of ``policy`` that computes every sample's per-robot part on its own (the
+    published code's way, ``per_robot_cache=False``), made once per policy."""
+    twin = _PER_SAMPLE.get(id(policy))
+    if twin is None:
+        twin = _PER_SAMPLE[id(policy)] = ActorCritic(replace(policy.cfg, per_robot_cache=False))
+        twin.load_state_dict(policy.state_dict())
+        twin.train(policy.training)
+    return twin
+
 
 BASELINE = "metamorph-star"
 
@@ -143,15 +158,14 @@ def run(
                 pol.act(obs, env_ids)
 
         def cold(pol=pol):
-            pol.clear_cache()
             with torch.no_grad():
                 pol.act(obs, env_ids)
 
         def plain(pol=pol):
             with torch.no_grad():
-                pol.act(obs, env_ids, cache=False)
+                per_sample(pol).act(obs, env_ids)
 
-        stepper = pol.rollout_stepper()
+        stepper = RolloutStepper(pol)
 
         def slots(stepper=stepper):
             with torch.no_grad():
@@ -181,7 +195,7 @@ def run(
 
             def actor(pol=pol, one=one):
                 with torch.no_grad():
-                    pol.action_mean(pol.prepare(one, None, cache=False))
+                    per_sample(pol).action_mean(per_sample(pol).prepare(one, None))
 
             jobs += [(name, f"export-b{n}", exported), (name, f"actor-nocache-b{n}", actor)]
     log(f"export: {len(jobs)} jobs x {rollout_repeats}")

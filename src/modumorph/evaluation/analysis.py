@@ -154,7 +154,6 @@ def run_rollout(
     hi = env.model.actuator_ctrlrange[b.ctrl_ids, 1]
     policy = run.policy
     policy.eval()
-    policy.clear_cache()
     gen = torch.Generator().manual_seed(seed)
     std = torch.exp(policy.log_std.detach().float())
     ids = torch.zeros(1, dtype=torch.long)
@@ -199,7 +198,6 @@ def run_rollout(
     finally:
         torch.set_num_threads(threads)
         env.close()
-        policy.clear_cache()
     return Rollout(
         robot=morph.name,
         method=run.method,

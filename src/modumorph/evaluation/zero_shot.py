@@ -27,6 +27,8 @@ from modumorph.envs.factory import suite_env_factory
 from modumorph.envs.unimal_env import EnvConfig
 from modumorph.envs.vector import MultiRobotVectorEnv
 from modumorph.errors import ConfigError, ModumorphError
+from modumorph.policies.actor_critic import ActorCritic
+from modumorph.policies.rollout import RolloutStepper
 from modumorph.robots.suites import Suite
 from modumorph.training.normalize import ObsNormalizer
 
@@ -254,11 +256,9 @@ def rollout_robots(
         max_cached_envs=2 * per_worker, auto_update_sampler=False,
     )  # fmt: skip
     policy.eval()
-    _clear_cache(policy)  # robot ids of this suite are not those seen in training
-    # The rollout fast path (per-env-slot per-robot work) where the policy has it; the policy
-    # does not change during an evaluation, so one stepper serves every robot.
-    stepper = getattr(policy, "rollout_stepper", None)
-    prepare = stepper().prepare if stepper is not None else policy.prepare
+    # The rollout fast path (per-env-slot per-robot work) for a real policy; the policy does
+    # not change during an evaluation, so one stepper serves every robot.
+    prepare = RolloutStepper(policy).prepare if isinstance(policy, ActorCritic) else policy.prepare
     threads = torch.get_num_threads()
     # Batches are at most envs_per_robot x tokens rows: one thread is fastest (several threads
     # on small matrices mostly wait for each other) and leaves the cores to the simulators.
@@ -277,7 +277,6 @@ def rollout_robots(
     finally:
         torch.set_num_threads(threads)
         envs.close()
-        _clear_cache(policy)
     return out
 
 
@@ -331,12 +330,6 @@ def _act(policy, prepare, obs_norm, obs, robot_ids, deterministic: bool, gen) ->
         action = mean if deterministic else mean + torch.exp(policy.log_std.float()) * noise
         mask = tobs["action_mask"] != 0
         return torch.where(mask, action, torch.zeros_like(action)).numpy()
-
-
-def _clear_cache(policy) -> None:
-    clear = getattr(policy, "clear_cache", None)
-    if clear is not None:
-        clear()
 
 
 # -- suites -------------------------------------------------------------------------------------

@@ -9,7 +9,7 @@ Typical use::
     log_prob, entropy, value = policy.evaluate_actions(obs, action, robot_ids)
 """
 
-from .actor_critic import ActorCritic, PolicyInput
+from .actor_critic import ActorCritic
 from .config import HEIGHT_MAP_DIM, HeightMapConfig, PolicyConfig
 from .controller import TokenController
 from .export import (
@@ -22,6 +22,7 @@ from .export import (
     to_torchscript,
 )
 from .grouping import RobotGroups, grouped_linear
+from .inputs import PolicyInput
 from .mlp import MLPController
 from .presets import (
     METHODS,

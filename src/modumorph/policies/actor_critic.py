@@ -14,8 +14,6 @@ mean of the critic's per-limb outputs over real limbs (facts 2.4).
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
-from typing import TYPE_CHECKING
 
 import torch
 from torch import Tensor, nn
@@ -24,30 +22,12 @@ from modumorph.errors import ModumorphError
 
 from .config import PolicyConfig
 from .controller import TokenController
-from .grouping import RobotGroups, Tokens
+from .grouping import RobotGroups
+from .inputs import PolicyInput
 from .mlp import MLPController
-from .modulation import Modulation
-
-if TYPE_CHECKING:
-    from .rollout import RolloutStepper
 
 Obs = dict[str, Tensor]
 _LOG_SQRT_2PI = 0.5 * math.log(2 * math.pi)
-
-
-@dataclass
-class PolicyInput:
-    """An observation batch checked, converted and grouped by robot once for both networks."""
-
-    proprio: Tensor  # (B, S, 52) float
-    limb_mask: Tensor  # (B, S) bool, True = real
-    action_mask: Tensor  # (B, S, 2) bool, True = real slot
-    height_map: Tensor | None
-    groups: RobotGroups | None
-    dropout_seeds: Tensor | None = None  # (B,) per-sample dropout masks (seeded_dropout)
-    # Per-network (actor, critic) modulation already indexed like ``groups`` (RolloutStepper).
-    modulation: tuple[Modulation, Modulation] | None = None
-    tokens: Tokens | None = None  # compute the real tokens alone (RolloutStepper)
 
 
 class ActorCritic(nn.Module):
@@ -119,13 +99,10 @@ class ActorCritic(nn.Module):
         b = proprio.shape[0]
         return torch.as_tensor(robot_ids, device=proprio.device).long().reshape(b)
 
-    def prepare(
-        self, obs: Obs, robot_ids: Tensor | None = None, cache: bool | None = None
-    ) -> PolicyInput:
-        """Check shapes, convert masks to bool and group the batch by robot.
-
-        ``cache`` overrides ``cfg.per_robot_cache`` (False gives the plain per-sample path).
-        """
+    def prepare(self, obs: Obs, robot_ids: Tensor | None = None) -> PolicyInput:
+        """Check shapes, convert masks to bool and group the batch by robot (deduplicated
+        unless ``cfg.per_robot_cache`` is off: then every sample is its own robot, the
+        per-sample computation of the published code)."""
         cfg = self.cfg
         proprio, limb_mask, action_mask, height_map, context = self.check(obs)
         if not bool(limb_mask.any(1).all()):
@@ -133,37 +110,23 @@ class ActorCritic(nn.Module):
         groups = None
         if cfg.architecture == "transformer" and cfg.per_robot:
             robot_ids = self.robot_ids_of(robot_ids, proprio)
-            use_cache = cfg.per_robot_cache if cache is None else cache
             if robot_ids is None and context is None:
                 raise ModumorphError(f"{cfg.method}: node-wise parameters need robot_ids")
-            groups = RobotGroups.build(limb_mask, context, robot_ids, use_cache)
+            groups = RobotGroups.build(limb_mask, context, robot_ids, cfg.per_robot_cache)
         return PolicyInput(proprio, limb_mask, action_mask, height_map, groups)
 
-    def _extra(self, inp: PolicyInput, network: int) -> dict:
-        if self.cfg.architecture != "transformer":
-            return {}
-        extra = {}
-        if inp.dropout_seeds is not None:
-            extra["dropout_seeds"] = inp.dropout_seeds
-        if inp.modulation is not None:
-            extra["modulation"] = inp.modulation[network]
-        if inp.tokens is not None:
-            extra["tokens"] = inp.tokens
-        return extra
+    def _modulation(self, inp: PolicyInput, network: int):
+        """Network ``network``'s (0 actor, 1 critic) stored modulation, if the input has one."""
+        return None if inp.modulation is None else inp.modulation[network]
 
     # -- network outputs ------------------------------------------------------------------------
     def action_mean(self, inp: PolicyInput, record: list[Tensor] | None = None) -> Tensor:
         """Actor means (B, S, 2), fp32."""
-        return self.actor(
-            inp.proprio, inp.limb_mask, inp.groups, inp.height_map, record, **self._extra(inp, 0)
-        ).float()
+        return self.actor(inp, self._modulation(inp, 0), record).float()
 
     def value_of(self, inp: PolicyInput) -> Tensor:
         """Mean over real limbs of the critic's per-limb values, (B,)."""
-        extra = self._extra(inp, 1)
-        v = self.critic(inp.proprio, inp.limb_mask, inp.groups, inp.height_map, **extra)[
-            ..., 0
-        ].float()
+        v = self.critic(inp, self._modulation(inp, 1))[..., 0].float()
         m = inp.limb_mask.float()
         return (v * m).sum(1) / m.sum(1)
 
@@ -185,22 +148,35 @@ class ActorCritic(nn.Module):
         obs: Obs,
         robot_ids: Tensor | None = None,
         deterministic: bool = False,
-        cache: bool | None = None,
         dropout_seeds: Tensor | None = None,
+        generator: torch.Generator | None = None,
     ) -> tuple[Tensor, Tensor, Tensor]:
         """Sample (or take the mean of) the policy: action (B, S, 2) with masked slots zeroed,
         its log-probability (B,) and the value (B,). ``dropout_seeds`` (B,): see
-        :mod:`.seeded_dropout` (train mode with embedding dropout only)."""
-        inp = self.prepare(obs, robot_ids, cache)
+        :mod:`.seeded_dropout` (train mode with embedding dropout only). ``generator``: see
+        :meth:`act_on`."""
+        inp = self.prepare(obs, robot_ids)
         inp.dropout_seeds = dropout_seeds
-        return self.act_on(inp, deterministic)
+        return self.act_on(inp, deterministic, generator)
 
     def act_on(
-        self, inp: PolicyInput, deterministic: bool = False
+        self,
+        inp: PolicyInput,
+        deterministic: bool = False,
+        generator: torch.Generator | None = None,
     ) -> tuple[Tensor, Tensor, Tensor]:
-        """:meth:`act` on a prepared input (shared by :class:`RolloutStepper`)."""
+        """:meth:`act` on a prepared input (shared by ``RolloutStepper``).
+
+        Without ``generator`` the noise comes from torch's global stream, and only when
+        sampling (training). With one, the noise is drawn from it in both modes, so that a
+        seeded evaluation consumes its stream the same way whether it samples or not.
+        """
         mean = self.action_mean(inp)
-        if deterministic:
+        if generator is not None:
+            noise = torch.randn(mean.shape, generator=generator, device=generator.device)
+            noise = noise.to(mean.device)
+            action = mean if deterministic else mean + torch.exp(self.log_std.float()) * noise
+        elif deterministic:
             action = mean
         else:
             action = mean + torch.exp(self.log_std.float()) * torch.randn_like(mean)
@@ -212,20 +188,18 @@ class ActorCritic(nn.Module):
         obs: Obs,
         robot_ids: Tensor | None = None,
         deterministic: bool = False,
-        cache: bool | None = None,
     ) -> tuple[Tensor, Tensor, Tensor]:
-        return self.act(obs, robot_ids, deterministic, cache)
+        return self.act(obs, robot_ids, deterministic)
 
     def evaluate_actions(
         self,
         obs: Obs,
         actions: Tensor,
         robot_ids: Tensor | None = None,
-        cache: bool | None = None,
         dropout_seeds: Tensor | None = None,
     ) -> tuple[Tensor, Tensor, Tensor]:
         """log-probability (B,), entropy (B,) and value (B,) of stored ``actions`` (B, S, 2)."""
-        inp = self.prepare(obs, robot_ids, cache)
+        inp = self.prepare(obs, robot_ids)
         inp.dropout_seeds = dropout_seeds
         mean = self.action_mean(inp)
         return (
@@ -238,25 +212,9 @@ class ActorCritic(nn.Module):
         self,
         obs: Obs,
         robot_ids: Tensor | None = None,
-        cache: bool | None = None,
         dropout_seeds: Tensor | None = None,
     ) -> Tensor:
         """The critic alone (e.g. to bootstrap a truncated episode), (B,)."""
-        inp = self.prepare(obs, robot_ids, cache)
+        inp = self.prepare(obs, robot_ids)
         inp.dropout_seeds = dropout_seeds
         return self.value_of(inp)
-
-    def clear_cache(self) -> None:
-        """Drop stored per-robot results (they are also dropped on any parameter change)."""
-        for net in (self.actor, self.critic):
-            memo = getattr(net, "memo", None)
-            if memo is not None:
-                memo.clear()
-                net._params = None
-
-    def rollout_stepper(self) -> RolloutStepper:
-        """A fresh :class:`~modumorph.policies.rollout.RolloutStepper` over this policy (one
-        per rollout)."""
-        from .rollout import RolloutStepper
-
-        return RolloutStepper(self)

@@ -20,7 +20,8 @@ from modumorph.errors import ModumorphError
 
 from .config import PolicyConfig
 from .grouping import RobotGroups, Tokens, gather_robots, grouped_linear, token_linear
-from .modulation import ContextEncoder, HyperNetwork, Modulation, NodeWiseParams, RobotMemo
+from .inputs import PolicyInput
+from .modulation import ContextEncoder, HyperNetwork, Modulation, NodeWiseParams
 from .seeded_dropout import seeded_keep_mask
 from .transformer import Encoder, init_output_layer, make_mlp
 
@@ -58,8 +59,6 @@ class TokenController(nn.Module):
         )
         self.hypernet = HyperNetwork(cfg, self.decoder_dims) if cfg.hypernet else None
         self.node_wise = NodeWiseParams(cfg, self.decoder_dims) if cfg.node_wise else None
-        self.memo = RobotMemo()
-        self._params: tuple[nn.Parameter, ...] | None = None
 
     # -- per-robot part -------------------------------------------------------------------------
     def compute_modulation(self, groups: RobotGroups) -> Modulation:
@@ -89,59 +88,25 @@ class TokenController(nn.Module):
             mod.decoder = decoder if decoder is not None else mod.decoder
         return mod
 
-    def _signature(self, device: torch.device) -> object:
-        """Changes whenever any parameter is updated in place (optimizer step, load_state_dict)
-        or moved; ``_version`` is PyTorch's in-place counter."""
-        if self._params is None:
-            self._params = tuple(self.parameters())
-        # Two flat tuples (not one of pairs): this runs at every rollout step.
-        params = (
-            tuple([p.data_ptr() for p in self._params]),
-            tuple([p._version for p in self._params]),
-        )
-        dt = (
-            torch.get_autocast_dtype(device.type)
-            if torch.is_autocast_enabled(device.type)
-            else None
-        )
-        return params, dt
-
-    def modulation(self, groups: RobotGroups) -> tuple[Modulation, RobotGroups]:
-        """Per-robot modulation and the grouping that indexes it: from the cross-call memo when
-        that is safe (no grad, ids known, cache on), else computed for the batch's robots."""
-        if (
-            self.cfg.per_robot_cache
-            and not groups.identity
-            and groups.robot_ids is not None
-            and not torch.is_grad_enabled()
-        ):
-            sig = self._signature(groups.limb_mask.device)
-            return self.memo.fetch(sig, groups, self.compute_modulation)
-        return self.compute_modulation(groups), groups
-
     # -- forward --------------------------------------------------------------------------------
     def forward(
         self,
-        proprio: Tensor,
-        limb_mask: Tensor,
-        groups: RobotGroups | None = None,
-        height_map: Tensor | None = None,
-        record: list[Tensor] | None = None,
-        dropout_seeds: Tensor | None = None,
+        inp: PolicyInput,
         modulation: Modulation | None = None,
-        tokens: Tokens | None = None,
+        record: list[Tensor] | None = None,
     ) -> Tensor:
-        """``proprio`` (B, S, 52), ``limb_mask`` (B, S) bool -> (B, S, out_dim).
+        """``inp`` (proprio (B, S, 52), masks, groups, ...) -> (B, S, out_dim).
 
-        ``dropout_seeds`` (B,) makes the embedding-dropout mask a function of the sample
-        (see :mod:`.seeded_dropout`); without it dropout draws fresh masks as usual.
-        ``modulation``, when given, is this network's per-robot part already indexed like
-        ``groups`` (a rollout's per-env-slot store, see ``RolloutStepper``): it is used as is.
-        ``tokens`` (the real tokens of ``limb_mask``) computes the real tokens alone; the
+        ``modulation`` is this network's per-robot part already indexed like ``inp.groups``
+        (a rollout's per-env-slot store, see ``RolloutStepper``); without it the part is
+        computed here for the robots of ``inp.groups``. ``inp.dropout_seeds`` (B,) makes the
+        embedding-dropout mask a function of the sample (see :mod:`.seeded_dropout`).
+        ``inp.tokens`` (the real tokens of the limb mask) computes the real tokens alone; the
         padded ones come out 0, and the per-token parameters of ``modulation`` are then given
-        per real token, (R, ...).
+        per real token, (R, ...). ``record`` collects the attention weights of every layer.
         """
         cfg = self.cfg
+        proprio, limb_mask, groups, tokens = inp.proprio, inp.limb_mask, inp.groups, inp.tokens
         mod = modulation
         if cfg.per_robot:
             if groups is None:
@@ -149,7 +114,7 @@ class TokenController(nn.Module):
                     f"{cfg.method}: this controller needs robot groups (context and/or robot_ids)"
                 )
             if mod is None:
-                mod, groups = self.modulation(groups)
+                mod = self.compute_modulation(groups)
         if tokens is not None:
             proprio = tokens.pack(proprio)
         if self.embed is not None:
@@ -161,18 +126,18 @@ class TokenController(nn.Module):
             x = x * math.sqrt(cfg.d_model)
         if self.pos is not None:
             x = x + (self.pos if tokens is None else self.pos.index_select(0, tokens.slot))
-        x = self._embed_dropout(x, limb_mask, dropout_seeds, tokens)
+        x = self._embed_dropout(x, limb_mask, inp.dropout_seeds, tokens)
         attention = None
         if mod is not None and mod.attention is not None:
             attention = [gather_robots(a, groups) for a in mod.attention]
         x = self.encoder(x, limb_mask, attention, record, tokens)
         if self.height_map is not None:
-            if height_map is None:
+            if inp.height_map is None:
                 raise ModumorphError(
                     f"{cfg.method}: obs['height_map'] (B, "
                     f"{cfg.height_map.input_dim}) is required for this task"
                 )
-            hm = self.height_map(height_map).to(x.dtype)
+            hm = self.height_map(inp.height_map).to(x.dtype)
             if tokens is None:
                 hm = hm.unsqueeze(1).expand(-1, x.shape[1], -1)
             else:

@@ -207,7 +207,7 @@ def export_policy(policy: ActorCritic, obs: Obs, robot_id: int | None = None) ->
     """
     one = _single(obs)
     ids = None if robot_id is None else torch.tensor([robot_id])
-    inp = policy.prepare(one, ids, cache=True)
+    inp = policy.prepare(one, ids)
     limb_mask, action_mask = inp.limb_mask[0], inp.action_mask[0]
     actor = policy.actor
     if isinstance(actor, MLPController):

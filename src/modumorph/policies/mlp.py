@@ -20,6 +20,7 @@ from torch import Tensor, nn
 from modumorph.errors import ModumorphError
 
 from .config import PolicyConfig
+from .inputs import PolicyInput
 from .transformer import init_output_layer, make_mlp
 
 
@@ -42,13 +43,11 @@ class MLPController(nn.Module):
         init_output_layer(self.head, cfg.decoder_init)
 
     def forward(
-        self,
-        proprio: Tensor,
-        limb_mask: Tensor,
-        groups: object = None,
-        height_map: Tensor | None = None,
-        record: list[Tensor] | None = None,
+        self, inp: PolicyInput, modulation: object = None, record: list[Tensor] | None = None
     ) -> Tensor:
+        """The controller interface of :class:`TokenController` (an MLP has no per-robot part
+        and no attention: ``modulation`` and ``record`` are ignored)."""
+        proprio, limb_mask, height_map = inp.proprio, inp.limb_mask, inp.height_map
         b, s, _ = proprio.shape
         x = (proprio * limb_mask.unsqueeze(-1).to(proprio.dtype)).reshape(b, -1)
         if self.height_map is not None:

@@ -1,5 +1,5 @@
 """Context modulation: the FA context encoder, the hypernetwork (HN), node-wise parameters, and
-the cross-call store of per-robot results.
+the rollout's store of per-robot results.
 
 Everything here depends on the robot alone (its context rows and limb mask, or its index), never
 on the time-varying proprioception, which is what makes per-robot caching exact (paper Sec. 3.3).
@@ -8,14 +8,12 @@ on the time-varying proprioception, which is what makes per-robot caching exact 
 from __future__ import annotations
 
 import math
-from collections.abc import Callable
 from dataclasses import dataclass
 
 import torch
 from torch import Tensor, nn
 
 from .config import PolicyConfig
-from .grouping import RobotGroups
 
 
 class ContextEncoder(nn.Module):
@@ -170,117 +168,6 @@ class Modulation:
         emb = None if self.embed is None else (next(it), next(it))
         dec = None if self.decoder is None else [(next(it), next(it)) for _ in self.decoder]
         return Modulation(att, emb, dec)
-
-
-class RobotMemo:
-    """Per-robot modulation kept across calls (rollouts), keyed by robot id.
-
-    Valid only while the parameters are unchanged: the caller passes a signature (parameter
-    storage and in-place version counters, autocast state) and any change empties the store. A
-    robot id whose stored context or limb mask differs from the one given is recomputed, so a
-    stale or reused id can never give wrong outputs. Used only when gradients are off. At paper
-    size one robot's entry is ~0.35 MB per network; the store is emptied past ``max_robots``.
-    """
-
-    def __init__(self, max_robots: int = 1024):
-        self.max_robots = max_robots
-        self.clear()
-
-    def clear(self) -> None:
-        self.signature: object = None
-        self.slots: dict[int, int] = {}
-        self.context: Tensor | None = None
-        self.mask: Tensor | None = None
-        self.value: Modulation | None = None
-
-    def fetch(
-        self, signature: object, groups: RobotGroups, compute: Callable[[RobotGroups], Modulation]
-    ) -> tuple[Modulation, RobotGroups]:
-        """The whole store and ``groups`` re-pointed at it (samples -> stored slots), so that a
-        batch gathers its per-robot tensors once, straight from the store."""
-        if signature != self.signature or len(self.slots) > self.max_robots:
-            self.clear()
-            self.signature = signature
-        assert groups.robot_ids is not None
-        dev = groups.limb_mask.device
-        ids = groups.robot_ids.tolist()
-        slots = [self.slots.get(i, -1) for i in ids]
-        fresh = [j for j, sl in enumerate(slots) if sl < 0]
-        known = [j for j, sl in enumerate(slots) if sl >= 0]
-        if known:
-            kj = torch.tensor(known, device=dev)
-            ks = torch.tensor([slots[j] for j in known], device=dev)
-            same = (self.mask[ks] == groups.limb_mask[kj]).all(1)
-            if self.context is not None and groups.context is not None:
-                same &= (self.context[ks] == groups.context[kj]).flatten(1).all(1)
-            fresh += [known[j] for j in torch.nonzero(~same).flatten().tolist()]
-        if fresh:
-            self._store(sorted(fresh), ids, groups, compute)
-            slots = [self.slots[i] for i in ids]
-        assert self.value is not None and self.mask is not None
-        slot_of_robot = torch.tensor(slots, device=dev)
-        stored = RobotGroups(
-            slot_of_robot[groups.inverse],
-            self.context,
-            self.mask,
-            None,
-            identity=False,
-            present=len(ids),
-        )
-        return self.value, stored
-
-    def _store(
-        self,
-        rows: list[int],
-        ids: list[int],
-        groups: RobotGroups,
-        compute: Callable[[RobotGroups], Modulation],
-    ) -> None:
-        dev = groups.limb_mask.device
-        r = torch.tensor(rows, device=dev)
-        sub = RobotGroups(
-            torch.arange(len(rows), device=dev),
-            None if groups.context is None else groups.context[r],
-            groups.limb_mask[r],
-            groups.robot_ids[r],
-            identity=True,
-        )
-        new = compute(sub)
-        replace = [
-            (j, self.slots[ids[rows[j]]]) for j in range(len(rows)) if ids[rows[j]] in self.slots
-        ]
-        append = [j for j in range(len(rows)) if ids[rows[j]] not in self.slots]
-        if self.value is None:
-            self.value, self.context, self.mask = new, sub.context, sub.limb_mask
-            self.slots = {ids[rows[j]]: j for j in range(len(rows))}
-            return
-        if replace:
-            src = torch.tensor([j for j, _ in replace], device=dev)
-            dst = torch.tensor([s for _, s in replace], device=dev)
-            # Out of place: stored tensors may be inference-mode tensors.
-            self.value = self.value.rebuild(
-                [
-                    old.index_copy(0, dst, t[src])
-                    for old, t in zip(self.value.flat(), new.flat(), strict=True)
-                ]
-            )
-            self.mask = self.mask.index_copy(0, dst, sub.limb_mask[src])
-            if self.context is not None:
-                self.context = self.context.index_copy(0, dst, sub.context[src])
-        if append:
-            a = torch.tensor(append, device=dev)
-            n0 = self.mask.shape[0]
-            self.value = self.value.rebuild(
-                [
-                    torch.cat([old, t[a]])
-                    for old, t in zip(self.value.flat(), new.flat(), strict=True)
-                ]
-            )
-            self.mask = torch.cat([self.mask, sub.limb_mask[a]])
-            if self.context is not None:
-                self.context = torch.cat([self.context, sub.context[a]])
-            for k, j in enumerate(append):
-                self.slots[ids[rows[j]]] = n0 + k
 
 
 class RobotEntries:

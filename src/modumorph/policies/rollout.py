@@ -1,7 +1,8 @@
 """The rollout fast path: the policy's per-robot work kept per env slot between steps.
 
 Split from :mod:`.actor_critic` because it is an optimisation of :meth:`ActorCritic.act` /
-:meth:`ActorCritic.value` for rollouts, not part of the model.
+:meth:`ActorCritic.value` for rollouts, not part of the model: the caller creates one
+``RolloutStepper(policy)`` per rollout. It uses only the policy's public methods.
 """
 
 from __future__ import annotations
@@ -11,8 +12,9 @@ from torch import Tensor
 
 from modumorph.errors import ModumorphError
 
-from .actor_critic import ActorCritic, Obs, PolicyInput
+from .actor_critic import ActorCritic, Obs
 from .grouping import RobotGroups, TokenLayout, Tokens
+from .inputs import PolicyInput
 from .modulation import Modulation, RobotEntries
 
 
@@ -30,8 +32,8 @@ class RolloutStepper:
 
     Never stale: a slot is refilled when its robot id, context, limb mask or action mask
     differs from the stored one, and every slot when any parameter or the autocast state
-    changes (the memo's signature) or the batch size changes. Outputs equal the plain
-    per-sample path (``cache=False``) to float tolerance, with the same random draws.
+    changes (see :meth:`_signature_of`) or the batch size changes. Outputs equal the plain
+    forward (:meth:`ActorCritic.act`) to float tolerance, with the same random draws.
     Gradients must be off (rollouts only).
     """
 
@@ -41,6 +43,8 @@ class RolloutStepper:
         self.transformer = cfg.architecture == "transformer"
         self.per_robot = self.transformer and cfg.per_robot
         self._signature: object = None
+        # The per-robot networks' parameters, whose changes invalidate every stored piece.
+        self._params = (*policy.actor.parameters(), *policy.critic.parameters())
         self._key: tuple[Tensor | None, Tensor, Tensor, Tensor | None] | None = None
         self._layout = TokenLayout(cfg.num_tokens)  # packed rows of the per-token tensors
         self._layout_shape: tuple[int, int] = (0, 0)
@@ -67,7 +71,7 @@ class RolloutStepper:
         dev = limb_mask.device
         signature = None
         if self.per_robot:
-            signature = (policy.actor._signature(dev), policy.critic._signature(dev))
+            signature = self._signature_of(dev)
         key = (ids, limb_mask, action_mask, context)
         if self._key is None or signature != self._signature or not self._same_kind(key):
             self._refresh(None, signature, key)
@@ -87,17 +91,33 @@ class RolloutStepper:
             tokens=self._tokens,
         )
 
+    def _signature_of(self, device: torch.device) -> object:
+        """Changes whenever any parameter is updated in place (optimizer step,
+        load_state_dict) or moved, or the autocast state changes; ``_version`` is PyTorch's
+        in-place counter. Two flat tuples (not one of pairs): this runs at every step."""
+        params = (
+            tuple([p.data_ptr() for p in self._params]),
+            tuple([p._version for p in self._params]),
+        )
+        dt = (
+            torch.get_autocast_dtype(device.type)
+            if torch.is_autocast_enabled(device.type)
+            else None
+        )
+        return params, dt
+
     def act(
         self,
         obs: Obs,
         robot_ids: Tensor | None = None,
         deterministic: bool = False,
         dropout_seeds: Tensor | None = None,
+        generator: torch.Generator | None = None,
     ) -> tuple[Tensor, Tensor, Tensor]:
         """Same as :meth:`ActorCritic.act` (same random draws)."""
         inp = self.prepare(obs, robot_ids)
         inp.dropout_seeds = dropout_seeds
-        return self.policy.act_on(inp, deterministic)
+        return self.policy.act_on(inp, deterministic, generator)
 
     def value(
         self, obs: Obs, robot_ids: Tensor | None = None, dropout_seeds: Tensor | None = None

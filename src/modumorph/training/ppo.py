@@ -1,4 +1,4 @@
-"""The PPO update with KL early stopping (reference facts 1.3; paper Appendix B).
+"""The PPO update with KL early stopping (paper Appendix B; the published code's update order).
 
 Read top to bottom: for each epoch a fresh permutation, for each minibatch a forward pass, the
 KL check *before* any backward pass (a minibatch over the threshold is not applied and the rest
@@ -19,6 +19,7 @@ import torch
 
 from modumorph.errors import ModumorphError
 from modumorph.training.config import PPOConfig
+from modumorph.training.storage import minibatches
 
 RATIO_BINS = np.linspace(0.0, 2.0, 41)  # histogram bins of the probability ratio per epoch
 
@@ -86,8 +87,6 @@ def ppo_update(
     ranks before clipping, so every rank takes the same step. Each rank's minibatch is
     ``cfg.minibatch_size`` of its own samples; the global minibatch is ranks times that.
     """
-    n = batch["actions"].shape[0]
-    mb = cfg.minibatch_size
     stats = UpdateStats()
     params = [p for p in policy.parameters() if p.requires_grad]
     sums = {"policy_loss": 0.0, "value_loss": 0.0, "entropy": 0.0, "kl": 0.0, "clip": 0.0}
@@ -97,17 +96,13 @@ def ppo_update(
     )
     policy.train()
     for epoch in range(cfg.epochs):
-        perm = torch.randperm(n, generator=generator).to(device)
         hist = np.zeros(len(RATIO_BINS) - 1, dtype=np.int64)
-        for k in range(n // mb):  # drop_last, as the reference
-            idx = perm[k * mb : (k + 1) * mb]
-            obs = {key: value[idx] for key, value in batch["obs"].items()}
-            seeds = batch["dropout_seeds"][idx] if "dropout_seeds" in batch else None
+        for k, mb in minibatches(batch, cfg.minibatch_size, generator):
             with autocast:
                 log_prob, entropy, value = policy.evaluate_actions(
-                    obs, batch["actions"][idx], batch["robot_ids"][idx], dropout_seeds=seeds
+                    mb["obs"], mb["actions"], mb["robot_ids"], dropout_seeds=mb.get("dropout_seeds")
                 )
-            log_ratio = log_prob.float() - batch["log_probs"][idx]
+            log_ratio = log_prob.float() - mb["log_probs"]
             kl = approx_kl(log_ratio.detach(), cfg.kl_estimator)
             if dist is not None:  # identity for a single process
                 kl = dist.mean(kl, "the KL early-stopping decision")
@@ -116,15 +111,15 @@ def ppo_update(
                 stats.approx_kl = float(kl)
                 break
             ratio = torch.exp(log_ratio)
-            adv = batch["advantages"][idx]
+            adv = mb["advantages"]
             surrogate = torch.min(
                 ratio * adv, torch.clamp(ratio, 1 - cfg.clip_eps, 1 + cfg.clip_eps) * adv
             )
             policy_loss = -surrogate.mean()
             value = value.float()
-            ret = batch["returns"][idx]
+            ret = mb["returns"]
             if cfg.value_clip is not None:
-                old = batch["values"][idx]
+                old = mb["values"]
                 clipped = old + torch.clamp(value - old, -cfg.value_clip, cfg.value_clip)
                 value_loss = 0.5 * torch.max((value - ret) ** 2, (clipped - ret) ** 2).mean()
             else:
@@ -167,7 +162,8 @@ def ppo_update(
 
 
 def learning_rate(cfg: PPOConfig, iteration: float, total_iterations: int) -> float:
-    """Cosine (or linear) decay with a linear warm-up, set once per iteration (facts 1.2)."""
+    """Cosine (or linear) decay with a linear warm-up, set once per iteration (as the published
+    code schedules it: by iteration, not by minibatch)."""
     frac = iteration / max(total_iterations, 1)
     if cfg.lr_schedule == "cos":
         scale = cfg.min_lr + (1 - cfg.min_lr) * 0.5 * (1 + np.cos(np.pi * frac))

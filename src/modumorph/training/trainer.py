@@ -25,7 +25,7 @@ from __future__ import annotations
 
 import os
 import time
-from dataclasses import dataclass, field
+from dataclasses import astuple, dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -38,6 +38,7 @@ from modumorph.envs.unimal_env import EnvConfig
 from modumorph.envs.vector import MultiRobotVectorEnv
 from modumorph.errors import ModumorphError
 from modumorph.policies.actor_critic import ActorCritic
+from modumorph.policies.rollout import RolloutStepper
 from modumorph.robots.morphology import load_morphology
 from modumorph.robots.suites import Suite
 from modumorph.training.checkpoint import (
@@ -48,7 +49,6 @@ from modumorph.training.checkpoint import (
 )
 from modumorph.training.config import TrainConfig
 from modumorph.training.distributed import DistContext, RankLostError, rank_seed
-from modumorph.training.gae import compute_gae
 from modumorph.training.normalize import (
     UNSTABLE_LOOKBACK,
     ObsNormalizer,
@@ -56,10 +56,11 @@ from modumorph.training.normalize import (
     sync_statistics,
 )
 from modumorph.training.placement import check_bf16, check_layout, single_process
-from modumorph.training.ppo import NonFiniteError, learning_rate, ppo_update
+from modumorph.training.ppo import NonFiniteError, UpdateStats, learning_rate, ppo_update
 from modumorph.training.run_dir import CONFIG, RunDir, os_error_text
 from modumorph.training.shards import ShardSampler, robot_cost, shard_robots
 from modumorph.training.stop import StopSignal
+from modumorph.training.storage import Batch, RolloutStorage
 
 STATIC_KEYS = ("context", "limb_mask", "action_mask")
 
@@ -72,6 +73,67 @@ class TrainResult:
     mean_returns: list[float] = field(default_factory=list)
     # robot -> (episodes that ended unstable, episodes), for robots that went unstable
     unstable: dict[str, tuple[int, int]] = field(default_factory=dict)
+
+
+@dataclass
+class Collected:
+    """One rollout: its storage (returns computed) and the observation to go on from."""
+
+    storage: RolloutStorage
+    obs: dict[str, torch.Tensor]
+    robot_ids: torch.Tensor
+    time_sim: float
+    time_inference: float
+
+
+@dataclass
+class IterationResult:
+    """What one iteration logged, where the next one starts, and whether to stop now."""
+
+    row: dict
+    obs: dict[str, torch.Tensor]
+    robot_ids: torch.Tensor
+    stop: bool  # some rank was asked to stop: every rank stops after this iteration
+
+
+@dataclass
+class UpdateSums:
+    """One rank's sums for the logged statistics, summed over the ranks by name (each field
+    is one element of a single all-reduce, in field order)."""
+
+    samples: float
+    return_sum: float
+    return_sq: float
+    error_sum: float  # of returns - values
+    error_sq: float
+    policy_loss: float
+    value_loss: float
+    entropy: float
+    clip_fraction: float
+    grad_norm: float
+    stop: float  # 1 where a stop signal has arrived
+
+    @staticmethod
+    def of(batch: Batch, stats: UpdateStats, stop: bool) -> UpdateSums:
+        values, returns = batch["values"].double(), batch["returns"].double()
+        err = returns - values
+        return UpdateSums(
+            returns.numel(), float(returns.sum()), float((returns**2).sum()),
+            float(err.sum()), float((err**2).sum()), stats.policy_loss, stats.value_loss,
+            stats.entropy, stats.clip_fraction, stats.grad_norm, float(stop),
+        )  # fmt: skip
+
+    def merged(self, dist: DistContext, what: str) -> UpdateSums:
+        """The sums over every rank (the same object on a single process)."""
+        total = dist.sum_array(np.array(astuple(self), dtype=np.float64), what)
+        return UpdateSums(*(float(x) for x in total))
+
+    def explained_variance(self) -> float:
+        """1 - Var(returns - values) / Var(returns) over the merged samples (0 if constant)."""
+        n = self.samples
+        var = self.return_sq / n - (self.return_sum / n) ** 2
+        var_err = self.error_sq / n - (self.error_sum / n) ** 2
+        return float(1 - var_err / var) if var > 0 else 0.0
 
 
 def resume_config(cfg: TrainConfig) -> dict:
@@ -311,48 +373,41 @@ class Trainer:
         return self._global_ids[torch.as_tensor(local, dtype=torch.long, device=self.device)]
 
     # -- one iteration --------------------------------------------------------------------------
-    def _collect(self, obs, robot_ids):
+    def _collect(self, obs, robot_ids) -> Collected:
+        """One rollout of ``rollout_steps`` vector env steps from ``obs``, into a storage
+        whose returns are computed (GAE, with truncated episodes bootstrapped)."""
         cfg, ppo, dev = self.cfg, self.ppo, self.device
         T, N = ppo.rollout_steps, ppo.num_envs
-        buf_obs = {k: torch.zeros((T, *v.shape), dtype=v.dtype, device=dev) for k, v in obs.items()}
-        actions = torch.zeros((T, N, cfg.num_tokens, 2), device=dev)
-        log_probs, values = torch.zeros(T, N, device=dev), torch.zeros(T, N, device=dev)
-        rewards = np.zeros((T, N), np.float32)
-        term, trunc = np.zeros((T, N), bool), np.zeros((T, N), bool)
-        final_values = np.zeros((T, N), np.float32)
-        rids = torch.zeros((T, N), dtype=torch.long, device=dev)
-        seeds = torch.zeros((T, N), dtype=torch.long, device=dev)
-        t_sim = t_inf = 0.0
         # Act in the same mode as the update: with dropout, sample the rollout through it
         # (and, by default, replay each sample's mask in the update via its seed).
         dropout = cfg.policy.embed_dropout > 0
+        seeded = dropout and ppo.consistent_dropout
+        storage = RolloutStorage(T, N, cfg.num_tokens, obs, dev, dropout_seeds=seeded)
+        t_sim = t_inf = 0.0
         self.policy.train(dropout)
         # Rollout batches are tiny: one inference thread is faster than several (thread
         # start-up dominates) and leaves the other cores to the env workers.
         update_threads = torch.get_num_threads()
         torch.set_num_threads(1)
         # Keeps each env slot's per-robot work (FA attention, HN weights) between steps.
-        stepper = self.policy.rollout_stepper()
+        stepper = RolloutStepper(self.policy)
         for t in range(T):
             if self._stop.requested:
                 self._stop_requested()  # several ranks: save now, stop at the iteration end
             t0 = time.perf_counter()
             step_seeds = None
-            if dropout and ppo.consistent_dropout:
+            if seeded:
                 step_seeds = torch.randint(0, 2**31 - 1, (N,), generator=self.generator).to(dev)
-                seeds[t] = step_seeds
             with torch.inference_mode():
                 action, log_prob, value = stepper.act(obs, robot_ids, dropout_seeds=step_seeds)
             t1 = time.perf_counter()
             next_obs, reward, terminated, truncated, infos = self.envs.step(action.cpu().numpy())
             t2 = time.perf_counter()
-            for key, value_t in obs.items():
-                buf_obs[key][t] = value_t
-            actions[t], log_probs[t], values[t], rids[t] = action, log_prob, value, robot_ids
-            term[t], trunc[t] = terminated, truncated & ~terminated
-            if trunc[t].any() and ppo.bootstrap_truncated:
-                final_values[t] = self._final_values(infos, trunc[t])
-            rewards[t] = self.reward_scaler(reward.astype(np.float64), terminated | truncated)
+            storage.add(t, obs, action, log_prob, value, robot_ids, step_seeds)
+            scaled = self.reward_scaler(reward.astype(np.float64), terminated | truncated)
+            storage.add_outcome(t, scaled, terminated, truncated)
+            if storage.truncated[t].any() and ppo.bootstrap_truncated:
+                storage.final_values[t] = self._final_values(infos, storage.truncated[t])
             unstable = self._record_episodes(infos)
             if unstable is not None:  # its episode's observations leave the statistics
                 self.obs_norm.forget(np.where(unstable, infos["episode"]["l"], 0))
@@ -365,22 +420,8 @@ class Trainer:
             last_values = stepper.value(obs, robot_ids).cpu().numpy()
         torch.set_num_threads(update_threads)
         self.obs_norm.commit()  # before the statistics are merged across ranks and saved
-        adv, ret = compute_gae(
-            rewards, values.cpu().numpy(), term, trunc, final_values, last_values,
-            ppo.gamma, ppo.gae_lambda, ppo.bootstrap_truncated,
-        )  # fmt: skip
-        batch = {
-            "obs": {k: v.reshape(T * N, *v.shape[2:]) for k, v in buf_obs.items()},
-            "actions": actions.reshape(T * N, cfg.num_tokens, 2),
-            "log_probs": log_probs.reshape(-1),
-            "values": values.reshape(-1),
-            "advantages": torch.from_numpy(adv.reshape(-1)).to(dev),
-            "returns": torch.from_numpy(ret.reshape(-1)).to(dev),
-            "robot_ids": rids.reshape(-1),
-        }
-        if dropout and ppo.consistent_dropout:
-            batch["dropout_seeds"] = seeds.reshape(-1)
-        return obs, robot_ids, batch, t_sim, t_inf
+        storage.compute_returns(last_values, ppo.gamma, ppo.gae_lambda, ppo.bootstrap_truncated)
+        return Collected(storage, obs, robot_ids, t_sim, t_inf)
 
     def _final_values(self, infos: dict, rows: np.ndarray) -> np.ndarray:
         """V(true final observation) of the envs whose episode was truncated this step."""
@@ -459,9 +500,9 @@ class Trainer:
                     boundary = cfg.deterministic and self.iteration % cfg.checkpoint_every == 0
                     if obs is None or boundary:
                         obs, robot_ids = self._reset_envs()
-                    row = self._iteration(obs, robot_ids, total)
+                    result = self._iteration(obs, robot_ids, total)
                     self._latest = self._snapshot()
-                    obs, robot_ids = row.pop("_obs"), row.pop("_robot_ids")
+                    obs, robot_ids, row = result.obs, result.robot_ids, result.row
                     curve.append(row["mean_return"])
                     if bar is not None:
                         bar.update(1)
@@ -470,7 +511,7 @@ class Trainer:
                         )
                     if self.iteration % cfg.checkpoint_every == 0 or self.iteration == total:
                         self.save()
-                    if row.pop("_stop"):  # a rank was asked to stop: all stop here
+                    if result.stop:  # a rank was asked to stop: all stop here
                         raise KeyboardInterrupt
         except KeyboardInterrupt:
             interrupted = True
@@ -589,7 +630,8 @@ class Trainer:
         std = float(np.sqrt(max(sums[2] / sums[0] - mean**2, 0.0)))
         batch["advantages"] = ((adv - mean) / (std + 1e-5)).float()
 
-    def _iteration(self, obs, robot_ids, total: int) -> dict:
+    def _iteration(self, obs, robot_ids, total: int) -> IterationResult:
+        """Collect, returns, update, merge the statistics of every rank, log."""
         cfg, dist = self.cfg, self.dist
         # Schedule by the fraction of the step budget spent (= iteration / total as long as
         # the global batch never changed).
@@ -598,13 +640,13 @@ class Trainer:
         for group in self.optimizer.param_groups:
             group["lr"] = lr
         start = time.perf_counter()
-        obs, robot_ids, batch, t_sim, t_inf = self._collect(obs, robot_ids)
+        rollout = self._collect(obs, robot_ids)
+        batch = rollout.storage.batch()
         t0 = time.perf_counter()
         self._normalise_advantages(batch)
         stats = ppo_update(
             self.policy, self.optimizer, batch, self.ppo, self.generator, cfg.bf16, dist=dist
         )
-        self.policy.clear_cache()
         self._check_finite_parameters()
         t_upd = time.perf_counter() - t0
         sync_statistics(self.obs_norm.rms, dist, "the observation statistics merge")
@@ -615,21 +657,13 @@ class Trainer:
         self.episode_lengths.extend(lengths)
         self.iteration += 1
         self.env_steps += self.global_batch_size
-        values, returns = batch["values"].double(), batch["returns"].double()
-        moments = dist.sum_array(
-            np.array([
-                returns.numel(), float(returns.sum()), float((returns**2).sum()),
-                float((returns - values).sum()), float(((returns - values) ** 2).sum()),
-                stats.policy_loss, stats.value_loss, stats.entropy, stats.clip_fraction,
-                stats.grad_norm, float(self._stop.requested),
-            ]), "the update statistics",
-        )  # fmt: skip
-        n = moments[0]
-        var = moments[2] / n - (moments[1] / n) ** 2
-        var_err = moments[4] / n - (moments[3] / n) ** 2
+        sums = UpdateSums.of(batch, stats, self._stop.requested).merged(
+            dist, "the update statistics"
+        )
         k = dist.world_size
-        stats.policy_loss, stats.value_loss, stats.entropy = (float(x / k) for x in moments[5:8])
-        stats.clip_fraction, stats.grad_norm = float(moments[8] / k), float(moments[9] / k)
+        stats.policy_loss, stats.value_loss = sums.policy_loss / k, sums.value_loss / k
+        stats.entropy, stats.clip_fraction = sums.entropy / k, sums.clip_fraction / k
+        stats.grad_norm = sums.grad_norm / k
         elapsed = time.perf_counter() - start
         row = {
             "iteration": self.iteration,
@@ -639,11 +673,11 @@ class Trainer:
             "episodes": len(recent),
             "unstable_episodes": sum(unstable.values()),
             "lr": lr,
-            "explained_variance": float(1 - var_err / var) if var > 0 else 0.0,
+            "explained_variance": sums.explained_variance(),
             **stats.as_row(),
             "steps_per_s": self.global_batch_size / elapsed,
-            "time_sim": t_sim,
-            "time_inference": t_inf,
+            "time_sim": rollout.time_sim,
+            "time_inference": rollout.time_inference,
             "time_update": t_upd,
         }
         if self.run is not None:
@@ -653,8 +687,7 @@ class Trainer:
         # Keep the episode history bounded (the checkpoint stores the last 1000 returns).
         del self.episode_returns[: max(0, len(self.episode_returns) - 1000)]
         del self.episode_lengths[: max(0, len(self.episode_lengths) - 1000)]
-        row["_obs"], row["_robot_ids"], row["_stop"] = obs, robot_ids, bool(moments[10] > 0)
-        return row
+        return IterationResult(row, rollout.obs, rollout.robot_ids, stop=sums.stop > 0)
 
 
 def _os_error_line(exc: OSError) -> str:
