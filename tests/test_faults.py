@@ -261,7 +261,8 @@ def test_an_unstable_robot_is_reported_and_kept_out_of_the_statistics(
     rows = [json.loads(x) for x in (run / "metrics.jsonl").read_text().splitlines()]
     assert sum(r["unstable"].get("zz-unstable", 0) for r in rows) == bad
     assert sum(r["unstable_episodes"] for r in rows) == bad
-    norm = load_checkpoint(run / "checkpoint.pt")["obs_norm"]
+    model = load_checkpoint(run / "checkpoint.pt")["model"]  # the normaliser is in the policy
+    norm = {key: model[f"obs_norm.{key}"].numpy() for key in ("mean", "var")}
     # the two good robots alone give |mean| ~ 3e2 and var ~ 2e4; with the unstable robot's
     # observations they were ~1e7 and ~1e15
     assert np.abs(norm["mean"]).max() < 1e4 and norm["var"].max() < 1e6

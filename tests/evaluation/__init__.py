@@ -81,13 +81,18 @@ class ScriptedPolicy:
     def prepare(self, obs, robot_ids=None):
         return obs
 
-    def action_mean(self, inp) -> torch.Tensor:
+    def sample_action(self, inp, deterministic=False, generator=None):
+        """ActorCritic.sample_action with a constant mean (noise drawn in both modes)."""
         self.calls += 1
-        return torch.full((inp["proprioceptive"].shape[0], S, 2), self.mean)
+        mean = torch.full((inp["proprioceptive"].shape[0], S, 2), self.mean)
+        noise = torch.randn(mean.shape, generator=generator)
+        action = mean if deterministic else mean + torch.exp(self.log_std) * noise
+        mask = inp["action_mask"] != 0
+        return torch.where(mask, action, torch.zeros_like(action)), mean
 
 
 def identity_normalizer():
-    from modumorph.training.normalize import ObsNormalizer
+    from modumorph.policies.normalize import ObsNormalizer
 
     return ObsNormalizer(S, 52)
 

@@ -198,7 +198,7 @@ def test_the_rollout_fast_path_evaluates_like_the_plain_path(trained):
     class Plain:  # the same policy without the fast path
         log_std = loaded.policy.log_std
         prepare = loaded.policy.prepare
-        action_mean = loaded.policy.action_mean
+        sample_action = loaded.policy.sample_action
         eval = loaded.policy.eval
 
     fast = zero_shot.rollout_robots(loaded.policy, loaded.obs_norm, make_env, names, protocol)
@@ -358,3 +358,23 @@ def test_evaluate_defaults_to_the_test_split_of_the_training_suite(tmp_path, cap
     lone_run = fake_run(tmp_path / "lone", alone, eval_robots="auto")
     _one_line_error(capsys, ["evaluate", str(lone_run)], f"trained on {alone}, which has no "
                     "test split; pass --robots DIR")  # fmt: skip
+
+
+def test_a_checkpoint_with_the_normaliser_beside_the_model_is_evaluated(tmp_path):
+    """Checkpoints of older versions keep the observation statistics in an 'obs_norm' entry
+    beside the model; loading maps them into the policy."""
+    from modumorph.training.checkpoint import load_checkpoint, save_checkpoint
+
+    run = fake_run(tmp_path / "run")
+    state = load_checkpoint(run / "checkpoint.pt")
+    model = state["model"]
+    state["obs_norm"] = {k: model.pop(f"obs_norm.{k}").numpy() for k in ("mean", "var", "count")}
+    state["obs_norm"]["mean"] = np.full_like(state["obs_norm"]["mean"], 0.5)
+    save_checkpoint(state, run / "checkpoint.pt")
+    loaded = load_run_policy(run)
+    np.testing.assert_array_equal(loaded.obs_norm.rms.mean, state["obs_norm"]["mean"])
+    assert loaded.obs_norm is loaded.policy.obs_norm and loaded.obs_norm.frozen
+    del state["obs_norm"]  # neither layout: a one-line error naming the file
+    save_checkpoint(state, run / "checkpoint.pt")
+    with pytest.raises(ModumorphError, match="checkpoint.pt: not a training checkpoint"):
+        load_run_policy(run)

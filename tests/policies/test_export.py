@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import warnings
 
+import numpy as np
 import pytest
 import torch
 
@@ -68,3 +69,23 @@ def test_torch_export_and_torchscript_match(method, task, robots, obs_of, pertur
         scripted = to_torchscript(deployed)
     with torch.no_grad():
         assert torch.allclose(scripted(*args), want, atol=ATOL)
+
+
+@pytest.mark.parametrize("method", ["modumorph", "mlp"])
+def test_export_carries_the_observation_normaliser(method, robots, obs_of, perturb):
+    """The deployed module takes the env's raw proprioception: the policy's normaliser (its
+    statistics at export) is part of it, as it is part of the policy."""
+    from modumorph.policies.inputs import torch_observation
+
+    policy = perturb(make_policy(method, size="small")).eval()
+    obs = {k: v.numpy() for k, v in obs_of([3] * 4).items()}
+    rng = np.random.default_rng(0)
+    raw = (obs["proprioceptive"] * 4.0 + 2.5).astype(np.float32)
+    policy.obs_norm.update(rng.normal(2.0, 3.0, raw.shape), obs["limb_mask"])
+    policy.obs_norm.frozen = True
+    seen = torch_observation({**obs, "proprioceptive": raw}, policy.obs_norm)
+    deployed = export_policy(policy, seen)
+    with torch.no_grad():
+        assert torch.allclose(deployed(torch.from_numpy(raw)), _mean(policy, seen), atol=ATOL)
+        plain = export_policy(policy, seen, normalize=False)
+        assert torch.allclose(plain(seen["proprioceptive"]), _mean(policy, seen), atol=ATOL)

@@ -25,7 +25,12 @@ from modumorph.training import trainer as trainer_mod
 
 
 def _params(module) -> dict[str, torch.Tensor]:
-    return {k: v.detach().cpu().clone() for k, v in module.state_dict().items()}
+    """The weights (the normaliser's statistics, also in the state dict, are dumped apart)."""
+    return {
+        k: v.detach().cpu().clone()
+        for k, v in module.state_dict().items()
+        if not k.startswith("obs_norm.")
+    }
 
 
 def _install(mode: str, out: str, rank: int) -> None:

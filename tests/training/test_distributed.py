@@ -316,13 +316,16 @@ def test_two_ranks_match_one_rank_with_twice_the_batch_on_the_first_update(suite
     cfg = resolve_train_config("smoke", {"method": "modumorph", "ppo": double})
     Trainer._normalise_advantages(type("One", (), {"dist": DistContext()})(), batch)
     policy = ActorCritic(cfg.policy)
-    policy.load_state_dict(parts[0]["before"])
+    missing, _ = policy.load_state_dict(parts[0]["before"], strict=False)
+    assert all(k.startswith("obs_norm.") for k in missing)  # the statistics are not weights
     opt = torch.optim.Adam(policy.parameters(), lr=parts[0]["lr"], eps=cfg.ppo.adam_eps)
     stats = ppo_update(policy, opt, batch, cfg.ppo, torch.Generator().manual_seed(0))
     assert stats.minibatches >= 1
     after = _load(tmp_path / "after0.pt")["after"]
     moved = 0.0
     for key, value in policy.state_dict().items():
+        if key.startswith("obs_norm."):
+            continue
         torch.testing.assert_close(after[key], value, rtol=1e-4, atol=1e-6)
         moved = max(moved, float((value - parts[0]["before"][key]).abs().max()))
     assert moved > 1e-4  # the update did change the parameters

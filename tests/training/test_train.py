@@ -320,3 +320,28 @@ def test_training_evaluates_on_its_own_suites_test_split(tmp_path, monkeypatch, 
     assert f"no test split for the training suite {alone}" in out
     assert f"no zero-shot evaluation: the training suite {alone} has no test split" in out
     assert len(calls) == 1  # nothing evaluated
+
+
+def test_a_checkpoint_with_the_normaliser_beside_the_model_resumes(tiny_suite):
+    """Checkpoints of older versions hold the observation statistics in an 'obs_norm' entry
+    beside the model; resuming maps them into the policy."""
+    cfg = _cfg(tiny_suite)
+    first = Trainer(cfg, open_suite(tiny_suite), None, False)
+    try:
+        rng = np.random.default_rng(0)
+        first.obs_norm.update(rng.normal(1.0, 2.0, (2, 12, 52)), np.ones((2, 12), np.int8))
+        state = first.state_dict()
+    finally:
+        first.envs.close()
+    model = state["model"]
+    state["obs_norm"] = {k: model.pop(f"obs_norm.{k}").numpy() for k in ("mean", "var", "count")}
+    second = Trainer(cfg, open_suite(tiny_suite), None, False)
+    try:
+        second.load_state_dict(state)
+        for key in ("mean", "var", "count"):
+            np.testing.assert_array_equal(
+                getattr(second.obs_norm.rms, key), getattr(first.obs_norm.rms, key)
+            )
+        assert second.policy.obs_norm is second.obs_norm
+    finally:
+        second.envs.close()

@@ -155,7 +155,6 @@ def run_rollout(
     policy = run.policy
     policy.eval()
     gen = torch.Generator().manual_seed(seed)
-    std = torch.exp(policy.log_std.detach().float())
     ids = torch.zeros(1, dtype=torch.long)
     controls = np.zeros((steps, morph.dof), dtype=np.float64)
     rewards = np.zeros(steps, dtype=np.float64)
@@ -176,11 +175,7 @@ def run_rollout(
             record: list | None = [] if t == 0 else None
             with torch.no_grad():
                 inp = policy.prepare(tobs, ids)
-                mean = policy.action_mean(inp, record=record)
-                action = (
-                    mean if deterministic else mean + std * torch.randn(mean.shape, generator=gen)
-                )
-                action = torch.where(inp.action_mask, action, torch.zeros_like(action))
+                action, _ = policy.sample_action(inp, deterministic, gen, record=record)
             if record:
                 attention = np.stack([a[0, :, :n, :n].float().numpy() for a in record])
             act = action[0].numpy()
@@ -232,14 +227,10 @@ def _render(env) -> np.ndarray:
 
 
 def _torch_obs(run: LoadedRun, obs: dict[str, np.ndarray]) -> dict:
-    import torch
+    """One env observation as a batch of one, normalised by the run's policy."""
+    from modumorph.policies.inputs import torch_observation
 
-    proprio = run.obs_norm.normalize(obs["proprioceptive"][None], obs["limb_mask"][None])
-    out = {"proprioceptive": torch.from_numpy(proprio)}
-    for key in ("context", "limb_mask", "action_mask", "height_map"):
-        if key in obs:
-            out[key] = torch.from_numpy(np.ascontiguousarray(obs[key])[None])
-    return out
+    return torch_observation({k: v[None] for k, v in obs.items()}, run.policy.obs_norm)
 
 
 # -- attention ----------------------------------------------------------------------------------

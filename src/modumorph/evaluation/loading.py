@@ -1,4 +1,4 @@
-"""A trained run as an evaluator needs it: the policy with its weights, frozen normalisers.
+"""A trained run as an evaluator needs it: the policy with its weights and frozen normaliser.
 
 Everything that can be wrong with a run directory (no config, no checkpoint, a corrupt or
 foreign checkpoint, weights that do not fit the saved config, weights or statistics that are
@@ -10,28 +10,30 @@ from __future__ import annotations
 from dataclasses import dataclass
 from pathlib import Path
 
-import numpy as np
-
 from modumorph.errors import ModumorphError
 from modumorph.policies.actor_critic import ActorCritic
+from modumorph.policies.normalize import ObsNormalizer, with_normalizer
 from modumorph.training.config import TrainConfig
-from modumorph.training.normalize import ObsNormalizer
 from modumorph.training.run_dir import CHECKPOINT, CONFIG, RunDir
 
 
 @dataclass
 class LoadedRun:
-    """A run ready to evaluate; ``policy`` is in eval mode, ``obs_norm`` frozen."""
+    """A run ready to evaluate; ``policy`` is in eval mode, its ``obs_norm`` frozen."""
 
     path: Path
     config: TrainConfig
     policy: ActorCritic
-    obs_norm: ObsNormalizer
     task: str
     method: str
     robots: tuple[str, ...]  # the training suite's robot names, sorted
     iteration: int
     env_steps: int
+
+    @property
+    def obs_norm(self) -> ObsNormalizer:
+        """The policy's observation normaliser."""
+        return self.policy.obs_norm
 
     @property
     def seed(self) -> int:
@@ -52,41 +54,41 @@ def load_run_policy(run_dir: str | Path) -> LoadedRun:
     from modumorph.training.checkpoint import first_non_finite, load_checkpoint
 
     state = load_checkpoint(ckpt_path)
-    for key in ("model", "obs_norm"):
-        if key not in state:
-            raise ModumorphError(f"{ckpt_path}: not a training checkpoint (no '{key}' entry)")
-        # A diverged run's weights act NaN, which an env would not catch on every path:
-        # refuse them rather than print returns that look real.
-        bad = first_non_finite(state[key]) if isinstance(state[key], dict) else None
-        if bad is not None:
-            raise ModumorphError(
-                f"{ckpt_path}: {key} entry {bad} holds NaN or infinite values (the training "
-                "diverged); evaluate an earlier checkpoint or retrain with other settings"
-            )
+    if not isinstance(state.get("model"), dict):
+        raise ModumorphError(f"{ckpt_path}: not a training checkpoint (no 'model' entry)")
+    # Checkpoints of older versions keep the normaliser's statistics beside the model.
+    model = with_normalizer(state["model"], state.get("obs_norm"), str(ckpt_path))
+    if "obs_norm.mean" not in model:
+        raise ModumorphError(f"{ckpt_path}: not a training checkpoint (no 'obs_norm' entry)")
+    # A diverged run's weights act NaN, which an env would not catch on every path:
+    # refuse them rather than print returns that look real.
+    bad = first_non_finite(model)
+    if bad is not None:
+        raise ModumorphError(
+            f"{ckpt_path}: model entry {bad} holds NaN or infinite values (the training "
+            "diverged); evaluate an earlier checkpoint or retrain with other settings"
+        )
     for key, expected in (("method", cfg.method), ("task", cfg.task)):
         if key in state and state[key] != expected:
             raise ModumorphError(
                 f"{ckpt_path}: checkpoint is for {key} '{state[key]}' but {run.path / CONFIG} "
                 f"says '{expected}'"
             )
-    policy = ActorCritic(cfg.policy)
-    _load_weights(policy, state["model"], ckpt_path, run.path / CONFIG)
-    policy.eval()
     obs_norm = ObsNormalizer(cfg.num_tokens, cfg.policy.obs_dim, clip=cfg.ppo.obs_clip)
-    norm = state["obs_norm"]
-    shape = np.shape(norm.get("mean")) if isinstance(norm, dict) else None
-    if shape != obs_norm.rms.mean.shape:
+    shape = tuple(model["obs_norm.mean"].shape)
+    if shape != tuple(obs_norm.mean.shape):
         raise ModumorphError(
             f"{ckpt_path}: observation statistics of shape {shape} do not match the config's "
-            f"{obs_norm.rms.mean.shape} (num_tokens x obs_dim)"
+            f"{tuple(obs_norm.mean.shape)} (num_tokens x obs_dim)"
         )
-    obs_norm.load_state_dict(norm)
+    policy = ActorCritic(cfg.policy, obs_norm)
+    _load_weights(policy, model, ckpt_path, run.path / CONFIG)
+    policy.eval()
     obs_norm.frozen = True
     return LoadedRun(
         path=run.path,
         config=cfg,
         policy=policy,
-        obs_norm=obs_norm,
         task=cfg.task,
         method=cfg.method,
         robots=tuple(state.get("robots", ())),

@@ -28,9 +28,10 @@ from modumorph.envs.unimal_env import EnvConfig
 from modumorph.envs.vector import MultiRobotVectorEnv
 from modumorph.errors import ConfigError, ModumorphError
 from modumorph.policies.actor_critic import ActorCritic
+from modumorph.policies.inputs import torch_observation
+from modumorph.policies.normalize import ObsNormalizer
 from modumorph.policies.rollout import RolloutStepper
 from modumorph.robots.suites import Suite
-from modumorph.training.normalize import ObsNormalizer
 
 PROTOCOL_EPISODES = {"paper": 64, "published": 32}
 """Default episodes per robot: the paper's 64 rollouts, the published script's 32 envs."""
@@ -171,7 +172,9 @@ class Actor(Protocol):
 
     def prepare(self, obs: dict[str, torch.Tensor], robot_ids: torch.Tensor | None = None): ...
 
-    def action_mean(self, inp) -> torch.Tensor: ...
+    def sample_action(
+        self, inp, deterministic: bool = False, generator: torch.Generator | None = None
+    ) -> tuple[torch.Tensor, torch.Tensor]: ...
 
     def eval(self): ...
 
@@ -317,19 +320,11 @@ def _run_block(
 
 
 def _act(policy, prepare, obs_norm, obs, robot_ids, deterministic: bool, gen) -> np.ndarray:
-    proprio = obs_norm.normalize(obs["proprioceptive"], obs["limb_mask"])
-    tobs = {"proprioceptive": torch.from_numpy(proprio)}
-    for key in OBS_KEYS:
-        if key in obs:
-            tobs[key] = torch.from_numpy(np.ascontiguousarray(obs[key]))
+    tobs = torch_observation(obs, obs_norm)
     with torch.inference_mode():
         inp = prepare(tobs, torch.as_tensor(robot_ids))
-        mean = policy.action_mean(inp).float()
-        # Drawn even when deterministic, so both modes consume the generator identically.
-        noise = torch.randn(mean.shape, generator=gen)
-        action = mean if deterministic else mean + torch.exp(policy.log_std.float()) * noise
-        mask = tobs["action_mask"] != 0
-        return torch.where(mask, action, torch.zeros_like(action)).numpy()
+        # The noise is drawn from ``gen`` in both modes (see ActorCritic.sample_action).
+        return policy.sample_action(inp, deterministic, gen)[0].numpy()
 
 
 # -- suites -------------------------------------------------------------------------------------

@@ -8,7 +8,8 @@ by every sample of a robot and reused across rollout steps; without it robots ar
 their context rows.
 
 Log-probabilities and entropies are summed over the real action slots only; the value is the
-mean of the critic's per-limb outputs over real limbs (facts 2.4).
+mean of the critic's per-limb outputs over real limbs (the published code's value head: one
+value per limb token, averaged).
 """
 
 from __future__ import annotations
@@ -25,6 +26,7 @@ from .controller import TokenController
 from .grouping import RobotGroups
 from .inputs import PolicyInput
 from .mlp import MLPController
+from .normalize import ObsNormalizer
 
 Obs = dict[str, Tensor]
 _LOG_SQRT_2PI = 0.5 * math.log(2 * math.pi)
@@ -33,7 +35,9 @@ _LOG_SQRT_2PI = 0.5 * math.log(2 * math.pi)
 class ActorCritic(nn.Module):
     """``act``/``forward`` for rollouts, ``evaluate_actions`` for the PPO update."""
 
-    def __init__(self, cfg: PolicyConfig):
+    def __init__(self, cfg: PolicyConfig, obs_norm: ObsNormalizer | None = None):
+        """``obs_norm``: the observation normaliser (default: fresh statistics, clip 10); its
+        statistics are buffers of this module's state dict (``obs_norm.*``)."""
         super().__init__()
         self.cfg = cfg
         net = TokenController if cfg.architecture == "transformer" else MLPController
@@ -41,6 +45,9 @@ class ActorCritic(nn.Module):
         self.critic = net(cfg, 1)
         log_std = torch.full((cfg.num_tokens, cfg.slots_per_token), math.log(cfg.action_std))
         self.log_std = nn.Parameter(log_std, requires_grad=cfg.learn_std)
+        if obs_norm is None:
+            obs_norm = ObsNormalizer(cfg.num_tokens, cfg.obs_dim)
+        self.obs_norm = obs_norm
 
     # -- inputs ---------------------------------------------------------------------------------
     def check(self, obs: Obs) -> tuple[Tensor, Tensor, Tensor, Tensor | None, Tensor | None]:
@@ -165,13 +172,26 @@ class ActorCritic(nn.Module):
         deterministic: bool = False,
         generator: torch.Generator | None = None,
     ) -> tuple[Tensor, Tensor, Tensor]:
-        """:meth:`act` on a prepared input (shared by ``RolloutStepper``).
+        """:meth:`act` on a prepared input (shared by ``RolloutStepper``)."""
+        action, mean = self.sample_action(inp, deterministic, generator)
+        return action, self.log_prob(mean, action, inp.action_mask), self.value_of(inp)
+
+    def sample_action(
+        self,
+        inp: PolicyInput,
+        deterministic: bool = False,
+        generator: torch.Generator | None = None,
+        record: list[Tensor] | None = None,
+    ) -> tuple[Tensor, Tensor]:
+        """The actor alone: an action (B, S, 2), masked slots zeroed, and the mean it was
+        drawn around (the evaluator's and analysis' act, which need no value).
 
         Without ``generator`` the noise comes from torch's global stream, and only when
         sampling (training). With one, the noise is drawn from it in both modes, so that a
         seeded evaluation consumes its stream the same way whether it samples or not.
+        ``record`` collects the attention weights (see :meth:`action_mean`).
         """
-        mean = self.action_mean(inp)
+        mean = self.action_mean(inp, record)
         if generator is not None:
             noise = torch.randn(mean.shape, generator=generator, device=generator.device)
             noise = noise.to(mean.device)
@@ -180,8 +200,7 @@ class ActorCritic(nn.Module):
             action = mean
         else:
             action = mean + torch.exp(self.log_std.float()) * torch.randn_like(mean)
-        action = torch.where(inp.action_mask, action, torch.zeros_like(action))
-        return action, self.log_prob(mean, action, inp.action_mask), self.value_of(inp)
+        return torch.where(inp.action_mask, action, torch.zeros_like(action)), mean
 
     def forward(
         self,

@@ -1,7 +1,7 @@
 """The per-limb transformer controller (MetaMorph base) with optional FA / HN / node-wise parts.
 
 One instance is one network of the actor-critic (the actor with 2 outputs per token, the critic
-with 1). Data flow per token (facts 2.3): embedding (shared Linear, HN-generated or node-wise)
+with 1). Data flow per token, as in the published MetaMorph code: embedding (shared Linear, HN-generated or node-wise)
 x sqrt(d) -> [+ learnt PE] -> [dropout] -> pre-LN encoder (standard or fixed attention) ->
 [concat tiled height-map features] -> decoder (shared MLP, HN-generated or node-wise).
 

@@ -7,7 +7,9 @@ are dropped too: the module runs the transformer over the robot's real limbs onl
 exact because padded tokens are never attended to.
 
 The result maps ``proprioceptive`` (B, S, 52) [+ ``height_map`` (B, 1410)] to the action mean
-(B, S, 2), zero on padded tokens and masked slots. :func:`to_exported_program` turns it into a
+(B, S, 2), zero on padded tokens and masked slots. The proprioception it takes is the env's,
+raw: the policy's observation normaliser (its statistics as they are at export) is part of the
+module, as it is part of the policy, so a deployed controller needs nothing else. :func:`to_exported_program` turns it into a
 ``torch.export`` program (saved/loaded with ``torch.export.save/load``; running it needs torch
 only) and :func:`to_torchscript` into TorchScript (deprecated by PyTorch but still available).
 ONNX is not offered: it needs the ``onnx``/``onnxscript`` packages, which are not dependencies.
@@ -19,6 +21,7 @@ import copy
 import math
 from pathlib import Path
 
+import numpy as np
 import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
@@ -28,6 +31,7 @@ from modumorph.errors import ModumorphError
 from .actor_critic import ActorCritic, Obs
 from .controller import TokenController
 from .mlp import MLPController
+from .normalize import ObsNormalizer
 from .transformer import EncoderLayer
 
 
@@ -105,6 +109,24 @@ class FrozenLinear(nn.Module):
         return F.linear(x, self.weight, self.bias)
 
 
+class FrozenNormalizer(nn.Module):
+    """The policy's observation normalisation with fixed statistics: the arithmetic of
+    :meth:`~modumorph.policies.normalize.ObsNormalizer.normalize` (float64, clip, float32,
+    padded tokens 0), so a deployed module sees exactly the inputs the policy saw."""
+
+    def __init__(self, obs_norm: ObsNormalizer, limb_mask: Tensor):
+        super().__init__()
+        stats = obs_norm.statistics()
+        self.register_buffer("mean", torch.from_numpy(stats["mean"]))
+        self.register_buffer("std", torch.from_numpy(np.sqrt(stats["var"] + obs_norm.eps)))
+        self.register_buffer("limb_mask", limb_mask.float().clone().unsqueeze(-1))
+        self.clip = float(obs_norm.clip)
+
+    def forward(self, proprioceptive: Tensor) -> Tensor:
+        x = (proprioceptive.double() - self.mean) / self.std
+        return torch.clamp(x, -self.clip, self.clip).float() * self.limb_mask
+
+
 class DeployedPolicy(nn.Module):
     """Actor mean of one robot: (B, S, 52) [+ (B, 1410)] -> (B, S, 2)."""
 
@@ -119,8 +141,10 @@ class DeployedPolicy(nn.Module):
         layers: list[DeployedLayer],
         height_map: nn.Module | None,
         decoder: list[nn.Module],
+        normalizer: nn.Module | None = None,
     ):
         super().__init__()
+        self.normalizer = normalizer if normalizer is not None else nn.Identity()
         self.num_tokens = num_tokens
         self.register_buffer("token_index", token_index.clone())
         self.register_buffer("action_mask", action_mask.float().clone())
@@ -135,7 +159,7 @@ class DeployedPolicy(nn.Module):
         self.decoder = nn.ModuleList(decoder)
 
     def forward(self, proprioceptive: Tensor, height_map: Tensor | None = None) -> Tensor:
-        x = proprioceptive.index_select(1, self.token_index)
+        x = self.normalizer(proprioceptive).index_select(1, self.token_index)
         x = self.embed(x) * self.scale
         if self.use_pos:
             x = x + self.pos
@@ -157,8 +181,15 @@ class DeployedPolicy(nn.Module):
 class DeployedMLP(nn.Module):
     """The MLP baseline's actor frozen for one robot (its limb mask and action mask)."""
 
-    def __init__(self, actor: MLPController, limb_mask: Tensor, action_mask: Tensor):
+    def __init__(
+        self,
+        actor: MLPController,
+        limb_mask: Tensor,
+        action_mask: Tensor,
+        normalizer: nn.Module | None = None,
+    ):
         super().__init__()
+        self.normalizer = normalizer if normalizer is not None else nn.Identity()
         self.body = copy.deepcopy(actor.body).requires_grad_(False)
         self.head = copy.deepcopy(actor.head).requires_grad_(False)
         self.use_height_map = actor.height_map is not None
@@ -174,7 +205,7 @@ class DeployedMLP(nn.Module):
 
     def forward(self, proprioceptive: Tensor, height_map: Tensor | None = None) -> Tensor:
         b = proprioceptive.shape[0]
-        x = (proprioceptive * self.limb_mask).reshape(b, -1)
+        x = (self.normalizer(proprioceptive) * self.limb_mask).reshape(b, -1)
         if self.use_height_map:
             assert height_map is not None
             x = torch.cat([x, self.height_map(height_map)], dim=-1)
@@ -199,19 +230,24 @@ def _single(obs: Obs) -> Obs:
 
 
 @torch.no_grad()
-def export_policy(policy: ActorCritic, obs: Obs, robot_id: int | None = None) -> nn.Module:
+def export_policy(
+    policy: ActorCritic, obs: Obs, robot_id: int | None = None, normalize: bool = True
+) -> nn.Module:
     """Freeze ``policy``'s actor for the robot described by ``obs`` (its context and masks).
 
     ``robot_id`` is needed for node-wise variants. The returned module is in eval mode and
-    shares no tensors with ``policy``.
+    shares no tensors with ``policy``. It takes the env's raw proprioception and normalises it
+    with the policy's statistics as they are now (``normalize=False``: it takes proprioception
+    already normalised, as the policy's own networks do).
     """
     one = _single(obs)
     ids = None if robot_id is None else torch.tensor([robot_id])
     inp = policy.prepare(one, ids)
     limb_mask, action_mask = inp.limb_mask[0], inp.action_mask[0]
+    norm = FrozenNormalizer(policy.obs_norm, limb_mask) if normalize else None
     actor = policy.actor
     if isinstance(actor, MLPController):
-        return DeployedMLP(actor, limb_mask, action_mask).eval()
+        return DeployedMLP(actor, limb_mask, action_mask, norm).eval()
     if not isinstance(actor, TokenController):
         raise ModumorphError(f"cannot export a {type(actor).__name__}")
     cfg = policy.cfg
@@ -239,7 +275,7 @@ def export_policy(policy: ActorCritic, obs: Obs, robot_id: int | None = None) ->
     hm = copy.deepcopy(actor.height_map).requires_grad_(False) if actor.height_map else None
     scale = math.sqrt(cfg.d_model) if cfg.embed_scale else 1.0
     return DeployedPolicy(
-        cfg.num_tokens, idx, action_mask, embed, scale, pos, layers, hm, decoder
+        cfg.num_tokens, idx, action_mask, embed, scale, pos, layers, hm, decoder, norm
     ).eval()
 
 

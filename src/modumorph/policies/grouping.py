@@ -3,7 +3,8 @@
 HN-generated weights, node-wise weights and fixed-attention matrices depend on the robot alone.
 A PPO minibatch of 5120 samples holds only ~100 robots, so these are computed for the U distinct
 robots and each sample is mapped to its robot by ``inverse`` (B,). The reference instead
-materialises (S, B, 52, 128) generated weights per sample (~1.6 GB per network, facts 2.7).
+materialises (S, B, 52, 128) generated weights per sample (~1.6 GB per network at a 5120
+minibatch).
 
 :func:`grouped_linear` applies per-(robot, limb slot) weights (U, S, i, o) to tokens (B, S, i).
 Samples are sorted by robot and cut into equal chunks of ``c = ceil(B / U)`` samples, each chunk

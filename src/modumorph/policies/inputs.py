@@ -1,5 +1,9 @@
-"""What the networks take: one observation batch, checked, converted and grouped by robot.
+"""What the policy takes: the env's numpy observations as tensors, and one batch checked,
+converted and grouped by robot.
 
+:func:`torch_observation` is the one adapter from the env's observation dict (numpy, with a
+leading batch axis) to the policy's tensors, normalised by the policy's own normaliser: the
+trainer (which also updates the statistics), the evaluator and the analysis all go through it.
 :class:`PolicyInput` is built once per call (by :meth:`ActorCritic.prepare` for the plain
 forward, by :class:`~modumorph.policies.rollout.RolloutStepper` for rollouts) and read by both
 networks, so that the actor and the critic never check, convert or group the batch twice.
@@ -9,10 +13,32 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import numpy as np
+import torch
 from torch import Tensor
 
 from .grouping import RobotGroups, Tokens
 from .modulation import Modulation
+from .normalize import ObsNormalizer
+
+# Observation parts passed on as they are (proprioception is normalised).
+OBS_KEYS = ("context", "limb_mask", "action_mask", "height_map")
+
+
+def torch_observation(
+    obs: dict[str, np.ndarray], normalizer: ObsNormalizer, update: bool = False
+) -> dict[str, Tensor]:
+    """The policy's input tensors (CPU) of a batch of env observations: ``proprioceptive``
+    normalised (padded tokens exactly 0), the other parts as they are. ``update`` first adds
+    the batch to the normaliser's statistics (training)."""
+    proprio, mask = obs["proprioceptive"], obs["limb_mask"]
+    if update:
+        normalizer.update(proprio, mask)
+    out = {"proprioceptive": torch.from_numpy(normalizer.normalize(proprio, mask))}
+    for key in OBS_KEYS:
+        if key in obs:
+            out[key] = torch.from_numpy(np.ascontiguousarray(obs[key]))
+    return out
 
 
 @dataclass

@@ -54,7 +54,7 @@ LayerParams = tuple[Tensor, Tensor]  # weight (U, S, in, out), bias (U, S, out)
 
 
 class HyperNetwork(nn.Module):
-    """Generates each limb's embedding and decoder parameters from its context (facts 2.7).
+    """Generates each limb's embedding and decoder parameters from its context (paper Sec. 3.1).
 
     At initialisation every generator weight is 0, so every limb of every robot receives the
     generator biases: the same parameters for all, drawn like the base layer they replace

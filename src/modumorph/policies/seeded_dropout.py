@@ -2,8 +2,8 @@
 
 MetaMorph's embedding dropout was sampled afresh in every forward pass, in the rollout and
 again in each update minibatch, so PPO compared log-probabilities of two different
-sub-networks and the probability ratio was noisy even before any update (reference facts 1.3,
-item 4; the paper's ``fig:dropout``). With a seed stored per rollout sample, the update
+sub-networks and the probability ratio was noisy even before any update (the paper's
+``fig:dropout``). With a seed stored per rollout sample, the update
 regenerates exactly the mask the action was sampled with, wherever the sample lands in a
 minibatch. The mask comes from a counter-based integer hash, so it needs no RNG state.
 """

@@ -3,7 +3,7 @@
 Written out by hand rather than with ``nn.MultiheadAttention`` so that a layer can take an
 attention matrix computed elsewhere (fixed attention, possibly cached per robot) and so that the
 attention weights can be recorded for tests. Parameter names, shapes and initialisation follow
-``nn.MultiheadAttention``/``TransformerEncoderLayer`` (reference facts 2.5): in-projection
+``nn.MultiheadAttention``/``TransformerEncoderLayer``, which the published code uses: in-projection
 xavier-uniform with zero bias, out-projection bias 0, Linear defaults elsewhere, LayerNorm 1/0.
 """
 
@@ -22,7 +22,7 @@ from .grouping import Tokens
 class EncoderLayer(nn.Module):
     """``x <- x + Attn(LN1(x)); x <- x + FF(LN2(x))`` (pre-LN, no dropout).
 
-    With fixed attention (paper Sec. 3.2, facts 2.6) the layer also owns ``norm_context``; query
+    With fixed attention (paper Sec. 3.2) the layer also owns ``norm_context``; query
     and key come from ``LN_ctx(context embedding)``, the value from ``LN1(x)``, so the attention
     matrix depends on the morphology alone and :meth:`fixed_attention_weights` can be computed
     once per robot.

@@ -38,6 +38,8 @@ from modumorph.envs.unimal_env import EnvConfig
 from modumorph.envs.vector import MultiRobotVectorEnv
 from modumorph.errors import ModumorphError
 from modumorph.policies.actor_critic import ActorCritic
+from modumorph.policies.inputs import torch_observation
+from modumorph.policies.normalize import UNSTABLE_LOOKBACK, ObsNormalizer, with_normalizer
 from modumorph.policies.rollout import RolloutStepper
 from modumorph.robots.morphology import load_morphology
 from modumorph.robots.suites import Suite
@@ -49,20 +51,13 @@ from modumorph.training.checkpoint import (
 )
 from modumorph.training.config import TrainConfig
 from modumorph.training.distributed import DistContext, RankLostError, rank_seed
-from modumorph.training.normalize import (
-    UNSTABLE_LOOKBACK,
-    ObsNormalizer,
-    RewardScaler,
-    sync_statistics,
-)
+from modumorph.training.normalize import RewardScaler, sync_statistics
 from modumorph.training.placement import check_bf16, check_layout, single_process
 from modumorph.training.ppo import NonFiniteError, UpdateStats, learning_rate, ppo_update
 from modumorph.training.run_dir import CONFIG, RunDir, os_error_text
 from modumorph.training.shards import ShardSampler, robot_cost, shard_robots
 from modumorph.training.stop import StopSignal
 from modumorph.training.storage import Batch, RolloutStorage
-
-STATIC_KEYS = ("context", "limb_mask", "action_mask")
 
 
 @dataclass
@@ -181,7 +176,12 @@ class Trainer:
             )
         # Same initial parameters on every rank; then per-rank streams.
         torch.manual_seed(cfg.seed)
-        self.policy = ActorCritic(cfg.policy).to(self.device)
+        obs_norm = ObsNormalizer(
+            cfg.num_tokens, cfg.policy.obs_dim, clip=ppo.obs_clip,
+            padded_tokens=ppo.norm_padded_tokens, lookback=UNSTABLE_LOOKBACK,
+        )  # fmt: skip
+        self.policy = ActorCritic(cfg.policy, obs_norm).to(self.device)
+        self.obs_norm = self.policy.obs_norm  # the trainer updates the policy's statistics
         self.dist.broadcast_module(self.policy)
         self.seed = cfg.seed
         if self.dist.enabled:  # action noise, dropout masks and minibatches differ per rank
@@ -194,10 +194,6 @@ class Trainer:
             eps=ppo.adam_eps,
             weight_decay=ppo.weight_decay,
         )
-        self.obs_norm = ObsNormalizer(
-            cfg.num_tokens, cfg.policy.obs_dim, clip=ppo.obs_clip,
-            padded_tokens=ppo.norm_padded_tokens, lookback=UNSTABLE_LOOKBACK,
-        )  # fmt: skip
         self.reward_scaler = RewardScaler(ppo.num_envs, ppo.gamma, clip=ppo.reward_clip)
         for rms in (self.obs_norm.rms, self.reward_scaler.rms):
             rms.track_delta = self.dist.enabled  # merged across ranks every iteration
@@ -258,7 +254,6 @@ class Trainer:
             "robots": list(self.suite.names),
             "model": self.policy.state_dict(),
             "optimizer": self.optimizer.state_dict(),
-            "obs_norm": self.obs_norm.state_dict(),
             "reward_scaler": self.reward_scaler.state_dict(),
             "sampler": self.envs.sampler.state_dict(),
             "torch_rng": torch.get_rng_state(),
@@ -291,21 +286,22 @@ class Trainer:
                     f"{where}: changed since the checkpoint was written ({changed[0]}{more}); "
                     "restore it to resume, or start a new run with the new settings"
                 )
-        problem = weights_problem(self.policy.state_dict(), state["model"])
+        # Checkpoints of older versions keep the normaliser beside the model: map them.
+        model = with_normalizer(state["model"], state.get("obs_norm"), "checkpoint")
+        problem = weights_problem(self.policy.state_dict(), model)
         if problem is not None:
             raise ModumorphError(f"checkpoint does not fit this model ({problem})")
-        bad = first_non_finite({k: state[k] for k in ("model", "obs_norm") if k in state})
+        bad = first_non_finite({"model": model})
         if bad is not None:
             raise ModumorphError(
                 f"checkpoint holds NaN or infinite values ({bad}): the run diverged"
             )
         try:
-            self.policy.load_state_dict(state["model"])
+            self.policy.load_state_dict(model)  # the normaliser's statistics included
         except RuntimeError as exc:
             first = " ".join(str(exc).split())
             raise ModumorphError(f"checkpoint does not fit this model ({first})") from None
         self.optimizer.load_state_dict(state["optimizer"])
-        self.obs_norm.load_state_dict(state["obs_norm"])
         self.reward_scaler.load_state_dict(state["reward_scaler"])
         self.envs.sampler.load_state_dict(state["sampler"])
         self.iteration = int(state["iteration"])
@@ -335,15 +331,7 @@ class Trainer:
 
     # -- observations ---------------------------------------------------------------------------
     def _torch_obs(self, obs: dict[str, np.ndarray], update: bool) -> dict[str, torch.Tensor]:
-        proprio, mask = obs["proprioceptive"], obs["limb_mask"]
-        if update:
-            self.obs_norm.update(proprio, mask)
-        out = {"proprioceptive": torch.from_numpy(self.obs_norm.normalize(proprio, mask))}
-        for key in STATIC_KEYS:
-            out[key] = torch.from_numpy(np.ascontiguousarray(obs[key]))
-        if "height_map" in obs:
-            out["height_map"] = torch.from_numpy(np.ascontiguousarray(obs["height_map"]))
-        return self._to_device(out)
+        return self._to_device(torch_observation(obs, self.obs_norm, update))
 
     def _to_device(self, tensors: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
         """CPU tensors to the learner's device through reused pinned host buffers (CUDA)."""
