@@ -27,8 +27,11 @@ from modumorph.envs.factory import suite_env_factory
 from modumorph.envs.unimal_env import EnvConfig
 from modumorph.envs.vector import MultiRobotVectorEnv
 from modumorph.errors import ConfigError, ModumorphError
+from modumorph.policies.actor_critic import ActorCritic
+from modumorph.policies.inputs import torch_observation
+from modumorph.policies.normalize import ObsNormalizer
+from modumorph.policies.rollout import RolloutStepper
 from modumorph.robots.suites import Suite
-from modumorph.training.normalize import ObsNormalizer
 
 PROTOCOL_EPISODES = {"paper": 64, "published": 32}
 """Default episodes per robot: the paper's 64 rollouts, the published script's 32 envs."""
@@ -169,7 +172,9 @@ class Actor(Protocol):
 
     def prepare(self, obs: dict[str, torch.Tensor], robot_ids: torch.Tensor | None = None): ...
 
-    def action_mean(self, inp) -> torch.Tensor: ...
+    def sample_action(
+        self, inp, deterministic: bool = False, generator: torch.Generator | None = None
+    ) -> tuple[torch.Tensor, torch.Tensor]: ...
 
     def eval(self): ...
 
@@ -254,11 +259,9 @@ def rollout_robots(
         max_cached_envs=2 * per_worker, auto_update_sampler=False,
     )  # fmt: skip
     policy.eval()
-    _clear_cache(policy)  # robot ids of this suite are not those seen in training
-    # The rollout fast path (per-env-slot per-robot work) where the policy has it; the policy
-    # does not change during an evaluation, so one stepper serves every robot.
-    stepper = getattr(policy, "rollout_stepper", None)
-    prepare = stepper().prepare if stepper is not None else policy.prepare
+    # The rollout fast path (per-env-slot per-robot work) for a real policy; the policy does
+    # not change during an evaluation, so one stepper serves every robot.
+    prepare = RolloutStepper(policy).prepare if isinstance(policy, ActorCritic) else policy.prepare
     threads = torch.get_num_threads()
     # Batches are at most envs_per_robot x tokens rows: one thread is fastest (several threads
     # on small matrices mostly wait for each other) and leaves the cores to the simulators.
@@ -277,7 +280,6 @@ def rollout_robots(
     finally:
         torch.set_num_threads(threads)
         envs.close()
-        _clear_cache(policy)
     return out
 
 
@@ -318,25 +320,11 @@ def _run_block(
 
 
 def _act(policy, prepare, obs_norm, obs, robot_ids, deterministic: bool, gen) -> np.ndarray:
-    proprio = obs_norm.normalize(obs["proprioceptive"], obs["limb_mask"])
-    tobs = {"proprioceptive": torch.from_numpy(proprio)}
-    for key in OBS_KEYS:
-        if key in obs:
-            tobs[key] = torch.from_numpy(np.ascontiguousarray(obs[key]))
+    tobs = torch_observation(obs, obs_norm)
     with torch.inference_mode():
         inp = prepare(tobs, torch.as_tensor(robot_ids))
-        mean = policy.action_mean(inp).float()
-        # Drawn even when deterministic, so both modes consume the generator identically.
-        noise = torch.randn(mean.shape, generator=gen)
-        action = mean if deterministic else mean + torch.exp(policy.log_std.float()) * noise
-        mask = tobs["action_mask"] != 0
-        return torch.where(mask, action, torch.zeros_like(action)).numpy()
-
-
-def _clear_cache(policy) -> None:
-    clear = getattr(policy, "clear_cache", None)
-    if clear is not None:
-        clear()
+        # The noise is drawn from ``gen`` in both modes (see ActorCritic.sample_action).
+        return policy.sample_action(inp, deterministic, gen)[0].numpy()
 
 
 # -- suites -------------------------------------------------------------------------------------
