@@ -1,4 +1,4 @@
-"""Vector-env throughput beside the physics-only limit; see ``modumorph.bench.env``.
+"""Vector-env throughput beside the physics-only limit; see ``modumorph.commands.bench.env``.
 
 PYTHONPATH=src python benchmarks/bench_env.py [--robots DIR] [--task ft] [--num-envs 32]
     [--workers 2] [--seconds 20] [--json]
@@ -6,7 +6,7 @@ PYTHONPATH=src python benchmarks/bench_env.py [--robots DIR] [--task ft] [--num-
 
 import sys
 
-from modumorph.bench.env import main
+from modumorph.commands.bench.env import main
 from modumorph.errors import ModumorphError
 
 if __name__ == "__main__":

@@ -124,7 +124,7 @@ def time_update(policy, batch, ppo_cfg, epochs: int, bf16: bool, seed: int) -> d
 
 def bench_one(args, preset: str, method: str) -> dict:
     import modumorph.training.trainer as trainer_mod
-    from modumorph.training.command import training_suite
+    from modumorph.commands.train import training_suite
     from modumorph.training.run_dir import RunDir
 
     cfg = make_config(args, preset, method)

@@ -8,7 +8,7 @@ import sys
 
 import pytest
 
-from modumorph.cli import main
+from modumorph.commands import main
 
 
 def run(*args: str) -> subprocess.CompletedProcess:

@@ -25,7 +25,7 @@ import numpy as np
 import pytest
 import torch
 
-from modumorph.cli import main
+from modumorph.commands import main
 from modumorph.robots.generate import generate_suite
 from modumorph.training import ppo as ppo_mod
 from modumorph.training import trainer as trainer_mod
@@ -323,7 +323,7 @@ def test_a_read_only_location_is_one_line_in_every_writing_command(suite, tmp_pa
     driver = tmp_path / "driver.py"
     driver.write_text(
         "import contextlib, io, json, sys\n"
-        "from modumorph.cli import main\n"
+        "from modumorph.commands import main\n"
         f"out = {{}}\nfor name, args in {commands!r}.items():\n"
         "    err = io.StringIO()\n"
         "    with contextlib.redirect_stderr(err), contextlib.redirect_stdout(io.StringIO()):\n"

@@ -2,6 +2,6 @@
 
 import sys
 
-from modumorph.cli import main
+from modumorph.commands import main
 
 sys.exit(main())

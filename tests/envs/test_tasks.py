@@ -53,33 +53,27 @@ def test_reference_yaml_values():
     ft, vt, inc, exp, obs = (
         task_config(n) for n in ("ft", "vt", "incline", "exploration", "obstacles")
     )
-    assert (ft.size, ft.stand_height_ratio, ft.rng_seed) == ((100, 100, 1), 0.5, 1409)
+    assert (ft.size, ft.stand_height_ratio) == ((100, 100, 1), 0.5)
     assert (vt.size, vt.start_flat, vt.stand_height_ratio, vt.boundary_walls) == (
         (55, 20, 1),
         3,
         0.3,
         False,
     )
-    assert vt.types == ("curve_slope", "steps", "rugged_square") and vt.keys_to_keep == ("hfield",)
+    assert vt.types == ("curve_slope", "steps", "rugged_square")
     assert (inc.incline_angle, inc.stand_height_ratio, inc.size, inc.start_flat) == (
         -10.0,
         0.2,
         (75, 20, 1),
         75,
     )
-    assert (exp.forward_reward_weight, exp.size, exp.center_flat, exp.boundary_walls) == (
-        0.0,
-        (50, 50, 1),
-        50,
-        True,
-    )
+    assert (exp.forward_reward_weight, exp.size, exp.boundary_walls) == (0.0, (50, 50, 1), True)
     assert (obs.size, obs.num_obstacles, obs.types, obs.boundary_walls) == (
         (50, 20, 1),
         50,
         ("flat",),
         True,
     )
-    assert (vt.decoder_dims, obs.decoder_dims, ft.ext_mix) == ((64,), (64, 64), "none")
     assert make_task("vt").uses_height_map and make_task("obstacles").uses_height_map
     assert not any(make_task(n).uses_height_map for n in ("ft", "incline", "exploration"))
 
@@ -153,11 +147,11 @@ def test_ft_reward_is_torso_x_velocity_and_fall_threshold():
     # ft has no edge rule: far to the side is fine.
     move_torso(m, d, y=60.0, z=1 + TORSO_Z)
     assert task.step(m, d, before, DT)[1] is False
-    # Switched off, a fall does not terminate (evaluation without fall termination).
-    task2, m2, d2 = episode("ft", terminate_on_fall=False)
-    move_torso(m2, d2, z=1.0)
-    terminated, info = task2.step(m2, d2, d2.xpos[1].copy(), DT)[1:]
-    assert not terminated and info["fell"]
+    # The task always reports a fall; whether it ends the episode is the env's switch
+    # (EnvConfig.terminate_on_fall, tested in test_unimal_env).
+    move_torso(m, d, z=1.0)
+    terminated, info = task.step(m, d, d.xpos[1].copy(), DT)[1:]
+    assert terminated and info["fell"] and info["termination"] == "fall"
 
 
 def test_incline_reward_factor_height_and_edge():
@@ -382,3 +376,36 @@ def test_every_task_steps_cleanly_from_its_start(name):
     reward, terminated, info = task.step(m, d, before, DT)
     assert not terminated and np.isfinite(reward)
     assert set(info) >= {"x_pos", "x_vel", "metric", "termination"}
+
+
+def test_one_task_registry_for_env_presets_and_training():
+    """Every alias of the registry resolves the same everywhere a task is named (the presets
+    and the training config kept their own, shorter, list before)."""
+    from modumorph.envs.tasks import TASK_ALIASES, TASK_NAMES, resolve_task
+    from modumorph.policies import presets
+    from modumorph.training.config import resolve_train_config
+
+    assert presets.TASKS == TASK_NAMES and presets.resolve_task is resolve_task
+    for alias, name in TASK_ALIASES.items():
+        assert resolve_task(alias.upper()) == name
+        assert resolve_train_config("smoke", {"task": alias}).task == name
+    with pytest.raises(ConfigError, match="unknown task 'fx'; did you mean"):
+        resolve_task("fx")
+
+
+def test_height_map_length_has_one_source():
+    from modumorph.envs import tasks
+    from modumorph.envs.heightmap import HeightMapSampler
+    from modumorph.policies.config import HEIGHT_MAP_DIM, HeightMapConfig
+
+    assert HEIGHT_MAP_DIM == tasks.HEIGHT_MAP_DIM == HeightMapSampler().size == 47 * 30
+    assert HeightMapConfig().input_dim == HEIGHT_MAP_DIM
+    assert tasks.observation_space(4, height_map=True)["height_map"].shape == (HEIGHT_MAP_DIM,)
+
+
+def test_task_config_holds_only_what_the_tasks_read():
+    """Falls are the env's switch (EnvConfig.terminate_on_fall); fields that no code read
+    (the published file names, model sizes, seeds) are gone, so setting one is an error."""
+    for field in ("terminate_on_fall", "rng_seed", "decoder_dims", "ext_mix", "keys_to_keep"):
+        with pytest.raises(ConfigError, match=f"unknown task config field '{field}'"):
+            task_config("ft", **{field: 1})

@@ -9,6 +9,7 @@ import pytest
 from gymnasium.utils.env_checker import check_env
 
 import modumorph
+from modumorph.envs.contract import fast_steps
 from modumorph.envs.unimal_env import UnimalEnv
 from modumorph.errors import ConfigError, ModumorphError, RobotFileError
 from modumorph.robots.morphology import load_morphology
@@ -142,10 +143,12 @@ def _assert_same_step(got, want):
 
 @pytest.mark.parametrize("task", ["ft", "vt"])
 def test_step_is_bitwise_the_reference_step(f1_path, f3_path, task):
-    """``step`` and ``step_into`` (full, and changing entries only) against the plain code:
+    """``step`` and the fast-step contract (``step_state`` then ``write_obs``, full and
+    changing entries only) against the plain code:
     random, NaN and huge actions, falls, unstable physics and truncation included."""
     for path in (f1_path, f3_path):
         fast, ref = (UnimalEnv(path, task, max_episode_steps=120) for _ in range(2))
+        assert fast_steps(fast)  # what the vector worker relies on
         rows = {k: np.full(s, 7, d) for k, s, d in fast._obs_layout}
         rng = np.random.default_rng(0)
         for episode in range(3):
@@ -170,7 +173,9 @@ def test_step_is_bitwise_the_reference_step(f1_path, f3_path, task):
                 if t % 2:
                     got = fast.step(action)
                 else:  # full writes and, in between, only the entries that change
-                    got = (rows, *fast.step_into(action, rows, statics=t % 4 == 0))
+                    *state, unstable = fast.step_state(action)
+                    fast.write_obs(rows, safe=unstable, statics=t % 4 == 0)
+                    got = (rows, *state)
                 want = reference.step(ref, action)
                 _assert_same_step(got, want)
                 if got[2] or got[3]:

@@ -370,7 +370,7 @@ def _real_env_or_skip():
         from modumorph.envs import unimal_env  # noqa: F401
     except ImportError as exc:
         pytest.skip(f"modumorph.envs.unimal_env is not importable yet: {exc}")
-    from modumorph.bench.env import real_env_factory
+    from modumorph.commands.bench.env import real_env_factory
 
     try:
         return real_env_factory(REAL_ROBOTS.parent, "ft", limit=3)
@@ -399,8 +399,8 @@ def test_real_unimal_env_in_workers(alarm):
 
 
 class _PlainStep(gym.Wrapper):
-    """A wrapper that changes nothing but hides ``step_into`` and the batched step: the
-    generic worker path."""
+    """A wrapper that changes nothing but hides the fast-step contract: the generic worker
+    path."""
 
 
 def _blow_up_sometimes(robot_id: int, paths, task, config):
@@ -430,12 +430,12 @@ def _short_episode_factory(task: str = "ft", unstable: bool = False):
 @pytest.mark.parametrize(
     ("task", "unstable"), [("ft", False), ("vt", False), ("ft", True)], ids=["ft", "vt", "unstable"]
 )
-def test_unimal_batched_and_step_into_paths_match_the_generic_step_path(alarm, task, unstable):
+def test_unimal_batched_and_per_env_paths_match_the_generic_step_path(alarm, task, unstable):
     factory, num_robots = _short_episode_factory(task, unstable)
     generic = MultiRobotVectorEnv(lambda r: _PlainStep(factory(r)), num_robots, 4, in_process=True)
     expected = _trace(generic, 40, nan_every=3)
     generic.close()
-    # batched (every env a UNIMAL env), in-process and in workers; step_into per env
+    # batched (every env a UNIMAL env), in-process and in workers; per env
     # (one env of the worker is wrapped, which turns the batch off for that worker)
     mixed = functools.partial(_wrap_robot, factory=factory, robot=1)
     for make, workers in ((factory, 0), (factory, 2), (mixed, 0)):
@@ -489,3 +489,35 @@ def test_views_instead_of_copies_are_read_only():
         a["context"][0] = 0
     views.close()
     copies.close()
+
+
+def test_the_worker_steps_any_env_that_offers_the_fast_step_contract():
+    """The worker relies on the protocol of envs/contract.py, not on the UNIMAL env's class:
+    an env with only the three members is stepped through them, and a wrapper that hides
+    them goes through the generic ``step``."""
+    from modumorph.envs.contract import fast_steps
+    from modumorph.envs.vector_worker import _stepper
+
+    class Contract(gym.Env):
+        calls: list = []
+
+        def step(self, action):
+            raise AssertionError("the generic step must not be used")
+
+        @property
+        def proprio_writer(self):
+            return None
+
+        def step_state(self, action, finite=False):
+            self.calls.append("step_state")
+            return 1.5, False, True, {}, True
+
+        def write_obs(self, out, safe=False, statics=True, proprio=True):
+            self.calls.append(("write_obs", safe, statics, proprio))
+            out["x"][...] = 3
+
+    assert fast_steps(Contract()) and not fast_steps(_PlainStep(Contract()))
+    env, rows = Contract(), {"x": np.zeros(2)}
+    assert _stepper(env)(np.zeros(2), rows) == (1.5, False, True, {})
+    assert env.calls == ["step_state", ("write_obs", True, False, True)]
+    assert (rows["x"] == 3).all()

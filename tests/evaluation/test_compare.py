@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 from scipy import stats as sps
 
-from modumorph.cli import main
+from modumorph.commands import main
 from modumorph.errors import ModumorphError
 from modumorph.evaluation.compare import RunScore, build_table, to_csv, to_latex, to_markdown
 from modumorph.evaluation.evaluate import Evaluation, write_files

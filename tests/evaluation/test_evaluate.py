@@ -9,7 +9,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from modumorph.cli import main
+from modumorph.commands import main
 from modumorph.errors import ModumorphError
 from modumorph.evaluation import zero_shot
 from modumorph.evaluation.evaluate import (
@@ -142,7 +142,7 @@ def test_protocol_description_and_tag():
 
 @pytest.fixture(scope="module")
 def trained(tmp_path_factory):
-    from modumorph.cli import main as train_main
+    from modumorph.commands import main as train_main
 
     root = tmp_path_factory.mktemp("real")
     suite = root / "suite"

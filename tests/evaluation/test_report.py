@@ -11,7 +11,7 @@ from pathlib import Path
 
 import pytest
 
-from modumorph.cli import main as cli_main
+from modumorph.commands import main as cli_main
 from modumorph.errors import ModumorphError
 from modumorph.evaluation import report
 from tests.evaluation.test_figures import make_robots, make_run
@@ -142,7 +142,7 @@ def test_report_cli_on_a_trained_run(tmp_path, capsys):
     """End to end: `modumorph train --preset smoke`, then the report prints the synergy."""
     import torch
 
-    from modumorph.cli import main
+    from modumorph.commands import main
 
     robots = make_robots(tmp_path / "robots", count=1)
     run = tmp_path / "trained"

@@ -7,7 +7,7 @@ import json
 
 import pytest
 
-from modumorph.cli import main
+from modumorph.commands import main
 from modumorph.errors import ModumorphError
 from modumorph.evaluation.stats import variant_scores
 from modumorph.evaluation.variants import VARIANTS_CSV, VARIANTS_JSON, open_variants

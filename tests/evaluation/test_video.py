@@ -9,9 +9,10 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from modumorph.cli import main as cli_main
+from modumorph.commands import main as cli_main
+from modumorph.commands import report as report_cli
 from modumorph.errors import ModumorphError
-from modumorph.evaluation import analysis, report_cli, video
+from modumorph.evaluation import analysis, video
 from tests.evaluation.test_figures import make_robots, make_run
 
 W, H, STEPS = 96, 72, 10
@@ -132,7 +133,7 @@ def test_registering_imports_nothing_heavy():
     import subprocess
 
     code = (
-        "import argparse, sys; from modumorph.evaluation import report_cli; "
+        "import argparse, sys; from modumorph.commands import report as report_cli; "
         "report_cli.register(argparse.ArgumentParser().add_subparsers()); "
         "print('mujoco' in sys.modules, 'torch' in sys.modules)"
     )

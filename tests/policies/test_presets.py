@@ -11,10 +11,10 @@ from modumorph.policies import (
     METHODS,
     TASKS,
     HeightMapConfig,
-    kl_threshold,
     make_config,
     make_policy,
 )
+from modumorph.training.config import kl_threshold, resolve_train_config
 
 
 @pytest.mark.parametrize(
@@ -60,12 +60,13 @@ PAPER_KL = {
 def test_kl_thresholds_match_the_paper(method):
     for task, want in zip(TASKS, PAPER_KL[method], strict=True):
         assert kl_threshold(method, task) == want
-        assert make_config(method, task).kl_threshold == want
+        cfg = resolve_train_config("paper", {"method": method, "task": task})
+        assert cfg.ppo.kl_threshold == want
 
 
 def test_method_flags_and_task_sizes():
     mm = make_config("metamorph")
-    assert mm.pos_embedding and mm.embed_dropout == 0.1 and mm.kl_threshold == 0.2
+    assert mm.pos_embedding and mm.embed_dropout == 0.1 and kl_threshold("metamorph") == 0.2
     star = make_config("metamorph-star")
     assert not star.pos_embedding and star.embed_dropout == 0.0
     assert not (star.fixed_attention or star.hypernet)

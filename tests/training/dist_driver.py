@@ -9,7 +9,7 @@ Run under ``torchrun`` or with RANK / WORLD_SIZE / MASTER_ADDR / MASTER_PORT set
 * ``die:K``: rank 1 exits abruptly when iteration K starts;
 * ``stall:K``: rank 1 stops responding (sleeps) when iteration K starts.
 
-Everything else is the library's real code path (``modumorph.cli.main``).
+Everything else is the library's real code path (``modumorph.commands.main``).
 """
 
 from __future__ import annotations
@@ -20,7 +20,7 @@ import time
 
 import torch
 
-from modumorph.cli import main as cli_main
+from modumorph.commands import main as cli_main
 from modumorph.training import trainer as trainer_mod
 
 

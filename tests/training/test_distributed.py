@@ -19,7 +19,7 @@ import pytest
 import torch
 import torch.distributed as dist
 
-from modumorph.cli import main
+from modumorph.commands import main
 from modumorph.robots.generate import generate_suite
 from modumorph.training.config import resolve_train_config
 from modumorph.training.distributed import DistContext, rank_seed

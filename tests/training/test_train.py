@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 import torch
 
-from modumorph.cli import main
+from modumorph.commands import main
 from modumorph.errors import ConfigError, ModumorphError
 from modumorph.robots.generate import generate_suite
 from modumorph.robots.suites import open_suite

@@ -1,4 +1,4 @@
-"""The terrain height matrix and the 1410-value height-map observation (reference facts 3.6).
+"""The terrain height matrix and the 1410-value height-map observation.
 
 Why a module of its own: the same matrix answers three questions (what the physics hfield
 holds, how high the ground is under the torso for the fall rule, what the robot sees), so it

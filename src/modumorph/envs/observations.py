@@ -70,7 +70,7 @@ class LimbObservation:
         self._qvel_flat = self._qpos_flat + 1
 
     def proprioceptive(self, data: mujoco.MjData) -> np.ndarray:
-        """(S, 52) float32: the 52 features of reference facts 3.2 per real limb, zeros after."""
+        """(S, 52) float32: the 52 features per real limb (layout in robots/features.py), zeros after."""
         out = np.empty_like(self._template)
         ProprioWriter(self, data).write(out)
         return out

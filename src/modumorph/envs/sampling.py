@@ -1,7 +1,7 @@
 """Which robot an env runs next: episode-level robot samplers.
 
 The reference drew robots in the learner, wrote the list to ``sampling.json`` and let the env
-workers read it one iteration late (reference facts 5.2, 8.2 item 11). Here the sampler is a
+workers read it one iteration late. Here the sampler is a
 plain object that lives in the process driving the vector env: the vector env calls
 :meth:`RobotSampler.sample` at the moment an episode ends, so there is no file and no lag.
 

@@ -4,7 +4,7 @@ A :class:`Task` adds its arena to a robot's ``MjSpec`` once (``build``), caches 
 single compile (``on_compile``), re-randomises the compiled model in place per episode
 (``reset``), and scores every control step (``step``). The env does everything else.
 
-The rules are the reference's (MetaMorph/ModuMorph; reference facts 4.5-4.7, 10.11) with the
+The rules are the reference's (the published MetaMorph/ModuMorph code) with the
 deliberate differences listed in ``docs/tasks.md``. Layout convention: the ground top is at
 z = 1 and the torso is raised by 1, as in the reference, so heights, thresholds and the
 height-map values are the reference's numbers.
@@ -19,9 +19,10 @@ from dataclasses import dataclass
 
 import mujoco
 import numpy as np
+from gymnasium import spaces
 
 from modumorph.envs import arenas
-from modumorph.envs.heightmap import HeightGrid, HeightMapSampler, torso_yaw
+from modumorph.envs.heightmap import HeightGrid, HeightMapSampler, height_map_offsets, torso_yaw
 from modumorph.envs.terrain import (
     SEGMENT_TYPES,
     Course,
@@ -31,44 +32,40 @@ from modumorph.envs.terrain import (
     range_values,
 )
 from modumorph.errors import ConfigError
+from modumorph.robots import features as F
 
+# The one list of task names and of the other names they go by; everything that takes a task
+# (the env, the policy presets, the training config, the commands) resolves it here.
 TASK_NAMES = ("ft", "incline", "exploration", "vt", "obstacles")
+TASK_ALIASES = {
+    "csr": "vt",  # the published code's config file name
+    "variable_terrain": "vt",
+    "flat": "ft",
+    "flat_terrain": "ft",
+    "locomotion": "ft",
+    "obstacle": "obstacles",  # the published code's config file name
+}
 EDGE_MARGIN = 1.0  # reference TerminateOnTerrainEdge: done when SIZE[1] - |y| <= 1
 VISIT_CELL = 1.0  # exploration visit grid: 1 m cells
 WALL_MARKER = 2 * arenas.WALL_HALF_HEIGHT  # walls read 4 in the height matrix (reference)
 
-_ALIASES = {
-    "csr": "vt",
-    "variable_terrain": "vt",
-    "flat_terrain": "ft",
-    "locomotion": "ft",
-    "obstacle": "obstacles",
-}
-
 
 @dataclass(frozen=True)
 class TaskConfig:
-    """Every key of the reference per-task YAML plus the TERRAIN/HFIELD/OBJECT defaults.
+    """The keys of the published per-task settings that the tasks read, with the published
+    TERRAIN/HFIELD/OBJECT defaults.
 
-    Field defaults are the reference's global defaults (``metamorph/config.py``);
-    :func:`task_config` applies the per-task YAML on top. Lengths are metres, angles degrees.
-    ``rng_seed``, ``ext_hidden_dims``, ``decoder_dims`` and ``ext_mix`` are carried for the
-    training and policy layers; the task itself does not read them.
+    Field defaults are the published code's global defaults; :func:`task_config` applies the
+    per-task values on top. Lengths are metres, angles degrees. Whether a fall ends the episode
+    is the env's choice (``EnvConfig.terminate_on_fall``): the task always reports it.
     """
 
     name: str
-    reference_name: str = ""  # the reference's config file: ft, csr, incline, exploration, obstacle
-    reference_task: str = "locomotion"  # ENV.TASK
-    rng_seed: int = 1
-    modules: tuple[str, ...] = ("Floor", "Agent")
-    keys_to_keep: tuple[str, ...] = ()
     stand_height_ratio: float = 0.5
     forward_reward_weight: float = 1.0
-    terminate_on_fall: bool = True
     # TERRAIN
     size: tuple[float, float, float] = (25, 20, 1)  # half length (x), half width (y), ground top
     start_flat: float = 2
-    center_flat: float = 2
     flat_length_range: tuple[float, ...] = (9, 15, 2)
     hfield_length_range: tuple[float, ...] = (4, 8, 4)
     types: tuple[str, ...] = ("gap", "jump")
@@ -91,85 +88,85 @@ class TaskConfig:
     obstacle_width_range: tuple[float, ...] = (0.5, 1, 0.1)
     placement_buffer_len: float = 3
     placement_buffer_width: float = 0
-    # MODEL (per-task in the reference YAML; read by the policy layer)
-    ext_hidden_dims: tuple[int, ...] = ()
-    decoder_dims: tuple[int, ...] = ()
-    ext_mix: str = "none"
 
 
 _TASK_DEFAULTS: dict[str, dict] = {
     "ft": dict(
-        reference_name="ft",
-        reference_task="locomotion",
-        rng_seed=1409,
-        modules=("Agent", "Floor"),
         size=(100, 100, 1),
     ),
     "vt": dict(
-        reference_name="csr",
-        reference_task="locomotion",
-        rng_seed=1409,
-        modules=("Agent", "Terrain"),
-        keys_to_keep=("hfield",),
         stand_height_ratio=0.3,
         size=(55, 20, 1),
         start_flat=3,
-        center_flat=0,
         flat_length_range=(1, 3, 1),
         types=("curve_slope", "steps", "rugged_square"),
         boundary_walls=False,
-        ext_hidden_dims=(64, 64),
-        decoder_dims=(64,),
-        ext_mix="late",
     ),
     "incline": dict(
-        reference_name="incline",
-        reference_task="incline",
-        modules=("Agent", "Terrain"),
         stand_height_ratio=0.2,
         size=(75, 20, 1),
         start_flat=75,
-        center_flat=0,
         types=("curve_slope",),
         boundary_walls=False,
         incline_angle=-10.0,
     ),
     "exploration": dict(
-        reference_name="exploration",
-        reference_task="exploration",
-        modules=("Agent", "Terrain", "Objects"),
         forward_reward_weight=0.0,
         size=(50, 50, 1),
         start_flat=0,
-        center_flat=50,
         flat_length_range=(50, 50, 1),
         hfield_length_range=(50, 50, 1),
         types=("curve_slope",),
         boundary_walls=True,
     ),
     "obstacles": dict(
-        reference_name="obstacle",
-        reference_task="obstacle",
-        rng_seed=1409,
-        modules=("Agent", "Terrain", "Objects"),
-        keys_to_keep=("hfield",),
         size=(50, 20, 1),
         start_flat=3,
         flat_length_range=(50, 20, 1),
         types=("flat",),
         boundary_walls=True,
-        ext_hidden_dims=(64, 64),
-        decoder_dims=(64, 64),
-        ext_mix="late",
     ),
 }
 
 _FIELDS = tuple(f.name for f in dataclasses.fields(TaskConfig))
 
 
+def _height_map_dim() -> int:
+    x_offsets, y_offsets = height_map_offsets(
+        TaskConfig.hfield_obs_size, TaskConfig.hfield_num_divs
+    )
+    return len(x_offsets) * len(y_offsets)
+
+
+HEIGHT_MAP_DIM = _height_map_dim()
+"""Length of the height-map observation of ``vt`` and ``obstacles``: 47 rows x 30 columns of
+terrain heights around the torso (:mod:`modumorph.envs.heightmap`); the policy's height-map
+branch takes this many inputs."""
+
+
+def observation_space(num_tokens: int, height_map: bool = False) -> spaces.Dict:
+    """The observation contract (``docs/contracts.md``) for ``num_tokens`` padded tokens;
+    ``height_map``: the task has one (:attr:`Task.uses_height_map`)."""
+    S = num_tokens
+    obs_spaces = {
+        "proprioceptive": spaces.Box(-np.inf, np.inf, (S, F.PROPRIO_DIM), np.float32),
+        "context": spaces.Box(-np.inf, np.inf, (S, F.CONTEXT_DIM), np.float32),
+        "limb_mask": spaces.MultiBinary(S),
+        "action_mask": spaces.MultiBinary((S, F.JOINT_SLOTS)),
+    }
+    if height_map:
+        obs_spaces["height_map"] = spaces.Box(-np.inf, np.inf, (HEIGHT_MAP_DIM,), np.float32)
+    return spaces.Dict(obs_spaces)
+
+
+def action_space(num_tokens: int) -> spaces.Box:
+    """One (per-joint-slot) torque command in [-1, 1] for each of ``num_tokens`` tokens."""
+    return spaces.Box(-1.0, 1.0, (num_tokens, F.JOINT_SLOTS), np.float32)
+
+
 def _did_you_mean(word: str, options) -> str:
-    if word in _ALIASES and _ALIASES[word] in options:
-        return f" (did you mean '{_ALIASES[word]}'?)"
+    if word in TASK_ALIASES and TASK_ALIASES[word] in options:
+        return f" (did you mean '{TASK_ALIASES[word]}'?)"
     close = difflib.get_close_matches(word, list(options), n=1, cutoff=0.5)
     return f" (did you mean '{close[0]}'?)" if close else ""
 
@@ -178,6 +175,20 @@ def _freeze(value):
     if isinstance(value, list | tuple):
         return tuple(_freeze(v) for v in value)
     return value
+
+
+def resolve_task(task: str | None) -> str:
+    """Canonical task name of a name or alias, any case (``None`` means flat terrain); a
+    :class:`ConfigError` names the closest valid one."""
+    if task is None:
+        return "ft"
+    key = str(task).strip().lower()
+    key = TASK_ALIASES.get(key, key)
+    if key not in TASK_NAMES:
+        match = difflib.get_close_matches(key, list(TASK_NAMES), n=1, cutoff=0.0)
+        hint = f"; did you mean {match[0]!r}?" if match else ""
+        raise ConfigError(f"unknown task {str(task)!r}{hint} (valid: {', '.join(TASK_NAMES)})")
+    return key
 
 
 def task_config(name: str, **overrides) -> TaskConfig:
@@ -342,7 +353,7 @@ class Task:
         termination = None
         if at_edge:
             termination = "edge"
-        elif fell and self.config.terminate_on_fall:
+        elif fell:
             termination = "fall"
         info = {
             "x_pos": x_pos,
@@ -630,7 +641,7 @@ class CorridorTask(Task):
         return max(0.0, self.grid.value(x, y))
 
     def height_map(self, data) -> np.ndarray:
-        """(1410,) float32: reference facts 3.6, read from the matrix the physics uses."""
+        """(HEIGHT_MAP_DIM,) float32: the height map, read from the matrix the physics uses."""
         x, y = data.xpos[self._bid][:2]
         return self.sampler.sample(self.grid, float(x), float(y), torso_yaw(data.xmat[self._bid]))
 

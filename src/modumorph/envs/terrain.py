@@ -1,4 +1,4 @@
-"""Procedural content of the corridor tasks: VT courses and obstacle layouts (facts 4.7).
+"""Procedural content of the corridor tasks: VT courses and obstacle layouts.
 
 Pure numpy, no MuJoCo: everything here returns height matrices (absolute z; the ground top is
 at z = 1) or integer cell layouts at ``divs`` cells per metre, so it can be tested and timed on

@@ -4,7 +4,7 @@ The MuJoCo model is compiled once per (robot, task) and reused across resets; ta
 is random per episode (vt, obstacles) rewrite their terrain in place on reset. The published
 code instead recompiled the XML at every reset.
 
-Semantics (reference facts 10): timestep 0.005 s, frame skip 4, 1000-step episodes reported as
+Semantics (those of the published code): timestep 0.005 s, frame skip 4, 1000-step episodes reported as
 ``truncated``, falls and the terrain edge as ``terminated``, uniform reset noise of 0.005 on
 every qpos and qvel entry. A step whose physics goes unstable (non-finite state, or a MuJoCo
 bad-qacc warning) ends the episode with ``info["unstable"] = True`` and zero reward instead of
@@ -26,10 +26,16 @@ from typing import Any
 import gymnasium as gym
 import mujoco
 import numpy as np
-from gymnasium import spaces
 
+from modumorph.envs.contract import StepState
 from modumorph.envs.observations import LimbObservation, ProprioWriter
-from modumorph.envs.tasks import Task, TaskConfig, make_task
+from modumorph.envs.tasks import (  # the spaces are re-exported: the env's contract
+    Task,
+    TaskConfig,
+    action_space,
+    make_task,
+    observation_space,
+)
 from modumorph.errors import ModumorphError
 from modumorph.robots import features as F
 from modumorph.robots.morphology import Morphology, load_morphology
@@ -38,13 +44,14 @@ from modumorph.robots.suites import resolve_robot
 
 @dataclass(frozen=True)
 class EnvConfig:
-    """Options of one env; defaults are the reference's."""
+    """Options of one env; defaults are the published code's."""
 
     num_tokens: int = F.DEFAULT_NUM_TOKENS
     timestep: float = 0.005
     frame_skip: int = 4
     max_episode_steps: int = 1000
     reset_noise: float = 0.005
+    # Whether a fall ends the episode; the one switch (the task reports falls, this decides).
     terminate_on_fall: bool = True
     # The torso's static body position (its context row and proprioceptive body_pos) is
     # where the task starts it, as in the published code; False: the file's pose in every
@@ -52,25 +59,6 @@ class EnvConfig:
     torso_start_pose: bool = True
     render_width: int = 320
     render_height: int = 240
-
-
-def observation_space(num_tokens: int, height_map: bool = False) -> spaces.Dict:
-    """The observation contract (``docs/contracts.md``) for ``num_tokens`` padded tokens."""
-    S = num_tokens
-    obs_spaces = {
-        "proprioceptive": spaces.Box(-np.inf, np.inf, (S, F.PROPRIO_DIM), np.float32),
-        "context": spaces.Box(-np.inf, np.inf, (S, F.CONTEXT_DIM), np.float32),
-        "limb_mask": spaces.MultiBinary(S),
-        "action_mask": spaces.MultiBinary((S, F.JOINT_SLOTS)),
-    }
-    if height_map:
-        obs_spaces["height_map"] = spaces.Box(-np.inf, np.inf, (1410,), np.float32)
-    return spaces.Dict(obs_spaces)
-
-
-def action_space(num_tokens: int) -> spaces.Box:
-    """One (per-joint-slot) torque command in [-1, 1] for each of ``num_tokens`` tokens."""
-    return spaces.Box(-1.0, 1.0, (num_tokens, F.JOINT_SLOTS), np.float32)
 
 
 def build_model(
@@ -215,29 +203,12 @@ class UnimalEnv(gym.Env):
 
     def step(self, action):
         obs = self._new_obs()  # gymnasium: fresh arrays per call (users may keep them)
-        reward, terminated, truncated, info = self.step_into(action, obs)
+        reward, terminated, truncated, info, unstable = self.step_state(action)
+        self.write_obs(obs, safe=unstable)
         return obs, reward, terminated, truncated, info
 
-    def step_into(
-        self, action, out: dict[str, np.ndarray], statics: bool = True
-    ) -> tuple[float, bool, bool, dict[str, Any]]:
-        """:meth:`step`, writing the observation into ``out`` (one C-contiguous array per
-        observation key, e.g. a vector env's shared-memory rows) instead of new arrays;
-        returns ``(reward, terminated, truncated, info)``.
-
-        ``statics=False`` leaves the entries that never change for this env (the static
-        proprioceptive columns, padded tokens, context and masks) as they are: ``out`` must
-        then hold a complete observation this env wrote before (by a reset or an earlier
-        step). A vector env's worker writes the full observation at reset and only the
-        changing entries at every step, which is fewer numpy calls and less memory traffic.
-        """
-        reward, terminated, truncated, info, unstable = self.step_state(action)
-        self.write_obs(out, safe=unstable, statics=statics)
-        return reward, terminated, truncated, info
-
-    def step_state(
-        self, action, finite: bool = False
-    ) -> tuple[float, bool, bool, dict[str, Any], bool]:
+    # -- the fast-step contract (modumorph.envs.contract.FastStepEnv) --------------------------
+    def step_state(self, action, finite: bool = False) -> StepState:
         """:meth:`step` without the observation: ``(reward, terminated, truncated, info,
         unstable)``. The caller then writes the observation with :meth:`write_obs`
         (``safe=unstable``), or the proprioceptive part of many envs at once with a
@@ -275,8 +246,10 @@ class UnimalEnv(gym.Env):
         statics: bool = True,
         proprio: bool = True,
     ) -> None:
-        """Write the current observation into ``out``: every entry, or with
-        ``statics=False`` only those that change (see :meth:`step_into`); ``safe``
+        """Write the current observation into ``out`` (one C-contiguous array per key, e.g. a
+        vector env's shared-memory rows): every entry, or with ``statics=False`` only those
+        that change, leaving the static proprioceptive columns, padded tokens, context and
+        masks as an earlier full write left them (fewer numpy calls per step); ``safe``
         replaces non-finite values (after unstable physics) by 0; ``proprio=False``
         skips the proprioceptive values (written already, e.g. by a ``ProprioBatch``)."""
         if proprio:

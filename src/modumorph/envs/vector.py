@@ -1,6 +1,6 @@
 """Many robots, many envs, few processes: the multi-robot vectorised environment.
 
-Why it looks like this (reference facts 5 and 9):
+Why it looks like this (what the published code did, and what we do instead):
 
 * The reference ran 32 envs in 16 ``SubprocVecEnv`` workers, pickling every observation dict
   through a pipe at every step, and chose each episode's robot from a ``sampling.json`` file

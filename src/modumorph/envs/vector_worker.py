@@ -9,10 +9,10 @@ raw step byte, and writes observations, rewards and flags into the shared buffer
 
 * :class:`_EnvPool`: free env objects per robot (each compiled once per worker), with
   optional LRU eviction.
-* :class:`_EnvSlots`: one worker's consecutive env slots and their three step paths: the
-  batched one (:meth:`_EnvSlots._step_batched`, every env :func:`_batchable`), each env
-  writing its own rows (:meth:`_EnvSlots._step_each`, with :func:`_stepper`: ``step_into``
-  or plain ``step`` copied in).
+* :class:`_EnvSlots`: one worker's consecutive env slots and their two step paths: the
+  batched one (:meth:`_EnvSlots._step_batched`, every env :func:`_batchable`), and each env
+  writing its own rows (:meth:`_EnvSlots._step_each`, with :func:`_stepper`: the fast-step
+  contract of :mod:`modumorph.envs.contract` where the env offers it, else ``step`` copied in).
 * :class:`_EnvFailure`: an env's exception as the one-line message the parent raises.
 """
 
@@ -29,6 +29,7 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 
+from modumorph.envs.contract import fast_steps
 from modumorph.envs.observations import ProprioBatch
 from modumorph.envs.vector_shared import (
     _STEP,
@@ -131,8 +132,9 @@ class _EnvSlots:
 
     Each step writes every env's observation into its row of the shared ``obs/*`` buffers,
     the last observation of a finished episode included: the parent copies those rows into
-    ``final_obs`` before the reset that overwrites them. Envs with ``step_into`` (the
-    UNIMAL env) write their rows directly; any other env's ``step`` result is copied in.
+    ``final_obs`` before the reset that overwrites them. Envs that offer the fast-step
+    contract (the UNIMAL env) write their rows directly; any other env's ``step`` result is
+    copied in.
     """
 
     def __init__(
@@ -273,33 +275,26 @@ class _EnvSlots:
 
 
 def _batchable(env: gym.Env, num_tokens: int) -> bool:
-    """Whether ``env``'s class offers the batched step (``step_state``, ``proprio_writer``
-    and ``write_obs``, as ``UnimalEnv``) for this token count; looked up on the class so
-    that a wrapper is never bypassed."""
-    cls = type(env)
-    if not all(callable(getattr(cls, name, None)) for name in ("step_state", "write_obs")):
-        return False
-    if not isinstance(getattr(cls, "proprio_writer", None), property):
-        return False
-    return env.proprio_writer.staging.num_tokens == num_tokens
+    """Whether ``env`` offers the fast-step contract (:func:`fast_steps`) for this token
+    count, so that its proprioceptive rows can be written in one batch."""
+    return fast_steps(env) and env.proprio_writer.staging.num_tokens == num_tokens
 
 
 def _stepper(env: gym.Env) -> Callable[[np.ndarray, dict[str, np.ndarray]], tuple]:
     """``(action_row, obs_rows) -> (reward, terminated, truncated, info)`` for ``env``.
 
-    The env's own ``step_into`` (see ``UnimalEnv.step_into``) when its class defines
-    one (looked up on the class, so
-    that a wrapper forwarding attributes to the env inside is never bypassed); otherwise
-    ``step`` on a copy of the action row (the env may keep it; the buffer changes next
-    step), its observation copied into the rows.
+    The fast-step contract (:func:`fast_steps`) when the env offers it: step, then write only
+    the entries that change, since the rows hold this env's full observation from its reset.
+    Otherwise ``step`` on a copy of the action row (the env may keep it; the buffer changes
+    next step), its observation copied into the rows.
     """
-    if callable(getattr(type(env), "step_into", None)):
-        step_into = env.step_into
+    if fast_steps(env):
+        step_state, write_obs = env.step_state, env.write_obs
 
         def step_rows(action: np.ndarray, rows: dict[str, np.ndarray]) -> tuple:
-            # The rows hold this env's full observation since its reset: write only the
-            # entries that change.
-            return step_into(action, rows, False)
+            reward, terminated, truncated, info, unstable = step_state(action)
+            write_obs(rows, safe=unstable, statics=False)
+            return reward, terminated, truncated, info
 
         return step_rows
 

@@ -1,12 +1,13 @@
 """modumorph.evaluation: zero-shot evaluation of trained runs and comparison across seeds.
 
 - :mod:`.loading`: ``load_run_policy(run_dir)`` -> policy, frozen normaliser, config.
-- :mod:`.zero_shot`: the rollout engine (``EvalProtocol``, ``evaluate_suite``).
+- :mod:`.zero_shot`: the rollout engine (``EvalProtocol``, ``rollout_robots``).
 - :mod:`.evaluate`: an evaluation of a run on a suite, resumable, with its files.
 - :mod:`.variants`: kinematics/dynamics variants, one score per parameter.
 - :mod:`.stats`: aggregation and Welch's test, without envs.
 - :mod:`.compare`: the methods x tasks table (Markdown, LaTeX, CSV).
-- :mod:`.cli`: ``register(subparsers)`` adds ``modumorph evaluate`` and ``modumorph compare``.
+
+The ``evaluate``, ``compare``, ``render`` and ``report`` commands are in :mod:`modumorph.commands`.
 
 Submodules are imported on use (this package imports nothing heavy).
 """

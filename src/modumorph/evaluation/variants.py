@@ -35,7 +35,7 @@ from modumorph.robots.variations import GROUPS, PARAMETERS
 FORMAT = "modumorph-variants/1"
 VARIANTS_JSON = "variants.json"
 VARIANTS_CSV = "variants.csv"
-# The benchmark files call density variants "perturb_density" (reference facts 6).
+# The published Unimal-100 variant files name the density variants "perturb_density".
 _ALIASES = {"perturb_density": "density"}
 _NAME = re.compile(
     r"^(?P<robot>.+?)_(?P<parameter>" + "|".join([*_ALIASES, *PARAMETERS]) + r")_(?P<k>\d+)$"

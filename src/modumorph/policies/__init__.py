@@ -3,7 +3,7 @@ single-robot MLP baseline, the actor-critic wrapper and deployment export.
 
 Typical use::
 
-    from modumorph.policies import make_policy, kl_threshold
+    from modumorph.policies import make_policy
     policy = make_policy("modumorph", task="vt")            # paper size
     action, log_prob, value = policy.act(obs, robot_ids)     # obs: contract dict, batched
     log_prob, entropy, value = policy.evaluate_actions(obs, action, robot_ids)
@@ -27,7 +27,6 @@ from .presets import (
     METHODS,
     SIZES,
     TASKS,
-    kl_threshold,
     make_config,
     make_policy,
     resolve_method,
@@ -59,7 +58,6 @@ __all__ = [
     "SIZES",
     "make_config",
     "make_policy",
-    "kl_threshold",
     "resolve_method",
     "resolve_task",
     "SyntheticRobots",

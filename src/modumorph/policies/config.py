@@ -2,8 +2,8 @@
 
 One :class:`PolicyConfig` describes one actor-critic completely (both networks share it; they
 differ only in their output width). It is passed explicitly to the modules that need it: there
-is no global config, and the batch size is always read from the tensors (the reference reads it
-from its global config inside ``forward``, reference facts 2.1).
+is no global config, and the batch size is always read from the tensors (the published code reads
+it from its global config inside ``forward``, which breaks any other batch size).
 
 Defaults are the paper/reference values for MetaMorph* on flat terrain; the named presets in
 :mod:`modumorph.policies.presets` switch the method-specific flags on.
@@ -14,18 +14,17 @@ from __future__ import annotations
 from dataclasses import dataclass, fields
 from typing import Literal
 
+from modumorph.envs.tasks import HEIGHT_MAP_DIM  # re-exported: the height-map branch's input
 from modumorph.errors import ConfigError
 from modumorph.robots.features import CONTEXT_DIM, DEFAULT_NUM_TOKENS, JOINT_SLOTS, PROPRIO_DIM
-
-HEIGHT_MAP_DIM = 1410
-"""47 rows x 30 columns of height samples (reference facts 3.6)."""
 
 Architecture = Literal["transformer", "mlp"]
 
 
 @dataclass(frozen=True)
 class HeightMapConfig:
-    """The exteroceptive branch for tasks ``vt`` and ``obstacles`` (reference facts 2.3, step 1).
+    """The exteroceptive branch for tasks ``vt`` and ``obstacles`` (encoded before the decoder,
+    as in the published code).
 
     An MLP with a ReLU after *every* layer (the reference keeps the final one), whose output is
     tiled over the limb tokens and concatenated before the decoder ("late" fusion).
@@ -50,7 +49,7 @@ class HeightMapConfig:
 class PolicyConfig:
     """Everything that fixes the shape and initialisation of an actor-critic.
 
-    Sizes follow reference facts 2.3-2.7 and paper Appendix A. The node-wise switches are the
+    Sizes follow the published code and paper Appendix A. The node-wise switches are the
     paper's proof-of-concept variants (Sec. 3.1.1): separate parameters per (robot, limb slot),
     looked up by ``robot_ids``; they need ``num_robots``.
     """
@@ -88,8 +87,6 @@ class PolicyConfig:
     # Gaussian head.
     action_std: float = 0.9
     learn_std: bool = False
-    # Trainer hint (paper table "ES"): the PPO KL early-stopping threshold for this method/task.
-    kl_threshold: float = 0.05
 
     def __post_init__(self) -> None:
         def fail(msg: str) -> None:

@@ -1,7 +1,7 @@
 """Named presets: the paper's methods and tasks, and a small CPU size.
 
-``make_config(method, task)`` gives the configuration the paper (and reference code, facts 8.1
-and 1.6) uses for that method on that task; ``make_policy`` builds the actor-critic from it.
+``make_config(method, task)`` gives the configuration the paper (and its published code)
+uses for that method on that task; ``make_policy`` builds the actor-critic from it.
 Every field can still be overridden by keyword, so the presets are a starting point rather than
 a closed list.
 """
@@ -11,12 +11,13 @@ from __future__ import annotations
 import difflib
 from typing import Any
 
+from modumorph.envs.tasks import TASK_NAMES, resolve_task
 from modumorph.errors import ConfigError
 
 from .config import HeightMapConfig, PolicyConfig, config_field_names
 
 METHODS = ("metamorph", "metamorph-star", "fa", "hn", "modumorph", "mlp")
-TASKS = ("ft", "incline", "exploration", "vt", "obstacles")
+TASKS = TASK_NAMES  # the task registry is modumorph.envs.tasks
 SIZES = ("paper", "small")
 
 _METHOD_ALIASES = {
@@ -26,7 +27,6 @@ _METHOD_ALIASES = {
     "fa+hn": "modumorph",
     "fa-hn": "modumorph",
 }
-_TASK_ALIASES = {"csr": "vt", "obstacle": "obstacles", "flat": "ft"}
 
 _METHOD_FLAGS: dict[str, dict[str, Any]] = {
     # MetaMorph as released: learnt PE (N(0,1)) and embedding dropout 0.1.
@@ -39,7 +39,8 @@ _METHOD_FLAGS: dict[str, dict[str, Any]] = {
     "mlp": {"architecture": "mlp"},
 }
 
-# Task-dependent sizes (reference facts 1.6): height-map MLP 1410-64-64 and decoder hidden dims.
+# Task-dependent sizes, as the published code sets them per task: the height-map MLP
+# (HEIGHT_MAP_DIM-64-64) and the decoder hidden dims.
 _TASK_FIELDS: dict[str, dict[str, Any]] = {
     "ft": {},
     "incline": {},
@@ -62,24 +63,6 @@ _SIZE_FIELDS: dict[str, dict[str, Any]] = {
     },
 }
 
-# Paper table "ES" (Appendix B): optimal KL early-stopping thresholds per method and task.
-# MetaMorph keeps the reference default KL_TARGET_COEF 20 -> 0.2 everywhere; the MLP baseline
-# is not in the table and gets the same reference default.
-_KL_TABLE: dict[str, dict[str, float]] = {
-    "metamorph-star": {
-        "ft": 0.05,
-        "incline": 0.03,
-        "exploration": 0.03,
-        "vt": 0.03,
-        "obstacles": 0.03,
-    },
-    "fa": {"ft": 0.05, "incline": 0.05, "exploration": 0.03, "vt": 0.03, "obstacles": 0.03},
-    "hn": {"ft": 0.05, "incline": 0.05, "exploration": 0.03, "vt": 0.03, "obstacles": 0.03},
-    "modumorph": {"ft": 0.05, "incline": 0.05, "exploration": 0.03, "vt": 0.03, "obstacles": 0.03},
-    "metamorph": dict.fromkeys(TASKS, 0.2),
-    "mlp": dict.fromkeys(TASKS, 0.2),
-}
-
 
 def _closest(name: str, valid: tuple[str, ...] | list[str], what: str) -> ConfigError:
     match = difflib.get_close_matches(name.strip().lower(), list(valid), n=1, cutoff=0.0)
@@ -96,22 +79,6 @@ def resolve_method(method: str) -> str:
     return key
 
 
-def resolve_task(task: str | None) -> str:
-    """Canonical task name (``None`` means flat terrain)."""
-    if task is None:
-        return "ft"
-    key = str(task).strip().lower()
-    key = _TASK_ALIASES.get(key, key)
-    if key not in TASKS:
-        raise _closest(str(task), TASKS, "task")
-    return key
-
-
-def kl_threshold(method: str, task: str | None = None) -> float:
-    """The paper's KL early-stopping threshold for ``method`` on ``task`` (table "ES")."""
-    return _KL_TABLE[resolve_method(method)][resolve_task(task)]
-
-
 def make_config(
     method: str,
     task: str | None = None,
@@ -122,7 +89,7 @@ def make_config(
 ) -> PolicyConfig:
     """Configuration of ``method`` on ``task`` at ``size``, then ``overrides`` field by field.
 
-    ``height_map`` may be overridden with ``True`` (default 1410-64-64 branch), ``False``/``None``
+    ``height_map`` may be overridden with ``True`` (default HEIGHT_MAP_DIM-64-64 branch), ``False``/``None``
     (off) or a :class:`HeightMapConfig`. Unknown fields raise :class:`ConfigError`.
     """
     name = resolve_method(method)
@@ -133,11 +100,7 @@ def make_config(
     for key in overrides:
         if key not in valid:
             raise _closest(key, valid, "policy config field")
-    values: dict[str, Any] = {
-        "method": name,
-        "num_tokens": num_tokens,
-        "kl_threshold": kl_threshold(name, task_name),
-    }
+    values: dict[str, Any] = {"method": name, "num_tokens": num_tokens}
     for part in (_SIZE_FIELDS[size], _TASK_FIELDS[task_name], _METHOD_FLAGS[name], overrides):
         values.update(part)
     hm = values.get("height_map")

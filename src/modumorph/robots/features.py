@@ -1,8 +1,8 @@
 """Layout of the per-limb feature vectors shared by robots, envs and policies.
 
-The proprioceptive vector of one limb token has 52 values (reference facts 3.2): 30 limb values
+The proprioceptive vector of one limb token has 52 values, in the published code's order: 30 limb values
 followed by two joint slots of 11 values (slot 0 = the limb's x joint, slot 1 = its y joint).
-The context vector (facts 3.5) is the static subset: 17 limb values and 9 per joint slot.
+The context vector is the static subset: 17 limb values and 9 per joint slot.
 Keeping the offsets here, in one place, lets the env fill only the dynamic entries each step and
 lets tests check the layout against the reference order.
 """
@@ -58,7 +58,7 @@ def proprio_static_columns() -> np.ndarray:
     return np.asarray(cols, dtype=np.int64)
 
 
-# Fixed context bounds of reference facts 3.5, per feature, in context order.
+# Fixed context bounds of the published code, per feature, in context order.
 _Q_LO = (0.70710678, -0.70710678, -0.70710678, 0.0)
 _Q_HI = (1.0, 0.70710678, 0.70710678, 0.0)
 _LIMB_LO = (-0.5, -0.45, -0.49) + (-0.225,) * 3 + _Q_LO + _Q_LO + (1.17809725,) + (0.05, 0.0)

@@ -7,7 +7,7 @@ up to two hinge joints placed in fixed slots by the axis letter of their name (`
 slot 0, ``limby/N`` -> slot 1), whatever order the file lists them in; the reference code instead
 assumed x before y and silently broke otherwise.
 
-The static per-limb values (reference facts 3.2/3.5) are computed here once from the compiled
+The static per-limb values (proprioception and context, see :mod:`.features`) are computed here once from the compiled
 robot, so that the env only has to fill the dynamic entries at every step.
 """
 
@@ -24,7 +24,7 @@ import numpy as np
 from modumorph.errors import RobotFileError
 from modumorph.robots import features as F
 
-# The reference puts the floor's top face at z = 1 and raises the torso by it (facts 4.1), so the
+# The reference puts the floor's top face at z = 1 and raises the torso by it, so the
 # torso's body_pos z in the features (and the context bound 2.04) includes this offset.
 GROUND_OFFSET = 1.0
 # Spawn clearance of the design space: the lowest point of the robot is 0.2 above the floor.
@@ -63,7 +63,7 @@ class Morphology:
     xml: str  # the whole MJCF document, so an env can be built without the file
     limbs: tuple[Limb, ...]
     torso_z: float  # torso height in the robot file (before the ground offset)
-    limb_static: np.ndarray  # (n, 17) raw static limb features (facts 3.2, items 5-10)
+    limb_static: np.ndarray  # (n, 17) raw static limb features (features.py)
     joint_static: np.ndarray  # (n, 2, 9) raw static joint features per slot, zeros if absent
     metadata: dict = field(default_factory=dict)
     path: Path | None = None
@@ -110,7 +110,7 @@ class Morphology:
         )
 
     def context(self) -> np.ndarray:
-        """(n, 35) context normalised by the fixed reference bounds (facts 3.5)."""
+        """(n, 35) context normalised by the published code's fixed bounds."""
         return F.normalise_context(self.context_raw())
 
 

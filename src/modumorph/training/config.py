@@ -16,10 +16,10 @@ from pathlib import Path
 from typing import Any
 
 from modumorph.config import from_dict, unknown_key_error
-from modumorph.envs.tasks import TASK_NAMES
+from modumorph.envs.tasks import TASK_NAMES, resolve_task
 from modumorph.errors import ConfigError
 from modumorph.policies.config import PolicyConfig
-from modumorph.policies.presets import make_config, resolve_method, resolve_task
+from modumorph.policies.presets import make_config, resolve_method
 
 
 def _check_ranges(cfg, prefix: str, rules: tuple) -> None:
@@ -38,9 +38,35 @@ def _check_ranges(cfg, prefix: str, rules: tuple) -> None:
             raise ConfigError(f"{prefix}{name}: expected {want}, got {value!r}")
 
 
+# Paper table "ES" (Appendix B): the best KL early-stopping threshold per method and task, the
+# default of ``PPOConfig.kl_threshold``. MetaMorph keeps the published code's default (its KL
+# target coefficient 20 gives 0.2) everywhere; the MLP baseline is not in the table and gets
+# the same default.
+_KL_TABLE: dict[str, dict[str, float]] = {
+    "metamorph-star": {
+        "ft": 0.05,
+        "incline": 0.03,
+        "exploration": 0.03,
+        "vt": 0.03,
+        "obstacles": 0.03,
+    },
+    "fa": {"ft": 0.05, "incline": 0.05, "exploration": 0.03, "vt": 0.03, "obstacles": 0.03},
+    "hn": {"ft": 0.05, "incline": 0.05, "exploration": 0.03, "vt": 0.03, "obstacles": 0.03},
+    "modumorph": {"ft": 0.05, "incline": 0.05, "exploration": 0.03, "vt": 0.03, "obstacles": 0.03},
+    "metamorph": dict.fromkeys(TASK_NAMES, 0.2),
+    "mlp": dict.fromkeys(TASK_NAMES, 0.2),
+}
+
+
+def kl_threshold(method: str, task: str | None = None) -> float:
+    """The paper's KL early-stopping threshold for ``method`` on ``task`` (table "ES")."""
+    return _KL_TABLE[resolve_method(method)][resolve_task(task)]
+
+
 @dataclass(frozen=True)
 class PPOConfig:
-    """PPO as the reference runs it (facts 1.1-1.3); fixes are switches, on by default."""
+    """PPO with the published code's hyper-parameters and loss; where we fixed its behaviour (see
+    docs/ppo.md), the fix is a switch, on by default."""
 
     num_envs: int = 32
     rollout_steps: int = 2560  # per env and iteration
@@ -224,6 +250,8 @@ PAPER_STEPS = {
     "vt": 200_000_000,
     "obstacles": 200_000_000,
 }
+# What may change when a run is resumed: where and how fast it runs, never what it trains.
+RESUME_OVERRIDES = ("device", "workers", "torch_threads", "dist_timeout_s")
 
 
 def cpu_supports_bf16() -> bool:
@@ -309,7 +337,7 @@ def resolve_train_config(preset: str = "paper", *layers: dict) -> TrainConfig:
     )
     ppo = from_dict(PPOConfig, ppo_raw, where="ppo")
     if ppo.kl_threshold is None:
-        ppo = dataclasses.replace(ppo, kl_threshold=policy.kl_threshold)
+        ppo = dataclasses.replace(ppo, kl_threshold=kl_threshold(method, task))
     if top.sampler not in ("balanced", "uniform"):
         raise ConfigError(f"sampler: expected balanced or uniform, got {top.sampler!r}")
     return dataclasses.replace(top, method=method, task=task, ppo=ppo, policy=policy)
@@ -323,6 +351,9 @@ def config_from_saved(data: dict) -> TrainConfig:
     policy = _section(data.pop("policy", {}), "policy")
     ppo = _section(data.pop("ppo", {}), "ppo")
     top = from_dict(TrainConfig, data)
+    # Runs saved before the KL table moved beside PPOConfig carry a copy in the policy section;
+    # the run used its ppo.kl_threshold, which is saved too.
+    policy.pop("kl_threshold", None)
     hm = policy.get("height_map")
     pol = from_dict(PolicyConfig, {k: v for k, v in policy.items() if k != "height_map"})
     if hm is not None:

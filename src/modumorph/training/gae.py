@@ -1,6 +1,6 @@
 """Generalised advantage estimation with correct handling of truncated episodes.
 
-The reference (facts 1.3, item 3) zeroed the TD error of a time-out step, so the return target
+The published code zeroed the TD error of a time-out step, so the return target
 of the last step of a 1000-step episode was V(s_t) and its advantage 0: the true final
 observation, thrown away by auto-reset, was never used. We bootstrap a truncated step from the
 value of its real final observation (which the vector env keeps), and a terminated step from 0.

@@ -77,7 +77,7 @@ class TrainResult:
 def resume_config(cfg: TrainConfig) -> dict:
     """The part of a config that a resumed run must share with its checkpoint: all of it
     except where and how fast it runs (the overrides ``--resume`` accepts)."""
-    from modumorph.training.command import RESUME_OVERRIDES
+    from modumorph.training.config import RESUME_OVERRIDES
 
     return {k: v for k, v in to_dict(cfg).items() if k not in RESUME_OVERRIDES}
 

@@ -18,22 +18,33 @@ from modumorph.robots.morphology import load_morphology
 from modumorph.robots.suites import resolve_suite
 
 
-def random_rollout(args) -> int:
-    task_config(args.task)  # unknown task names fail here, before any worker starts
-    suite = resolve_suite(args.robots)
+def run_rollout(args) -> int:
+    """The command line's flags, passed on as typed arguments."""
+    return random_rollout(
+        args.robots, args.task, num_envs=args.num_envs, workers=args.workers, steps=args.steps,
+        seed=args.seed,
+    )  # fmt: skip
+
+
+def random_rollout(
+    robots: str | None, task: str, *, num_envs: int, workers: int, steps: int, seed: int
+) -> int:
+    """Run ``steps`` vector steps of uniform random actions and print the returns per robot."""
+    task_config(task)  # unknown task names fail here, before any worker starts
+    suite = resolve_suite(robots)
     for path in suite.paths:  # a broken robot is named now, not when an episode draws it
         load_morphology(path, require_metadata=False)
-    make_env, num_robots = suite_env_factory(suite, args.task)
-    rng = np.random.default_rng(args.seed)
+    make_env, num_robots = suite_env_factory(suite, task)
+    rng = np.random.default_rng(seed)
     returns: dict[int, list[float]] = {}
     envs = MultiRobotVectorEnv(
-        make_env, num_robots, args.num_envs, "uniform", num_workers=args.workers, seed=args.seed
+        make_env, num_robots, num_envs, "uniform", num_workers=workers, seed=seed
     )
     try:
-        envs.reset(seed=args.seed)
+        envs.reset(seed=seed)
         shape = envs.action_space.shape
         start = time.perf_counter()
-        for _ in range(args.steps):
+        for _ in range(steps):
             _, _, _, _, infos = envs.step(rng.uniform(-1, 1, shape).astype(np.float32))
             if "_episode" in infos:
                 ep = infos["episode"]
@@ -42,9 +53,9 @@ def random_rollout(args) -> int:
         elapsed = time.perf_counter() - start
     finally:
         envs.close()
-    steps = args.steps * args.num_envs
-    print(f"suite {suite.root} ({num_robots} robots), task {args.task}, random actions")
-    print(f"{steps} env steps in {elapsed:.1f} s: {steps / elapsed:.0f} env steps/s")
+    env_steps = steps * num_envs
+    print(f"suite {suite.root} ({num_robots} robots), task {task}, random actions")
+    print(f"{env_steps} env steps in {elapsed:.1f} s: {env_steps / elapsed:.0f} env steps/s")
     if not returns:
         print("no episode finished; run more --steps")
         return 0

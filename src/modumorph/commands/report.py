@@ -18,8 +18,8 @@ def _headless() -> None:
 
 def _render(args) -> int:
     _headless()
-    from .analysis import load_run, training_robot_paths
-    from .video import render
+    from modumorph.evaluation.analysis import load_run, training_robot_paths
+    from modumorph.evaluation.video import render
 
     run = load_run(args.run_dir)
     robot = Path(args.robot) if args.robot else training_robot_paths(run)[0]
@@ -44,8 +44,7 @@ def _report(args) -> int:
     import math
 
     from modumorph.errors import ModumorphError
-
-    from .report import ReportOptions, build_report
+    from modumorph.evaluation.report import ReportOptions, build_report
 
     out = Path(args.out)  # checked before any run is loaded or rendered
     if out.exists() and not out.is_dir():

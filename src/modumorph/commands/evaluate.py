@@ -159,7 +159,7 @@ def _evaluate(args, loaded, protocol, workers: int, printer: _Printer) -> int:
             print(f"{group}: suite mean {ev.suite_mean:.2f} over {len(ev.names)} robots")
         print(format_report(report))
         return 0
-    from modumorph.training.command import eval_suite_spec
+    from modumorph.commands.train import eval_suite_spec
 
     spec = args.robots or eval_suite_spec(loaded.config)
     if not spec:

@@ -1,4 +1,9 @@
-"""``modumorph train``: resolve the config, open the run directory, train, then evaluate."""
+"""``modumorph train``: resolve the config, open the run directory, train, then evaluate.
+
+Train-then-evaluate is composed here, in the command, so that training never imports
+evaluation: the trainer returns when the checkpoint is written and this command hands the run
+to :func:`modumorph.evaluation.evaluate.evaluate_run`.
+"""
 
 from __future__ import annotations
 
@@ -15,6 +20,7 @@ from modumorph.robots.morphology import load_morphology
 from modumorph.robots.suites import Suite, held_out_split, resolve_suite
 from modumorph.training.config import (
     PAPER_STEPS,
+    RESUME_OVERRIDES,
     TrainConfig,
     config_from_saved,
     merge,
@@ -83,10 +89,6 @@ def eval_suite_spec(cfg: TrainConfig) -> str | None:
     if cfg.eval_robots == "auto":
         return held_out_split(cfg.robots)
     return cfg.eval_robots
-
-
-# What may change when a run is resumed: where and how fast it runs, never what it trains.
-RESUME_OVERRIDES = ("device", "workers", "torch_threads", "dist_timeout_s")
 
 
 def _resumed_config(args) -> TrainConfig:

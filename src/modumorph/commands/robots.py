@@ -1,0 +1,104 @@
+"""``modumorph robots generate|vary|inspect|download``: the handlers of the robots subcommands.
+
+Each takes the parsed command line, calls the typed functions of :mod:`modumorph.robots` and
+prints; heavy modules are imported inside the handlers so that ``--help`` stays instant.
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+
+from modumorph.errors import ModumorphError
+
+
+def generate(args) -> int:
+    from modumorph.robots.generate import generate_suite
+
+    existing = sorted((Path(args.out) / "xml").glob("*.xml"))
+    if existing and not args.force:
+        raise ModumorphError(
+            f"{args.out}: already holds a suite ({len(existing)} robots); choose another --out, "
+            "or add --force to write into it (robots of the same name are replaced)"
+        )
+    paths = generate_suite(Path(args.out), count=args.count, seed=args.seed, prefix=args.prefix)
+    print(f"wrote {len(paths)} robots to {args.out}")
+    return 0
+
+
+def vary(args) -> int:
+    from modumorph.robots.variations import vary_suite
+
+    written = vary_suite(Path(args.dir), Path(args.out), seed=args.seed, variants=args.variants)
+    for group, paths in written.items():
+        print(f"{group}: {len(paths)} robots in {Path(args.out) / group}")
+    return 0
+
+
+def inspect(args) -> int:
+    """Every robot is reported: a table (or JSON lines) of the good ones, then one error line
+    per robot that does not load, and exit status 2 if there was any."""
+    from modumorph.errors import RobotFileError
+    from modumorph.robots.design_space import check
+    from modumorph.robots.morphology import load_morphology
+    from modumorph.robots.suites import robot_files
+
+    paths = robot_files(args.paths)
+    records, bad = [], []
+    for path in paths:
+        try:
+            morph = load_morphology(path)
+        except RobotFileError as exc:
+            bad.append(str(exc))
+            continue
+        records.append(
+            {
+                "name": morph.name,
+                "path": str(path),
+                "num_limbs": morph.num_limbs,
+                "dof": morph.dof,
+                "tokens": morph.num_tokens,
+                "fits_tokens": morph.num_tokens <= args.tokens,
+                "outside_design_space": check(morph),
+            }
+        )
+    if args.json:
+        for rec in records:
+            print(json.dumps(rec))
+    elif records:
+        print(f"{'robot':<36} {'limbs':>5} {'dof':>4} {'tokens':>6}  design space")
+        for rec in records:
+            issues = "; ".join(rec["outside_design_space"]) or "inside"
+            fits = "" if rec["fits_tokens"] else f" (exceeds S={args.tokens})"
+            print(
+                f"{rec['name']:<36} {rec['num_limbs']:>5} {rec['dof']:>4} {rec['tokens']:>6}"
+                f"{fits}  {issues}"
+            )
+    sys.stdout.flush()
+    for line in bad:
+        print(f"modumorph: error: {line}", file=sys.stderr)
+    return 2 if bad else 0
+
+
+def download(args) -> int:
+    from modumorph.robots.download import ARCHIVE_NAME, ProgressPrinter, install
+
+    printer = None if args.no_progress else ProgressPrinter(f"downloading {ARCHIVE_NAME}")
+    try:
+        done = install(args.source, force=args.force, progress=printer)
+    finally:
+        if printer is not None:
+            printer.close()
+    counts = ", ".join(f"{split} {n}" for split, n in done.splits.items())
+    if done.already:
+        print(f"{args.name} is already installed in {done.root} ({counts} robots); "
+              "--force reinstalls it")  # fmt: skip
+        return 0
+    print(f"installed {args.name} in {done.root}: {counts} robots")
+    print(f"archive sha256 {done.sha256 or '(unpacked folder, no archive)'}")
+    for note in done.notes:
+        print(f"note: {note}")
+    names = ", ".join(f"{args.name}/{split}" for split in done.splits)
+    print(f"use the named suites {names} wherever a robots folder is accepted")
+    return 0
