@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import subprocess
 import sys
+from pathlib import Path
 
 import pytest
 
@@ -162,3 +163,19 @@ def test_download_bad_source_is_one_line(tmp_path):
     assert proc.returncode == 2 and "Traceback" not in proc.stderr
     lines = proc.stderr.strip().splitlines()
     assert len(lines) == 1 and "nothing.zip: --from: no such archive file" in lines[0]
+
+
+def test_the_entry_point_is_the_commands_main_and_package_data_exists():
+    """pyproject's ``modumorph`` script is :func:`modumorph.commands.main`, and every file
+    pattern it ships matches a file (it once declared assets/*.xml, which never existed)."""
+    import importlib
+    import tomllib
+
+    root = Path(__file__).resolve().parents[1]
+    project = tomllib.loads((root / "pyproject.toml").read_text())
+    target = project["project"]["scripts"]["modumorph"]
+    module, _, name = target.partition(":")
+    assert target == "modumorph.commands:main"
+    assert getattr(importlib.import_module(module), name) is main
+    for pattern in project["tool"]["setuptools"]["package-data"]["modumorph"]:
+        assert list((root / "src" / "modumorph").glob(pattern)), pattern

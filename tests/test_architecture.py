@@ -1,0 +1,179 @@
+"""The import graph of ``src/modumorph``: every import goes down the layers of
+``docs/architecture.md`` and no modules import each other in a circle.
+
+Read with ``ast`` (nothing is imported), imports inside functions included: a lazy import that
+runs upward is still an upward dependency, only deferred.
+"""
+
+from __future__ import annotations
+
+import ast
+from pathlib import Path
+
+PACKAGE = Path(__file__).resolve().parents[1] / "src" / "modumorph"
+
+# Lowest first; a module may import its own layer and any layer below it. The base modules
+# (errors, fileio, config: the typed-config helpers) are below everything.
+LAYERS = ("base", "robots", "envs", "policies", "training", "evaluation", "commands")
+BASE = {"modumorph", "modumorph.errors", "modumorph.fileio", "modumorph.config"}
+# Entry points above the commands: ``python -m modumorph`` and the re-export kept for the
+# ``modumorph`` scripts of older installs.
+ENTRY = {"modumorph.__main__", "modumorph.cli"}
+
+# Evaluation reads what training wrote: the run directory, its saved config and checkpoint.
+# These are the only training modules it may import.
+EVALUATION_READS = {
+    "modumorph.training.run_dir",
+    "modumorph.training.config",
+    "modumorph.training.checkpoint",
+}
+
+# Known exceptions, each with its reason. An exception that no longer occurs fails the test
+# too, so that this list only shrinks.
+KNOWN_UPWARD = {
+    # Measuring how a robot stands runs the env itself (lazy import); the default suite's
+    # selection is tuned against those figures.
+    ("modumorph.robots.stability", "modumorph.envs.unimal_env"),
+    # Issue 15 item 2 (another branch) moves the observation normaliser into the policy
+    # (policies/normalize.py); until it merges, evaluation loads it from training.
+    ("modumorph.evaluation.loading", "modumorph.training.normalize"),
+    ("modumorph.evaluation.zero_shot", "modumorph.training.normalize"),
+}
+KNOWN_CYCLES = [
+    # The robots.stability exception above closes a circle through the default suite:
+    # the env resolves robots, building the default suite selects robots by how they stand.
+    {
+        "modumorph.envs.unimal_env",
+        "modumorph.robots.suites",
+        "modumorph.robots.selection",
+        "modumorph.robots.stability",
+    },
+    # Issue 15 item 3 (another branch) folds the memo path into RolloutStepper, which
+    # removes this circle.
+    {"modumorph.policies.actor_critic", "modumorph.policies.rollout"},
+]
+
+
+def _module(path: Path) -> str:
+    parts = list(path.relative_to(PACKAGE.parent).with_suffix("").parts)
+    if parts[-1] == "__init__":
+        parts.pop()
+    return ".".join(parts)
+
+
+def _modules() -> dict[str, Path]:
+    return {_module(p): p for p in sorted(PACKAGE.rglob("*.py"))}
+
+
+def _imports(path: Path, name: str, known: set[str]) -> set[str]:
+    """The modumorph modules that ``path`` imports (``from pkg import submodule`` names the
+    submodule)."""
+    package = name if path.name == "__init__.py" else name.rsplit(".", 1)[0]
+    out = set()
+    for node in ast.walk(ast.parse(path.read_text(), str(path))):
+        if isinstance(node, ast.Import):
+            out.update(a.name for a in node.names)
+        elif isinstance(node, ast.ImportFrom):
+            if node.level:
+                base = package.split(".")[: len(package.split(".")) - node.level + 1]
+                target = ".".join([*base, *([node.module] if node.module else [])])
+            else:
+                target = node.module or ""
+            subs = {f"{target}.{a.name}" for a in node.names} & known
+            out.update(subs or {target})
+    return {m for m in out if m == "modumorph" or m.startswith("modumorph.")}
+
+
+def _graph() -> dict[str, set[str]]:
+    modules = _modules()
+    known = set(modules)
+    return {name: _imports(path, name, known) - {name} for name, path in modules.items()}
+
+
+def _layer(module: str) -> str:
+    if module in BASE:
+        return "base"
+    return module.split(".")[1]
+
+
+def _upward(graph: dict[str, set[str]]) -> set[tuple[str, str]]:
+    bad = set()
+    for source, targets in graph.items():
+        if source in ENTRY:
+            continue
+        for target in targets:
+            if target in ENTRY:
+                bad.add((source, target))
+                continue
+            low, high = LAYERS.index(_layer(target)), LAYERS.index(_layer(source))
+            if low > high:
+                bad.add((source, target))
+            elif _layer(source) == "evaluation" and _layer(target) == "training":
+                if target not in EVALUATION_READS:
+                    bad.add((source, target))
+    return bad
+
+
+def _cycles(graph: dict[str, set[str]]) -> list[set[str]]:
+    """Strongly connected components with more than one module (Tarjan)."""
+    index: dict[str, int] = {}
+    low: dict[str, int] = {}
+    stack: list[str] = []
+    on_stack: set[str] = set()
+    found: list[set[str]] = []
+
+    def visit(v: str) -> None:
+        index[v] = low[v] = len(index)
+        stack.append(v)
+        on_stack.add(v)
+        for w in graph.get(v, ()):
+            if w not in graph:
+                continue
+            if w not in index:
+                visit(w)
+                low[v] = min(low[v], low[w])
+            elif w in on_stack:
+                low[v] = min(low[v], index[w])
+        if low[v] == index[v]:
+            component = set()
+            while True:
+                w = stack.pop()
+                on_stack.discard(w)
+                component.add(w)
+                if w == v:
+                    break
+            if len(component) > 1:
+                found.append(component)
+
+    for v in sorted(graph):
+        if v not in index:
+            visit(v)
+    return found
+
+
+def _without_packages(graph: dict[str, set[str]]) -> dict[str, set[str]]:
+    """The graph without the edges into package ``__init__`` modules, which only re-export
+    their submodules (``from modumorph.policies import make_policy`` is an import of the
+    submodule that defines it)."""
+    packages = {m for m, p in _modules().items() if p.name == "__init__.py"}
+    return {m: {t for t in ts if t not in packages} for m, ts in graph.items()}
+
+
+def test_the_parser_finds_the_known_layers():
+    graph = _graph()
+    assert {_layer(m) for m in graph if m not in ENTRY} == set(LAYERS)
+    # e.g. the train command imports the trainer; training never imports the commands
+    assert "modumorph.training.trainer" in graph["modumorph.commands.train"]
+
+
+def test_no_import_runs_upward():
+    bad = _upward(_graph())
+    assert sorted(bad - KNOWN_UPWARD) == [], "upward imports (docs/architecture.md)"
+    assert sorted(KNOWN_UPWARD - bad) == [], "fixed: remove from KNOWN_UPWARD"
+
+
+def test_no_modules_import_each_other_in_a_circle():
+    cycles = _cycles(_without_packages(_graph()))
+    unknown = [c for c in cycles if c not in KNOWN_CYCLES]
+    assert unknown == [], "import circles"
+    assert [c for c in KNOWN_CYCLES if c not in cycles] == [], "fixed: remove from KNOWN_CYCLES"
