@@ -388,26 +388,3 @@ def suite_factory(
         torso_start_pose=torso_start_pose,
     )
     return suite_env_factory(suite, task, env_cfg)
-
-
-def evaluate_suite(
-    policy,
-    obs_norm: ObsNormalizer,
-    suite: Suite,
-    task: str,
-    protocol: EvalProtocol,
-    num_tokens: int = 12,
-    num_envs: int = 16,
-    workers: int = 2,
-    torso_start_pose: bool = True,
-) -> dict[str, list[float]]:
-    """{robot name: [return of each episode]} for every robot of ``suite``.
-
-    ``num_envs`` is accepted for compatibility and ignored: the envs per robot are the
-    protocol's ``envs_per_robot``, because the returns depend on it.
-    """
-    del num_envs
-    check_tokens(suite, num_tokens)
-    make_env, _ = suite_factory(suite, task, protocol, num_tokens, torso_start_pose)
-    results = rollout_robots(policy, obs_norm, make_env, suite.names, protocol, workers)
-    return {r.name: r.returns for r in results}
