@@ -22,6 +22,8 @@ from modumorph.envs.observations import ProprioWriter
 # (reward, terminated, truncated, info, unstable): a gymnasium step without the observation,
 # plus whether the physics went unstable (the observation must then be cleaned when written).
 StepState = tuple[float, bool, bool, dict[str, Any], bool]
+# One array per observation key, e.g. an env's rows of the vector env's shared buffers.
+Rows = dict[str, np.ndarray]
 
 
 class FastStepEnv(Protocol):
@@ -36,16 +38,11 @@ class FastStepEnv(Protocol):
         """Apply ``action`` and step; ``finite=True``: the caller checked every entry."""
         ...
 
-    def write_obs(
-        self,
-        out: dict[str, np.ndarray],
-        safe: bool = False,
-        statics: bool = True,
-        proprio: bool = True,
-    ) -> None:
-        """Write the current observation into ``out``; ``statics=False``: only the entries
-        that change (``out`` holds this env's full observation already), ``safe``: replace
-        non-finite values by 0, ``proprio=False``: the proprioceptive part is written."""
+    def write_obs(self, out: Rows, safe: bool = ..., statics: bool = ..., proprio: bool = ...):
+        """Write the current observation into ``out`` (defaults: ``safe=False``,
+        ``statics=True``, ``proprio=True``); ``statics=False``: only the entries that change
+        (``out`` holds this env's full observation already), ``safe``: replace non-finite
+        values by 0, ``proprio=False``: the proprioceptive part is written already."""
         ...
 
 
