@@ -34,10 +34,6 @@ KNOWN_UPWARD = {
     # Measuring how a robot stands runs the env itself (lazy import); the default suite's
     # selection is tuned against those figures.
     ("modumorph.robots.stability", "modumorph.envs.unimal_env"),
-    # Issue 15 item 2 (another branch) moves the observation normaliser into the policy
-    # (policies/normalize.py); until it merges, evaluation loads it from training.
-    ("modumorph.evaluation.loading", "modumorph.training.normalize"),
-    ("modumorph.evaluation.zero_shot", "modumorph.training.normalize"),
 }
 KNOWN_CYCLES = [
     # The robots.stability exception above closes a circle through the default suite:
@@ -48,9 +44,6 @@ KNOWN_CYCLES = [
         "modumorph.robots.selection",
         "modumorph.robots.stability",
     },
-    # Issue 15 item 3 (another branch) folds the memo path into RolloutStepper, which
-    # removes this circle.
-    {"modumorph.policies.actor_critic", "modumorph.policies.rollout"},
 ]
 
 
