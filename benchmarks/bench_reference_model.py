@@ -455,8 +455,11 @@ def _table(rows: list[dict]) -> str:
     )
     times = {(r["method"], r["model"], r["precision"]): r for r in rows if r["kind"] == "time"}
 
+    def num(x: float) -> str:
+        return f"{x:.0f}" if x >= 100 else f"{x:.3g}"
+
     def fmt(s: dict) -> str:
-        return f"{s['median']:7.0f} [{s['min']:6.0f}-{s['max']:6.0f}]"
+        return f"{num(s['median']):>7s} [{num(s['min']):>6s}-{num(s['max']):>6s}]"
 
     for r in rows:
         if r["kind"] != "ratio":
