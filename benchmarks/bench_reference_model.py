@@ -182,7 +182,7 @@ def _setup(
                     and torch.allclose(v, rv, rtol=CHECK_RTOL, atol=CHECK_ATOL)
                 )
                 ref32 = (rlp, rv)
-            else:  # bf16 against the same model's fp32
+            else:  # bf16 against fp32 (where the two models agree to ~1e-5)
                 check["bf16_vs_fp32_max_abs_diff_log_prob_ours"] = float(
                     (lp - ref32[0]).abs().max()
                 )
