@@ -388,35 +388,10 @@ def find_robot_folders(names: list[str], where: str) -> dict[str, _Folder]:
     return by_split
 
 
-def _stage_from_zip(archive: Path, staged: Path) -> dict[str, _Folder]:
-    try:
-        zf = zipfile.ZipFile(archive)
-    except (zipfile.BadZipFile, OSError) as exc:
-        raise ModumorphError(f"{archive}: not a readable zip archive, or a truncated one ({exc});"
-                             " nothing was installed") from None  # fmt: skip
-    with zf:
-        names = [i.filename for i in zf.infolist()]
-        found = find_robot_folders(names, str(archive))
-        for split, folder in found.items():
-            for kind, files in (("xml", folder.xml), ("metadata", folder.metadata)):
-                out_dir = staged / split / kind
-                out_dir.mkdir(parents=True, exist_ok=True)
-                suffix = ".xml" if kind == "xml" else ".json"
-                for robot, member in files.items():
-                    if robot not in folder.xml:
-                        continue  # a metadata file without a robot is left out
-                    try:
-                        data = zf.read(member)  # checks the member's CRC
-                    except (zipfile.BadZipFile, OSError, EOFError, zlib.error) as exc:
-                        raise ModumorphError(f"{archive}:{member}: corrupt archive member "
-                                             f"({exc}); nothing was installed") from None  # fmt: skip
-                    (out_dir / f"{robot}{suffix}").write_bytes(data)
-    return found
-
-
-def _stage_from_folder(source: Path, staged: Path) -> dict[str, _Folder]:
-    names = [p.relative_to(source).as_posix() for p in sorted(source.rglob("*")) if p.is_file()]
-    found = find_robot_folders(names, str(source))
+def _stage(found: dict[str, _Folder], staged: Path, write) -> dict[str, _Folder]:
+    """Lay the found robot folders out as ``staged/<split>/{xml,metadata}``; ``write(member,
+    dest)`` copies one archive or folder member. A metadata file without a robot is left
+    out."""
     for split, folder in found.items():
         for kind, files in (("xml", folder.xml), ("metadata", folder.metadata)):
             out_dir = staged / split / kind
@@ -424,8 +399,34 @@ def _stage_from_folder(source: Path, staged: Path) -> dict[str, _Folder]:
             suffix = ".xml" if kind == "xml" else ".json"
             for robot, member in files.items():
                 if robot in folder.xml:
-                    shutil.copyfile(source / member, out_dir / f"{robot}{suffix}")
+                    write(member, out_dir / f"{robot}{suffix}")
     return found
+
+
+def _stage_from_zip(archive: Path, staged: Path) -> dict[str, _Folder]:
+    try:
+        zf = zipfile.ZipFile(archive)
+    except (zipfile.BadZipFile, OSError) as exc:
+        raise ModumorphError(f"{archive}: not a readable zip archive, or a truncated one ({exc});"
+                             " nothing was installed") from None  # fmt: skip
+
+    def write(member: str, dest: Path) -> None:
+        try:
+            data = zf.read(member)  # checks the member's CRC
+        except (zipfile.BadZipFile, OSError, EOFError, zlib.error) as exc:
+            raise ModumorphError(f"{archive}:{member}: corrupt archive member "
+                                 f"({exc}); nothing was installed") from None  # fmt: skip
+        dest.write_bytes(data)
+
+    with zf:
+        names = [i.filename for i in zf.infolist()]
+        return _stage(find_robot_folders(names, str(archive)), staged, write)
+
+
+def _stage_from_folder(source: Path, staged: Path) -> dict[str, _Folder]:
+    names = [p.relative_to(source).as_posix() for p in sorted(source.rglob("*")) if p.is_file()]
+    found = find_robot_folders(names, str(source))
+    return _stage(found, staged, lambda member, dest: shutil.copyfile(source / member, dest))
 
 
 def _check(found: dict[str, _Folder], staged: Path, where: str) -> dict[str, int]:
