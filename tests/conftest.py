@@ -47,7 +47,6 @@ NUMERICS = (
     "tests/policies/test_actor_critic.py::test_log_prob_entropy_and_value",
     "tests/policies/test_cache.py::test_grouped_linear_matches_per_sample_einsum",
     "tests/policies/test_cache.py::test_cache_equals_plain_forward[ft-modumorph]",
-    "tests/policies/test_cache.py::test_memo_reuses_and_invalidates",
     "tests/policies/test_export.py::test_eager_export_matches[ft-modumorph]",
     "tests/policies/test_hypernet.py::test_init_hn_equals_a_plain_model_with_those_weights",
     "tests/policies/test_node_wise.py::test_outputs_depend_on_the_robot_index",
