@@ -142,20 +142,6 @@ def record(run: Path, dest: Path) -> None:
     tmp.rename(dest)
 
 
-def final_return(metrics: Path, fraction: float = 0.1) -> tuple[float, int]:
-    """Mean return over the last ``fraction`` of the iterations, and the env steps run."""
-    import csv
-
-    rows = list(csv.DictReader(metrics.open()))
-    steps = int(float(rows[-1]["env_steps"])) if rows else 0
-    ys = [float(r["mean_return"]) for r in rows if r.get("mean_return") not in ("", None)]
-    ys = [y for y in ys if np.isfinite(y)]
-    if not ys:
-        return float("nan"), steps
-    k = max(1, int(np.ceil(fraction * len(ys))))
-    return float(np.mean(ys[-k:])), steps
-
-
 def collect(study: Study, docs: Path) -> None:
     """Rebuild summary.json, the tables and the curves from the records in ``docs``."""
     from modumorph.evaluation import compare, figures
@@ -164,7 +150,9 @@ def collect(study: Study, docs: Path) -> None:
     summary = []
     for name, method, seed in done:
         rec = docs / "runs" / name
-        final, steps = final_return(rec / "metrics.csv")
+        curve = figures.read_curve(rec)
+        final = curve.final_level()  # mean return over the last 10 % of iterations
+        steps = int(curve.env_steps[-1]) if curve.env_steps.size else 0
         ev = json.loads((rec / "evaluation" / EVAL_NAME / "returns.json").read_text())
         summary.append({
             "run": name, "method": method, "seed": seed, "task": study.task,
