@@ -46,7 +46,7 @@ class OldPath:
 
 
 def _config(method: str):
-    from modumorph.training.config import resolve_train_config
+    from modumorph.runs.config import resolve_train_config
 
     layer = {"method": method, "eval_robots": None, "total_steps": 10**9}
     return resolve_train_config("cpu", layer)

@@ -117,7 +117,7 @@ def base_layer(args) -> dict:
 
 
 def make_config(args, layer: dict):
-    from modumorph.training.config import resolve_train_config
+    from modumorph.runs.config import resolve_train_config
 
     return resolve_train_config("cpu", base_layer(args), layer)
 
@@ -184,7 +184,7 @@ def random_policy(cfg, suite, iterations: int, min_episodes: int = 50) -> dict:
 
 
 def train_one(name: str, cfg, suite, runs_dir: Path) -> dict:
-    from modumorph.training.run_dir import RunDir
+    from modumorph.runs.run_dir import RunDir
     from modumorph.training.trainer import Trainer
 
     run = RunDir.create(runs_dir / name, cfg, force=True)

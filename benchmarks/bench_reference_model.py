@@ -54,7 +54,7 @@ from _reference_harness import (  # noqa: E402
 
 from modumorph.errors import ModumorphError  # noqa: E402
 from modumorph.policies import SyntheticRobots, make_policy, random_robots  # noqa: E402
-from modumorph.training.config import cpu_supports_bf16  # noqa: E402
+from modumorph.runs.config import cpu_supports_bf16  # noqa: E402
 
 PRECISIONS = ("fp32", "bf16")
 GOALS = {"fp32": 1.5, "bf16": 5.0}  # issue 13, point 3: ours / published samples/s

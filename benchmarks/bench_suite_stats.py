@@ -3,7 +3,7 @@
 PYTHONPATH=src python benchmarks/bench_suite_stats.py [--suite default] [--reference SPEC]
     [--split train] [--episodes 2] [--limit N] [--json]
 
-For each robot (``modumorph.robots.stability.measure_robot``, the env's own fall rule): one
+For each robot (``modumorph.envs.stability.measure_robot``, the env's own fall rule): one
 zero-action episode (does it fall within 200 / 1000 steps?) and ``--episodes`` uniform
 random-action episodes (their lengths, pooled over the suite). Then the limb-count and dof
 histograms, and whether the suite meets the default suite's target: each fall fraction within
@@ -22,9 +22,9 @@ import sys
 import time
 from pathlib import Path
 
+from modumorph.envs.stability import measure_robot, summarise, target_misses
 from modumorph.errors import ModumorphError
 from modumorph.robots.morphology import load_morphology
-from modumorph.robots.stability import measure_robot, summarise, target_misses
 from modumorph.robots.suites import benchmark_manifest, resolve_suite
 
 REPO = Path(__file__).resolve().parents[1]

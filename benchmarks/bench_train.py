@@ -72,7 +72,7 @@ def parse_args(argv=None) -> argparse.Namespace:
 
 
 def make_config(args, preset: str, method: str):
-    from modumorph.training.config import resolve_train_config
+    from modumorph.runs.config import resolve_train_config
 
     layer: dict = {"method": method, "task": "ft", "robots": args.robots, "seed": args.seed,
                    "eval_robots": None, "checkpoint_every": 10_000}  # fmt: skip
@@ -124,7 +124,7 @@ def time_update(policy, batch, ppo_cfg, epochs: int, bf16: bool, seed: int) -> d
 def bench_one(args, preset: str, method: str) -> dict:
     import modumorph.training.trainer as trainer_mod
     from modumorph.commands.train import training_suite
-    from modumorph.training.run_dir import RunDir
+    from modumorph.runs.run_dir import RunDir
 
     cfg = make_config(args, preset, method)
     suite = training_suite(cfg.robots, cfg.num_tokens)

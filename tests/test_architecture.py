@@ -14,37 +14,18 @@ PACKAGE = Path(__file__).resolve().parents[1] / "src" / "modumorph"
 
 # Lowest first; a module may import its own layer and any layer below it. The base modules
 # (errors, fileio, config: the typed-config helpers) are below everything.
-LAYERS = ("base", "robots", "envs", "policies", "training", "evaluation", "commands")
+# Training and evaluation are siblings above ``runs`` (the files a run writes and its readers
+# read): evaluation imports nothing from training.
+LAYERS = ("base", "robots", "envs", "policies", "runs", "training", "evaluation", "commands")
 BASE = {"modumorph", "modumorph.errors", "modumorph.fileio", "modumorph.config"}
 # Entry points above the commands: ``python -m modumorph`` and the re-export kept for the
 # ``modumorph`` scripts of older installs.
 ENTRY = {"modumorph.__main__", "modumorph.cli"}
 
-# Evaluation reads what training wrote: the run directory, its saved config and checkpoint.
-# These are the only training modules it may import.
-EVALUATION_READS = {
-    "modumorph.training.run_dir",
-    "modumorph.training.config",
-    "modumorph.training.checkpoint",
-}
-
 # Known exceptions, each with its reason. An exception that no longer occurs fails the test
 # too, so that this list only shrinks.
-KNOWN_UPWARD = {
-    # Measuring how a robot stands runs the env itself (lazy import); the default suite's
-    # selection is tuned against those figures.
-    ("modumorph.robots.stability", "modumorph.envs.unimal_env"),
-}
-KNOWN_CYCLES = [
-    # The robots.stability exception above closes a circle through the default suite:
-    # the env resolves robots, building the default suite selects robots by how they stand.
-    {
-        "modumorph.envs.unimal_env",
-        "modumorph.robots.suites",
-        "modumorph.robots.selection",
-        "modumorph.robots.stability",
-    },
-]
+KNOWN_UPWARD: set[tuple[str, str]] = set()
+KNOWN_CYCLES: list[set[str]] = []
 
 
 def _module(path: Path) -> str:
@@ -102,8 +83,7 @@ def _upward(graph: dict[str, set[str]]) -> set[tuple[str, str]]:
             if low > high:
                 bad.add((source, target))
             elif _layer(source) == "evaluation" and _layer(target) == "training":
-                if target not in EVALUATION_READS:
-                    bad.add((source, target))
+                bad.add((source, target))
     return bad
 
 
@@ -170,3 +150,16 @@ def test_no_modules_import_each_other_in_a_circle():
     unknown = [c for c in cycles if c not in KNOWN_CYCLES]
     assert unknown == [], "import circles"
     assert [c for c in KNOWN_CYCLES if c not in cycles] == [], "fixed: remove from KNOWN_CYCLES"
+
+
+def test_the_checker_flags_an_import_from_evaluation_into_training():
+    graph = {
+        "modumorph.evaluation.x": {"modumorph.training.trainer", "modumorph.runs.config"},
+        "modumorph.training.trainer": {"modumorph.runs.config"},
+        "modumorph.runs.config": {"modumorph.envs.tasks"},
+        "modumorph.envs.tasks": {"modumorph.training.trainer"},
+    }
+    assert _upward(graph) == {
+        ("modumorph.evaluation.x", "modumorph.training.trainer"),
+        ("modumorph.envs.tasks", "modumorph.training.trainer"),
+    }

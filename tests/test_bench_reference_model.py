@@ -4,24 +4,21 @@ the same function with the same trainable parameters, which is what makes its ra
 
 from __future__ import annotations
 
-import importlib
 import os
-import sys
 from pathlib import Path
 
 import pytest
 import torch
+
+from tests.conftest import benchmark_module
 
 BENCH = Path(__file__).resolve().parents[1] / "benchmarks"
 
 
 @pytest.fixture(scope="module")
 def bench():
-    sys.path.insert(0, str(BENCH))
-    try:
-        yield importlib.import_module("bench_reference_model")
-    finally:
-        sys.path.remove(str(BENCH))
+    with benchmark_module("bench_reference_model") as module:
+        yield module
 
 
 def _error_line(capsys) -> str:

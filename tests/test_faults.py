@@ -27,10 +27,10 @@ import torch
 
 from modumorph.commands import main
 from modumorph.robots.generate import generate_suite
+from modumorph.runs.checkpoint import load_checkpoint, save_checkpoint
+from modumorph.runs.logger import MetricsLogger
 from modumorph.training import ppo as ppo_mod
 from modumorph.training import trainer as trainer_mod
-from modumorph.training.checkpoint import load_checkpoint, save_checkpoint
-from modumorph.training.logger import MetricsLogger
 
 SMOKE = ["--preset", "smoke", "--no-progress"]
 
@@ -473,7 +473,7 @@ def test_generate_refuses_an_existing_suite_without_force(suite, tmp_path, capsy
 
 def test_the_update_stops_on_a_nan_loss_before_stepping(monkeypatch):
     """The unit under the NaN fault: a NaN loss raises before the optimizer steps."""
-    from modumorph.training.config import PPOConfig
+    from modumorph.runs.config import PPOConfig
 
     policy = torch.nn.Linear(2, 1)
     before = {k: v.clone() for k, v in policy.state_dict().items()}

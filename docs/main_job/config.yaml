@@ -1,8 +1,9 @@
 task: ft
 method: modumorph
 robots: default
-eval_robots: default:test
+eval_robots: auto
 eval_episodes: 2
+eval_protocol: paper
 total_steps: 1000000
 seed: 1409
 policy_size: small
@@ -11,9 +12,10 @@ workers: 2
 sampler: balanced
 checkpoint_every: 5
 deterministic: false
-bf16: true
+bf16: false
 torch_threads: 0
 device: auto
+torso_start_pose: true
 global_batch: false
 dist_timeout_s: 1800.0
 ppo:
@@ -40,6 +42,7 @@ ppo:
   kl_estimator: log_ratio
   bootstrap_truncated: true
   consistent_dropout: true
+  norm_padded_tokens: false
   obs_clip: 10.0
   reward_clip: 10.0
 policy:
@@ -80,4 +83,3 @@ policy:
   - 64
   action_std: 0.9
   learn_std: false
-  kl_threshold: 0.05

@@ -1,4 +1,4 @@
-"""Atomic file writes shared by every package that writes files users keep.
+"""Atomic file writes and output folders, shared by every package that writes files users keep.
 
 A file is written to a temporary sibling, flushed and fsynced, made world-readable (mkstemp
 creates owner-only files; suites and results are meant to be shared) and renamed over the
@@ -32,3 +32,23 @@ def write_text_atomic(path: str | Path, text: str) -> None:
         if isinstance(exc, OSError) and exc.filename in (None, tmp):
             raise OSError(exc.errno, exc.strerror, str(path)) from None
         raise
+
+
+def os_error_text(exc: OSError) -> str:
+    """``strerror`` of an OSError (e.g. 'No space left on device'), else its text."""
+    return exc.strerror or str(exc) or type(exc).__name__
+
+
+def make_folder(path: str | Path, label: str, what: str) -> Path:
+    """Create the folder ``path`` (with its parents) or raise a one-line error that starts
+    with ``label`` and calls the folder ``what`` (e.g. "the run directory")."""
+    from modumorph.errors import ModumorphError
+
+    path = Path(path)
+    if path.exists() and not path.is_dir():
+        raise ModumorphError(f"{label}: exists and is not a folder ({what} is a folder)")
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise ModumorphError(f"{label}: cannot create {what} ({os_error_text(exc)})") from None
+    return path

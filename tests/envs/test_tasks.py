@@ -383,7 +383,7 @@ def test_one_task_registry_for_env_presets_and_training():
     and the training config kept their own, shorter, list before)."""
     from modumorph.envs.tasks import TASK_ALIASES, TASK_NAMES, resolve_task
     from modumorph.policies import presets
-    from modumorph.training.config import resolve_train_config
+    from modumorph.runs.config import resolve_train_config
 
     assert presets.TASKS == TASK_NAMES and presets.resolve_task is resolve_task
     for alias, name in TASK_ALIASES.items():

@@ -182,6 +182,24 @@ def test_end_to_end_on_a_trained_run(trained, capsys):
     assert again.splitlines()[-5:] == out.splitlines()[-5:]
 
 
+def test_json_prints_one_object_with_the_summary(trained, capsys):
+    import json
+
+    run, suite = trained
+    args = ["evaluate", str(run), "--robots", str(suite), "--episodes", "2", "--workers", "0",
+            "--episode-steps", "50", "--no-progress", "--json"]  # fmt: skip
+    assert main(args) == 0
+    captured = capsys.readouterr()
+    summary = json.loads(captured.out)  # stdout is the object alone
+    data = read_evaluation(run / "evaluation" / "suite_paper_e2_t50")
+    assert summary["suite_mean"] == pytest.approx(data["suite_mean"])
+    assert summary["robot_means"] == {n: data["robots"][n]["mean"] for n in data["robots"]}
+    assert set(summary["robot_means"]) == set(open_suite(suite).names)
+    assert summary["protocol"] == data["protocol"] and summary["complete"] is True
+    assert summary["num_robots"] == 3 and summary["task"] == "ft"
+    assert "suite mean" in captured.err  # the table went to stderr
+
+
 def test_the_rollout_fast_path_evaluates_like_the_plain_path(trained):
     """Evaluation steps through ``RolloutStepper`` when the policy has it; a policy without
     it (exported, scripted) takes ``prepare``. Both give the same episodes up to float32
@@ -319,7 +337,7 @@ def test_the_run_is_evaluated_with_its_own_torso_start_pose(tmp_path, monkeypatc
     """A run trained with the start-pose context is evaluated with it, one trained without
     (``torso_start_pose=false``, or saved before the switch existed) without it."""
     from modumorph.evaluation import evaluate as evaluate_mod
-    from modumorph.training.config import config_from_saved
+    from modumorph.runs.config import config_from_saved
 
     suite = tmp_path / "suite"
     generate_suite(suite, count=1, seed=2)
@@ -363,7 +381,7 @@ def test_evaluate_defaults_to_the_test_split_of_the_training_suite(tmp_path, cap
 def test_a_checkpoint_with_the_normaliser_beside_the_model_is_evaluated(tmp_path):
     """Checkpoints of older versions keep the observation statistics in an 'obs_norm' entry
     beside the model; loading maps them into the policy."""
-    from modumorph.training.checkpoint import load_checkpoint, save_checkpoint
+    from modumorph.runs.checkpoint import load_checkpoint, save_checkpoint
 
     run = fake_run(tmp_path / "run")
     state = load_checkpoint(run / "checkpoint.pt")

@@ -44,8 +44,8 @@ def make_run(
 
     from modumorph.config import save_yaml
     from modumorph.policies.actor_critic import ActorCritic
-    from modumorph.training.checkpoint import save_checkpoint
-    from modumorph.training.config import resolve_train_config
+    from modumorph.runs.checkpoint import save_checkpoint
+    from modumorph.runs.config import resolve_train_config
     from modumorph.training.normalize import ObsNormalizer
 
     layer = {"robots": str(robots), "method": method, "seed": seed, "task": task,

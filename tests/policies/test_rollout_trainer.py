@@ -10,7 +10,7 @@ import torch
 import modumorph.training.trainer as trainer_module
 from modumorph.robots.generate import generate_suite
 from modumorph.robots.suites import open_suite
-from modumorph.training.config import resolve_train_config
+from modumorph.runs.config import resolve_train_config
 from modumorph.training.trainer import Trainer
 from tests.policies import per_sample
 
@@ -46,7 +46,7 @@ def _collect(suite: Path, method: str, plain: bool, monkeypatch) -> dict:
         if plain:
             monkeypatch.setattr(trainer_module, "RolloutStepper", _PlainStepper)
         obs, robot_ids = trainer._reset_envs()
-        return trainer._collect(obs, robot_ids).storage.batch()
+        return trainer._returns(trainer._collect(obs, robot_ids))
     finally:
         trainer.envs.close()
 

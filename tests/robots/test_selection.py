@@ -10,17 +10,18 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from modumorph.envs.stability import (
+    RobotStability,
+    SuiteStability,
+    measure_robot,
+    select,
+    summarise,
+    target_misses,
+)
 from modumorph.robots import selection as S
 from modumorph.robots.generate import generate_suite
 from modumorph.robots.genome import robot_from_genome, spawn_height
 from modumorph.robots.morphology import load_morphology, morphology_from_xml
-from modumorph.robots.stability import (
-    RobotStability,
-    SuiteStability,
-    measure_robot,
-    summarise,
-    target_misses,
-)
 from modumorph.robots.suites import DEFAULT_SUITE_VERSION, default_suite
 
 
@@ -63,7 +64,7 @@ def test_kept_candidates_pass_the_spawn_check_and_the_first_skipped_ones_fail_a_
 
 def test_select_applies_the_spawn_rule_in_candidate_order():
     rule = S.SelectionRule(max_spawn_height=0.8, min_mean_survival=0, survival_steps=1)
-    kept = S.select(77, 2, rule)
+    kept = select(77, 2, rule)
     expected = [i for i in range(kept[-1] + 1) if spawn_height(S.candidate_genome(77, i)) <= 0.8]
     assert kept == expected[:2]
 

@@ -84,28 +84,28 @@ def _install(mode: str, out: str, rank: int) -> None:
             )
             real_norm(self, batch)
 
-        real_iteration = Trainer._iteration
+        real_log = Trainer._log
 
-        def first_only(self, obs, robot_ids, total):
-            row = real_iteration(self, obs, robot_ids, total)
+        def first_only(self, *args):
+            logged = real_log(self, *args)  # after the update of the iteration just counted
             if self.iteration == 1:
                 torch.save({"after": _params(self.policy)}, f"{out}/after{rank}.pt")
-            return row
+            return logged
 
         Trainer._normalise_advantages = capture
-        Trainer._iteration = first_only
+        Trainer._log = first_only
     elif mode.startswith(("die:", "stall:")):
         kind, at = mode.split(":")
-        real_iteration = Trainer._iteration
+        real_collect = Trainer._collect
 
-        def faulty(self, obs, robot_ids, total):
+        def faulty(self, obs, robot_ids):  # at the start of iteration ``at`` + 1
             if rank == 1 and self.iteration == int(at):
                 if kind == "die":
                     os._exit(17)
                 time.sleep(3600)
-            return real_iteration(self, obs, robot_ids, total)
+            return real_collect(self, obs, robot_ids)
 
-        Trainer._iteration = faulty
+        Trainer._collect = faulty
     else:
         raise SystemExit(f"unknown mode {mode!r}")
 

@@ -8,7 +8,7 @@ import pytest
 
 from modumorph.config import parse_overrides
 from modumorph.errors import ConfigError
-from modumorph.training.config import resolve_train_config
+from modumorph.runs.config import resolve_train_config
 
 # Paper, appendix table:ES (early-stopping thresholds per method and environment).
 ES = {
@@ -51,7 +51,7 @@ def test_overrides_and_strict_keys():
 
 
 def test_cpu_preset_uses_bf16_only_where_native():
-    from modumorph.training.config import cpu_supports_bf16
+    from modumorph.runs.config import cpu_supports_bf16
 
     assert resolve_train_config("cpu").bf16 == cpu_supports_bf16()
     assert resolve_train_config("cpu", {"bf16": False}).bf16 is False
@@ -64,7 +64,7 @@ def test_bf16_follows_the_learner_device(monkeypatch):
     failing inside the first update."""
     import torch
 
-    from modumorph.training.config import cpu_supports_bf16, learner_supports_bf16
+    from modumorph.runs.config import cpu_supports_bf16, learner_supports_bf16
     from modumorph.training.placement import check_bf16
 
     assert learner_supports_bf16("cpu") == cpu_supports_bf16()

@@ -21,7 +21,7 @@ import torch.distributed as dist
 
 from modumorph.commands import main
 from modumorph.robots.generate import generate_suite
-from modumorph.training.config import resolve_train_config
+from modumorph.runs.config import resolve_train_config
 from modumorph.training.distributed import DistContext, rank_seed
 from modumorph.training.ppo import ppo_update
 from modumorph.training.shards import ShardSampler, shard_robots
@@ -399,8 +399,8 @@ def test_a_signal_while_waiting_on_a_stalled_rank_saves_within_the_grace_period(
 
 def test_a_one_rank_checkpoint_resumes_on_two_ranks(suite, tmp_path, monkeypatch):
     from modumorph.robots.suites import open_suite
+    from modumorph.runs.run_dir import RunDir
     from modumorph.training import trainer as trainer_mod
-    from modumorph.training.run_dir import RunDir
 
     cfg = resolve_train_config("smoke", {"robots": str(suite), "total_steps": 1024,
                                          "eval_robots": None, "checkpoint_every": 100})  # fmt: skip

@@ -91,7 +91,7 @@ def test_reward_scaler_divides_by_return_std_and_resets_on_done():
 def test_host_copy_is_a_deep_copy_on_the_cpu_and_checkpoints_round_trip(tmp_path):
     """The failure snapshot must not share storage with the live state (it is taken after
     every update and saved only if a later one fails)."""
-    from modumorph.training.checkpoint import host_copy, load_checkpoint, save_checkpoint
+    from modumorph.runs.checkpoint import host_copy, load_checkpoint, save_checkpoint
 
     live = {"w": torch.ones(3), "stats": {"mean": np.zeros(2)}, "hist": [torch.arange(2)],
             "pair": (1, "a"), "step": 5}  # fmt: skip

@@ -7,7 +7,7 @@ import pytest
 import torch
 
 from modumorph.policies import make_policy, random_robots
-from modumorph.training.config import PPOConfig
+from modumorph.runs.config import PPOConfig
 from modumorph.training.ppo import learning_rate, ppo_update
 
 

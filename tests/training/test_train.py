@@ -14,9 +14,9 @@ from modumorph.commands import main
 from modumorph.errors import ConfigError, ModumorphError
 from modumorph.robots.generate import generate_suite
 from modumorph.robots.suites import open_suite
+from modumorph.runs.config import resolve_train_config
+from modumorph.runs.run_dir import RunDir
 from modumorph.training import trainer as trainer_mod
-from modumorph.training.config import resolve_train_config
-from modumorph.training.run_dir import RunDir
 from modumorph.training.trainer import Trainer
 
 
@@ -168,18 +168,18 @@ def test_resume_after_a_kill_logs_each_iteration_once(tiny_suite, tmp_path, monk
     """Rows logged after the last checkpoint are redone on resume, not duplicated."""
     cfg = _cfg(tiny_suite, checkpoint_every=2)  # 4 iterations, checkpoints at 2 and 4
     out = tmp_path / "run"
-    real_iteration = Trainer._iteration
+    real_collect = Trainer._collect
 
-    def killed_in_fourth(self, obs, robot_ids, total):
+    def killed_in_fourth(self, obs, robot_ids):  # the start of iteration 4
         if self.iteration == 3:  # iteration 3 is logged, its checkpoint never written
             raise SystemExit("killed")  # like SIGKILL: no handler saves anything
-        return real_iteration(self, obs, robot_ids, total)
+        return real_collect(self, obs, robot_ids)
 
-    monkeypatch.setattr(Trainer, "_iteration", killed_in_fourth)
+    monkeypatch.setattr(Trainer, "_collect", killed_in_fourth)
     with pytest.raises(SystemExit):
         Trainer(cfg, open_suite(tiny_suite), RunDir.create(out, cfg), False).train()
     assert len((out / "metrics.csv").read_text().splitlines()) == 1 + 3
-    monkeypatch.setattr(Trainer, "_iteration", real_iteration)
+    monkeypatch.setattr(Trainer, "_collect", real_collect)
     assert main(["train", "--resume", str(out), "--no-progress", "--no-eval"]) == 0
     rows = (out / "metrics.csv").read_text().splitlines()[1:]
     assert [int(r.split(",")[0]) for r in rows] == [1, 2, 3, 4]
@@ -194,17 +194,17 @@ def test_resume_takes_only_the_overrides_that_do_not_change_the_run(
     machine, more workers); what it trains may not."""
     cfg = _cfg(tiny_suite, checkpoint_every=1)
     out = tmp_path / "run"
-    real_iteration = Trainer._iteration
+    real_collect = Trainer._collect
 
-    def killed_in_second(self, obs, robot_ids, total):
+    def killed_in_second(self, obs, robot_ids):
         if self.iteration == 1:
             raise SystemExit("killed")
-        return real_iteration(self, obs, robot_ids, total)
+        return real_collect(self, obs, robot_ids)
 
-    monkeypatch.setattr(Trainer, "_iteration", killed_in_second)
+    monkeypatch.setattr(Trainer, "_collect", killed_in_second)
     with pytest.raises(SystemExit):
         Trainer(cfg, open_suite(tiny_suite), RunDir.create(out, cfg), False).train()
-    monkeypatch.setattr(Trainer, "_iteration", real_iteration)
+    monkeypatch.setattr(Trainer, "_collect", real_collect)
     resume = ["train", "--resume", str(out), "--no-progress", "--no-eval"]
     for extra, named in ((["ppo.lr=1.0"], "ppo"), (["--task", "incline"], "task")):
         assert main([*resume, *extra]) == 2

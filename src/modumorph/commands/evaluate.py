@@ -7,6 +7,7 @@ stays instant.
 
 from __future__ import annotations
 
+import json
 import os
 import sys
 from pathlib import Path
@@ -16,7 +17,7 @@ from modumorph.errors import ModumorphError
 EVALUATE_USAGE = """\
 modumorph evaluate RUN_DIR [--robots DIR] [--episodes N] [--deterministic]
                    [--terminate-on-fall] [--protocol paper|published] [--workers W]
-                   [--seed S] [--out NAME]
+                   [--seed S] [--out NAME] [--json]
 modumorph evaluate RUN_DIR --variants DIR [--robots DIR] [...the same options]"""
 COMPARE_USAGE = """\
 modumorph compare RUN_DIR [RUN_DIR ...] [--by method] [--eval NAME]
@@ -58,6 +59,9 @@ def register(subparsers) -> None:
     ev.add_argument("--out", metavar="NAME", help="output folder name under RUN_DIR/evaluation "
                     "(default: <suite folder>_<protocol tag>)")  # fmt: skip
     ev.add_argument("--no-progress", action="store_true", help="no per-robot progress lines")
+    ev.add_argument("--json", action="store_true", help="print only the summary as one JSON "
+                    "object on stdout (suite mean, per-robot means, protocol); the rest goes to "
+                    "stderr")  # fmt: skip
     ev.set_defaults(handler=run_evaluate)
 
     cmp = subparsers.add_parser(
@@ -86,20 +90,25 @@ def register(subparsers) -> None:
 
 
 class _Printer:
-    """Header and resume count on stdout; one progress line per robot on stderr."""
+    """Header and resume count on stdout (stderr with ``--json``, whose stdout is the JSON
+    object alone); one progress line per robot on stderr."""
 
-    def __init__(self, show_progress: bool):
+    def __init__(self, show_progress: bool, stream=None):
         self.show_progress = show_progress
+        self.stream = stream  # None: stdout at the time of printing
         self.folder = None  # the evaluation running now
+
+    def say(self, text: str) -> None:
+        print(text, file=self.stream or sys.stdout, flush=True)
 
     def start(self, ev) -> None:
         from modumorph.evaluation.evaluate import format_header
 
         self.folder = ev.path
-        print(format_header(ev), flush=True)
+        self.say(format_header(ev))
         done = len(ev.results)
         if done:
-            print(f"  resuming: {done} of {len(ev.names)} robots already evaluated", flush=True)
+            self.say(f"  resuming: {done} of {len(ev.names)} robots already evaluated")
 
     def robot(self, done: int, total: int, result) -> None:
         if self.show_progress:
@@ -136,7 +145,7 @@ def run_evaluate(args) -> int:
         args.episode_steps,
     )  # fmt: skip
     workers = _workers(args, loaded.config)
-    printer = _Printer(not args.no_progress)
+    printer = _Printer(not args.no_progress, sys.stderr if args.json else None)
     try:
         return _evaluate(args, loaded, protocol, workers, printer)
     except KeyboardInterrupt:
@@ -156,8 +165,11 @@ def _evaluate(args, loaded, protocol, workers: int, printer: _Printer) -> int:
         report = evaluate_variants(loaded, args.variants, protocol, workers, args.robots,
                                    args.out, printer)  # fmt: skip
         for group, ev in report.evaluations.items():
-            print(f"{group}: suite mean {ev.suite_mean:.2f} over {len(ev.names)} robots")
-        print(format_report(report))
+            printer.say(f"{group}: suite mean {ev.suite_mean:.2f} over {len(ev.names)} robots")
+        printer.say(format_report(report))
+        if args.json:
+            groups = {group: json_summary(ev) for group, ev in report.evaluations.items()}
+            print(json.dumps({"run": str(loaded.path), "variants": groups}))
         return 0
     from modumorph.commands.train import eval_suite_spec
 
@@ -170,9 +182,31 @@ def _evaluate(args, loaded, protocol, workers: int, printer: _Printer) -> int:
         raise ModumorphError(f"{loaded.path}: the run {why}; pass --robots DIR")
     suite = resolve_suite(spec)
     ev = evaluate_run(loaded, suite, protocol, workers, args.out, progress=printer)
-    print(format_table(ev))
-    print(f"wrote {ev.path}/returns.json, returns.csv, robots.csv")
+    printer.say(format_table(ev))
+    printer.say(f"wrote {ev.path}/returns.json, returns.csv, robots.csv")
+    if args.json:
+        print(json.dumps({"run": str(loaded.path), **json_summary(ev)}))
     return 0
+
+
+def json_summary(ev) -> dict:
+    """What ``evaluate --json`` prints for one evaluation: the suite mean (the mean of the
+    per-robot means) with its spread over robots, every robot's mean, and the protocol; the
+    episodes themselves are in the evaluation's returns.json."""
+    full = ev.to_json()
+    return {
+        "suite": full.get("suite"),
+        "task": full.get("task"),
+        "method": full.get("method"),
+        "checkpoint": full.get("checkpoint"),
+        "protocol": full.get("protocol"),
+        "num_robots": full["num_robots"],
+        "complete": full["complete"],
+        "suite_mean": full["suite_mean"],
+        "suite_std_over_robots": full["suite_std_over_robots"],
+        "robot_means": {name: r["mean"] for name, r in full["robots"].items()},
+        "evaluation": str(ev.path),
+    }
 
 
 def run_compare(args) -> int:

@@ -43,18 +43,11 @@ def _report(args) -> int:
     _headless()
     import math
 
-    from modumorph.errors import ModumorphError
     from modumorph.evaluation.report import ReportOptions, build_report
+    from modumorph.fileio import make_folder
 
-    out = Path(args.out)  # checked before any run is loaded or rendered
-    if out.exists() and not out.is_dir():
-        raise ModumorphError(f"--out {out}: exists and is not a folder (the report is a folder)")
-    try:
-        out.mkdir(parents=True, exist_ok=True)
-    except OSError as exc:
-        raise ModumorphError(
-            f"--out {out}: cannot create the report folder ({exc.strerror})"
-        ) from None
+    # checked before any run is loaded or rendered
+    make_folder(args.out, f"--out {args.out}", "the report")
     opts = ReportOptions(
         robots=tuple(Path(p) for p in args.robots or ()),
         frames=args.frames, steps=args.steps, seed=args.seed, deterministic=args.deterministic,

@@ -18,7 +18,7 @@ from modumorph.errors import ModumorphError
 from modumorph.policies.presets import resolve_task
 from modumorph.robots.morphology import load_morphology
 from modumorph.robots.suites import Suite, held_out_split, resolve_suite
-from modumorph.training.config import (
+from modumorph.runs.config import (
     PAPER_STEPS,
     RESUME_OVERRIDES,
     TrainConfig,
@@ -26,7 +26,7 @@ from modumorph.training.config import (
     merge,
     resolve_train_config,
 )
-from modumorph.training.run_dir import RunDir
+from modumorph.runs.run_dir import RunDir
 
 # Single-robot budgets of the paper. SR-fair is the per-robot share of the task's multi-robot
 # budget: PAPER_STEPS[task] over the paper's 100 training robots, so 1M steps for ft, incline

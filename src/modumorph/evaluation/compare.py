@@ -26,7 +26,7 @@ from modumorph.errors import ModumorphError
 from modumorph.evaluation.evaluate import list_evaluations, read_evaluation
 from modumorph.evaluation.stats import Marks, mark_best, mean_std
 from modumorph.policies.presets import METHODS, TASKS
-from modumorph.training.run_dir import RunDir
+from modumorph.runs.run_dir import RunDir
 
 METHOD_LABELS = {
     "metamorph": "MetaMorph",

@@ -123,7 +123,7 @@ class RunCurve:
 
 def read_curve(run_dir: str | Path) -> RunCurve:
     """The curve of a run directory (its config and ``metrics.csv``); one-line errors."""
-    from modumorph.training.run_dir import RunDir
+    from modumorph.runs.run_dir import RunDir
 
     run, cfg = RunDir.open(run_dir, with_logger=False)
     path = run.path / "metrics.csv"
@@ -293,7 +293,7 @@ def variant_scores_from_runs(run_dirs: Sequence[str | Path]) -> dict:
     """
     import json
 
-    from modumorph.training.run_dir import RunDir
+    from modumorph.runs.run_dir import RunDir
 
     out: dict[str, dict[str, dict[str, list[float]]]] = {}
     for run_dir in run_dirs:

@@ -13,8 +13,8 @@ from pathlib import Path
 from modumorph.errors import ModumorphError
 from modumorph.policies.actor_critic import ActorCritic
 from modumorph.policies.normalize import ObsNormalizer, with_normalizer
-from modumorph.training.config import TrainConfig
-from modumorph.training.run_dir import CHECKPOINT, CONFIG, RunDir
+from modumorph.runs.config import TrainConfig
+from modumorph.runs.run_dir import CHECKPOINT, CONFIG, RunDir
 
 
 @dataclass
@@ -51,7 +51,7 @@ def load_run_policy(run_dir: str | Path) -> LoadedRun:
     ckpt_path = run.path / CHECKPOINT
     if not ckpt_path.is_file():
         raise ModumorphError(f"{run.path}: no checkpoint ({CHECKPOINT}); train the run first")
-    from modumorph.training.checkpoint import first_non_finite, load_checkpoint
+    from modumorph.runs.checkpoint import first_non_finite, load_checkpoint
 
     state = load_checkpoint(ckpt_path)
     if not isinstance(state.get("model"), dict):
@@ -99,7 +99,7 @@ def load_run_policy(run_dir: str | Path) -> LoadedRun:
 
 def _load_weights(policy: ActorCritic, weights, ckpt_path: Path, cfg_path: Path) -> None:
     """Strict load with a one-line message naming the first mismatching parameter."""
-    from modumorph.training.checkpoint import weights_problem
+    from modumorph.runs.checkpoint import weights_problem
 
     problem = weights_problem(policy.state_dict(), weights)
     if problem is None:

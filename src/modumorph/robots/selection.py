@@ -21,7 +21,7 @@ Unimal-100's train robots (``benchmarks/bench_suite_stats.py`` prints both side 
    what the evolution kept.
 
 About one candidate in 15 passes (train: 100 of 1,418, test: 100 of 1,654). The checks ran
-once, offline (:func:`select`); the indices of the kept candidates are stored in
+once, offline (:func:`modumorph.envs.stability.select`, which runs the env); the indices of the kept candidates are stored in
 :data:`DEFAULT_SELECTION`, so building the suite on first use only generates those robots
 (seconds), and every machine gets the same files whatever its MuJoCo build does with chaotic
 random-action episodes.
@@ -29,14 +29,11 @@ random-action episodes.
 
 from __future__ import annotations
 
-from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
 
-from modumorph.errors import ConfigError
-from modumorph.robots.genome import GeneratedRobot, Genome, robot_from_genome, spawn_height
-from modumorph.robots.morphology import morphology_from_xml
+from modumorph.robots.genome import Genome
 
 # Limb counts of Unimal-100's 100 train robots (limbs -> robots), measured on the files.
 UNIMAL100_LIMB_COUNTS = {4: 1, 5: 5, 6: 8, 7: 16, 8: 28, 9: 26, 10: 16}
@@ -61,64 +58,6 @@ def candidate_genome(seed: int, index: int) -> Genome:
     from modumorph.robots.generate import generate_genome
 
     child = np.random.SeedSequence(seed).spawn(index + 1)[index]
-    return generate_genome(np.random.default_rng(child), LIMB_TARGETS)
-
-
-def check_candidate(robot: GeneratedRobot, rule: SelectionRule) -> str | None:
-    """None if ``robot`` passes the simulated check of ``rule``, else why not."""
-    from modumorph.robots.stability import measure_robot
-
-    morph = morphology_from_xml(robot.xml, name=robot.name)
-    result = measure_robot(
-        morph,
-        zero_steps=0,
-        random_episodes=rule.survival_episodes,
-        random_steps=rule.survival_steps,
-        seed=rule.seed,
-    )
-    mean = float(np.mean(result.random_lengths))
-    if mean < rule.min_mean_survival:
-        return f"survives random actions {mean:g} steps on average (< {rule.min_mean_survival:g})"
-    return None
-
-
-def select(
-    seed: int,
-    count: int,
-    rule: SelectionRule | None = None,
-    *,
-    prefix: str = "gen",
-    progress: Callable[[int, int], None] | None = None,
-) -> list[int]:
-    """Indices of the first ``count`` candidates of ``seed`` that pass every check.
-
-    ``progress(tried, kept)`` is called after each candidate. Takes minutes for 100 robots:
-    this is how :data:`DEFAULT_SELECTION` was made, not something run on first use.
-    """
-    rule = rule or SelectionRule()
-    if count < 0:
-        raise ConfigError(f"count must be >= 0, got {count}")
-    children = iter(())
-    kept: list[int] = []
-    index = -1
-    batch = 256
-    while len(kept) < count:
-        index += 1
-        if index % batch == 0:  # spawn children in blocks: candidate i is child i either way
-            children = iter(np.random.SeedSequence(seed).spawn(index + batch)[index:])
-        genome = _grow(next(children))
-        if spawn_height(genome) <= rule.max_spawn_height:
-            robot = robot_from_genome(genome, f"{prefix}-{seed}-{index}")
-            if check_candidate(robot, rule) is None:
-                kept.append(index)
-        if progress is not None:
-            progress(index + 1, len(kept))
-    return kept
-
-
-def _grow(child: np.random.SeedSequence) -> Genome:
-    from modumorph.robots.generate import generate_genome
-
     return generate_genome(np.random.default_rng(child), LIMB_TARGETS)
 
 

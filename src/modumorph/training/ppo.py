@@ -18,10 +18,9 @@ import numpy as np
 import torch
 
 from modumorph.errors import ModumorphError
-from modumorph.training.config import PPOConfig
+from modumorph.runs.config import PPOConfig
+from modumorph.runs.logger import RATIO_BINS
 from modumorph.training.storage import minibatches
-
-RATIO_BINS = np.linspace(0.0, 2.0, 41)  # histogram bins of the probability ratio per epoch
 
 
 class NonFiniteError(ModumorphError):

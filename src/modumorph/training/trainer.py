@@ -37,24 +37,25 @@ from modumorph.envs.sampling import make_sampler
 from modumorph.envs.unimal_env import EnvConfig
 from modumorph.envs.vector import MultiRobotVectorEnv
 from modumorph.errors import ModumorphError
+from modumorph.fileio import os_error_text
 from modumorph.policies.actor_critic import ActorCritic
 from modumorph.policies.inputs import torch_observation
 from modumorph.policies.normalize import UNSTABLE_LOOKBACK, ObsNormalizer, with_normalizer
 from modumorph.policies.rollout import RolloutStepper
 from modumorph.robots.morphology import load_morphology
 from modumorph.robots.suites import Suite
-from modumorph.training.checkpoint import (
+from modumorph.runs.checkpoint import (
     CheckpointWriteError,
     first_non_finite,
     host_copy,
     weights_problem,
 )
-from modumorph.training.config import TrainConfig
+from modumorph.runs.config import TrainConfig
+from modumorph.runs.run_dir import CONFIG, RunDir
 from modumorph.training.distributed import DistContext, RankLostError, rank_seed
 from modumorph.training.normalize import RewardScaler, sync_statistics
 from modumorph.training.placement import check_bf16, check_layout, single_process
 from modumorph.training.ppo import NonFiniteError, UpdateStats, learning_rate, ppo_update
-from modumorph.training.run_dir import CONFIG, RunDir, os_error_text
 from modumorph.training.shards import ShardSampler, robot_cost, shard_robots
 from modumorph.training.stop import StopSignal
 from modumorph.training.storage import Batch, RolloutStorage
@@ -72,23 +73,15 @@ class TrainResult:
 
 @dataclass
 class Collected:
-    """One rollout: its storage (returns computed) and the observation to go on from."""
+    """One rollout: its storage, the values that bootstrap its returns, and the observation
+    that the next rollout goes on from."""
 
     storage: RolloutStorage
+    last_values: np.ndarray  # V(obs) of the observation after the last step
     obs: dict[str, torch.Tensor]
     robot_ids: torch.Tensor
     time_sim: float
     time_inference: float
-
-
-@dataclass
-class IterationResult:
-    """What one iteration logged, where the next one starts, and whether to stop now."""
-
-    row: dict
-    obs: dict[str, torch.Tensor]
-    robot_ids: torch.Tensor
-    stop: bool  # some rank was asked to stop: every rank stops after this iteration
 
 
 @dataclass
@@ -134,7 +127,7 @@ class UpdateSums:
 def resume_config(cfg: TrainConfig) -> dict:
     """The part of a config that a resumed run must share with its checkpoint: all of it
     except where and how fast it runs (the overrides ``--resume`` accepts)."""
-    from modumorph.training.config import RESUME_OVERRIDES
+    from modumorph.runs.config import RESUME_OVERRIDES
 
     return {k: v for k, v in to_dict(cfg).items() if k not in RESUME_OVERRIDES}
 
@@ -366,8 +359,7 @@ class Trainer:
 
     # -- one iteration --------------------------------------------------------------------------
     def _collect(self, obs, robot_ids) -> Collected:
-        """One rollout of ``rollout_steps`` vector env steps from ``obs``, into a storage
-        whose returns are computed (GAE, with truncated episodes bootstrapped)."""
+        """One rollout of ``rollout_steps`` vector env steps from ``obs``, into a storage."""
         cfg, ppo, dev = self.cfg, self.ppo, self.device
         if self._pending_obs is not None:  # the last iteration's final observation
             obs, self._pending_obs = self._torch_obs(self._pending_obs, update=True), None
@@ -419,8 +411,14 @@ class Trainer:
             last_values = stepper.value(obs, robot_ids).cpu().numpy()
         torch.set_num_threads(update_threads)
         self.obs_norm.commit()  # before the statistics are merged across ranks and saved
-        storage.compute_returns(last_values, ppo.gamma, ppo.gae_lambda, ppo.bootstrap_truncated)
-        return Collected(storage, obs, robot_ids, t_sim, t_inf)
+        return Collected(storage, last_values, obs, robot_ids, t_sim, t_inf)
+
+    def _returns(self, rollout: Collected) -> Batch:
+        """GAE returns of ``rollout`` (truncated episodes bootstrapped), as one batch."""
+        ppo = self.ppo
+        rollout.storage.compute_returns(rollout.last_values, ppo.gamma, ppo.gae_lambda,
+                                        ppo.bootstrap_truncated)  # fmt: skip
+        return rollout.storage.batch()
 
     def _final_values(self, infos: dict, rows: np.ndarray) -> np.ndarray:
         """V(true final observation) of the envs whose episode was truncated this step."""
@@ -480,7 +478,6 @@ class Trainer:
 
     # -- the run --------------------------------------------------------------------------------
     def train(self) -> TrainResult:
-        cfg = self.cfg
         total = self.total_iterations
         interrupted = False
         bar = _progress(total, self.iteration, enabled=self.progress and self.dist.is_main)
@@ -488,30 +485,12 @@ class Trainer:
         # The state after the last completed update; an interruption or a failure saves this,
         # never a half-collected or half-updated state. Only rank 0 writes, so only it keeps one.
         self._latest = self._snapshot()
-        obs = robot_ids = None
         self._stop = StopSignal(cooperative=self.dist.enabled)
         # A collective still waiting some seconds after a stop signal gives up (a lost peer).
         self.dist.interrupted = self._stop_requested
         try:
             with self._stop:
-                while self.iteration < total:
-                    self._doing = self.iteration + 1  # named by a failure, its save included
-                    boundary = cfg.deterministic and self.iteration % cfg.checkpoint_every == 0
-                    if obs is None or boundary:
-                        obs, robot_ids = self._reset_envs()
-                    result = self._iteration(obs, robot_ids, total)
-                    self._latest = self._snapshot()
-                    obs, robot_ids, row = result.obs, result.robot_ids, result.row
-                    curve.append(row["mean_return"])
-                    if bar is not None:
-                        bar.update(1)
-                        bar.set_postfix(
-                            steps_s=f"{row['steps_per_s']:.0f}", ret=f"{row['mean_return']:.1f}"
-                        )
-                    if self.iteration % cfg.checkpoint_every == 0 or self.iteration == total:
-                        self.save()
-                    if result.stop:  # a rank was asked to stop: all stop here
-                        raise KeyboardInterrupt
+                self._learn(total, bar, curve)
         except KeyboardInterrupt:
             interrupted = True
             self._save_snapshot(self._latest)
@@ -557,6 +536,39 @@ class Trainer:
                       "normaliser; see 'unstable' in metrics.jsonl)")  # fmt: skip
         unstable = {k: (v[0], v[1]) for k, v in self.unstable.items() if v[0]}
         return TrainResult(self.iteration, self.env_steps, interrupted, curve, unstable)
+
+    def _learn(self, total: int, bar, curve: list[float]) -> None:
+        """The loop, as rsl_rl's ``learn``: collect, returns, update, log, save. Every way
+        out of it (a stop, a lost rank, a failure) is handled by :meth:`train`."""
+        cfg = self.cfg
+        obs = robot_ids = None
+        while self.iteration < total:
+            self._doing = self.iteration + 1  # named by a failure, its save included
+            boundary = cfg.deterministic and self.iteration % cfg.checkpoint_every == 0
+            if obs is None or boundary:
+                obs, robot_ids = self._reset_envs()
+            lr = self._schedule_learning_rate()
+            start = time.perf_counter()
+            rollout = self._collect(obs, robot_ids)
+            batch = self._returns(rollout)
+            t0 = time.perf_counter()
+            stats = self._update(batch)
+            t_update = time.perf_counter() - t0
+            self.iteration += 1
+            self.env_steps += self.global_batch_size
+            row, stop = self._log(rollout, batch, stats, lr, time.perf_counter() - start, t_update)
+            self._latest = self._snapshot()
+            obs, robot_ids = rollout.obs, rollout.robot_ids
+            curve.append(row["mean_return"])
+            if bar is not None:
+                bar.update(1)
+                bar.set_postfix(
+                    steps_s=f"{row['steps_per_s']:.0f}", ret=f"{row['mean_return']:.1f}"
+                )
+            if self.iteration % cfg.checkpoint_every == 0 or self.iteration == total:
+                self.save()
+            if stop:  # a rank was asked to stop: all stop here
+                raise KeyboardInterrupt
 
     def _after_failure(self, retry_save: bool) -> str:
         """Save the state after the last completed update, if possible; returns what is on
@@ -629,33 +641,39 @@ class Trainer:
         std = float(np.sqrt(max(sums[2] / sums[0] - mean**2, 0.0)))
         batch["advantages"] = ((adv - mean) / (std + 1e-5)).float()
 
-    def _iteration(self, obs, robot_ids, total: int) -> IterationResult:
-        """Collect, returns, update, merge the statistics of every rank, log."""
-        cfg, dist = self.cfg, self.dist
-        # Schedule by the fraction of the step budget spent (= iteration / total as long as
-        # the global batch never changed).
+    def _schedule_learning_rate(self) -> float:
+        """Set this iteration's learning rate, scheduled by the fraction of the step budget
+        spent (= iteration / total as long as the global batch never changed)."""
         done = self.env_steps / self.global_batch_size
-        lr = learning_rate(cfg.ppo, done, max(1, cfg.total_steps // self.global_batch_size))
+        lr = learning_rate(self.ppo, done, max(1, self.cfg.total_steps // self.global_batch_size))
         for group in self.optimizer.param_groups:
             group["lr"] = lr
-        start = time.perf_counter()
-        rollout = self._collect(obs, robot_ids)
-        batch = rollout.storage.batch()
-        t0 = time.perf_counter()
+        return lr
+
+    def _update(self, batch: Batch) -> UpdateStats:
+        """PPO's update on this rank's batch (gradients averaged over the ranks), then the
+        normalisers' statistics merged over the ranks: all of them are the model's state."""
+        dist = self.dist
         self._normalise_advantages(batch)
         stats = ppo_update(
-            self.policy, self.optimizer, batch, self.ppo, self.generator, cfg.bf16, dist=dist
+            self.policy, self.optimizer, batch, self.ppo, self.generator, self.cfg.bf16, dist=dist
         )
         self._check_finite_parameters()
-        t_upd = time.perf_counter() - t0
         sync_statistics(self.obs_norm.rms, dist, "the observation statistics merge")
         sync_statistics(self.reward_scaler.rms, dist, "the return statistics merge")
+        return stats
+
+    def _log(
+        self, rollout: Collected, batch: Batch, stats: UpdateStats, lr: float, elapsed: float,
+        t_update: float,
+    ) -> tuple[dict, bool]:  # fmt: skip
+        """Merge the episode and update statistics of every rank and log one row; returns
+        the row and whether some rank was asked to stop (then every rank stops now)."""
+        dist = self.dist
         self.envs.end_iteration()  # with shards: merges the sampler's episode statistics
         recent, lengths, robots, unstable = self._gather_episodes()
         self.episode_returns.extend(recent)
         self.episode_lengths.extend(lengths)
-        self.iteration += 1
-        self.env_steps += self.global_batch_size
         sums = UpdateSums.of(batch, stats, self._stop.requested).merged(
             dist, "the update statistics"
         )
@@ -663,7 +681,6 @@ class Trainer:
         stats.policy_loss, stats.value_loss = sums.policy_loss / k, sums.value_loss / k
         stats.entropy, stats.clip_fraction = sums.entropy / k, sums.clip_fraction / k
         stats.grad_norm = sums.grad_norm / k
-        elapsed = time.perf_counter() - start
         row = {
             "iteration": self.iteration,
             "env_steps": self.env_steps,
@@ -677,7 +694,7 @@ class Trainer:
             "steps_per_s": self.global_batch_size / elapsed,
             "time_sim": rollout.time_sim,
             "time_inference": rollout.time_inference,
-            "time_update": t_upd,
+            "time_update": t_update,
         }
         if self.run is not None:
             extras = {"ratio_hist": stats.ratio_hist, "robots": robots, "unstable": unstable,
@@ -686,7 +703,7 @@ class Trainer:
         # Keep the episode history bounded (the checkpoint stores the last 1000 returns).
         del self.episode_returns[: max(0, len(self.episode_returns) - 1000)]
         del self.episode_lengths[: max(0, len(self.episode_lengths) - 1000)]
-        return IterationResult(row, rollout.obs, rollout.robot_ids, stop=sums.stop > 0)
+        return row, sums.stop > 0
 
 
 def _os_error_line(exc: OSError) -> str:

@@ -24,6 +24,9 @@ import numpy as np
 from modumorph.errors import ModumorphError
 from modumorph.fileio import write_text_atomic
 
+# Histogram bins of PPO's probability ratio per epoch (the update counts, the logger plots).
+RATIO_BINS = np.linspace(0.0, 2.0, 41)
+
 
 def _plain(value):
     if isinstance(value, np.ndarray):
@@ -170,8 +173,6 @@ class MetricsLogger:
             )
 
     def _add_ratio_hist(self, counts: np.ndarray, step: int, epoch: int) -> None:
-        from modumorph.training.ppo import RATIO_BINS
-
         if counts.sum() == 0:
             return
         centres = 0.5 * (RATIO_BINS[1:] + RATIO_BINS[:-1])

@@ -12,17 +12,24 @@ all on the ``ft`` arena with the env's own fall rule (torso below half its stand
 
 :func:`measure_robot` runs one robot, :func:`summarise` turns many into the suite figures
 that ``benchmarks/bench_suite_stats.py`` prints and that the default suite's selection
-(:mod:`modumorph.robots.selection`) was tuned against.
+(:mod:`modumorph.robots.selection`) was tuned against. :func:`select` is that selection's
+offline search: it lives here, above the robots, because its check runs the env.
 """
 
 from __future__ import annotations
 
 from collections import Counter
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
 
-from modumorph.robots.morphology import Morphology
+from modumorph.envs.unimal_env import UnimalEnv
+from modumorph.errors import ConfigError
+from modumorph.robots.generate import generate_genome
+from modumorph.robots.genome import GeneratedRobot, Genome, robot_from_genome, spawn_height
+from modumorph.robots.morphology import Morphology, morphology_from_xml
+from modumorph.robots.selection import LIMB_TARGETS, SelectionRule
 
 
 @dataclass(frozen=True)
@@ -52,8 +59,6 @@ def measure_robot(
     ``k`` of the random test resets with seed ``seed + 1 + k`` and draws its actions from
     ``default_rng(seed)``; the zero-action episode resets with ``seed``.
     """
-    from modumorph.envs.unimal_env import UnimalEnv
-
     env = UnimalEnv(morph, "ft")
     shape = env.action_space.shape
     env.reset(seed=seed)
@@ -144,3 +149,60 @@ def target_misses(ours: SuiteStability, reference: SuiteStability) -> list[str]:
     if abs(med_a - med_b) > MEDIAN_TOLERANCE * med_b + 1e-12:
         out.append(f"median random-action episode: {med_a:g} vs {med_b:g} steps (over 20 %)")
     return out
+
+
+# The offline search that made robots.selection.DEFAULT_SELECTION.
+
+
+def check_candidate(robot: GeneratedRobot, rule: SelectionRule) -> str | None:
+    """None if ``robot`` passes the simulated check of ``rule``, else why not."""
+    morph = morphology_from_xml(robot.xml, name=robot.name)
+    result = measure_robot(
+        morph,
+        zero_steps=0,
+        random_episodes=rule.survival_episodes,
+        random_steps=rule.survival_steps,
+        seed=rule.seed,
+    )
+    mean = float(np.mean(result.random_lengths))
+    if mean < rule.min_mean_survival:
+        return f"survives random actions {mean:g} steps on average (< {rule.min_mean_survival:g})"
+    return None
+
+
+def select(
+    seed: int,
+    count: int,
+    rule: SelectionRule | None = None,
+    *,
+    prefix: str = "gen",
+    progress: Callable[[int, int], None] | None = None,
+) -> list[int]:
+    """Indices of the first ``count`` candidates of ``seed`` that pass every check.
+
+    ``progress(tried, kept)`` is called after each candidate. Takes minutes for 100 robots:
+    this is how :data:`DEFAULT_SELECTION` was made, not something run on first use.
+    """
+    rule = rule or SelectionRule()
+    if count < 0:
+        raise ConfigError(f"count must be >= 0, got {count}")
+    children = iter(())
+    kept: list[int] = []
+    index = -1
+    batch = 256
+    while len(kept) < count:
+        index += 1
+        if index % batch == 0:  # spawn children in blocks: candidate i is child i either way
+            children = iter(np.random.SeedSequence(seed).spawn(index + batch)[index:])
+        genome = _grow(next(children))
+        if spawn_height(genome) <= rule.max_spawn_height:
+            robot = robot_from_genome(genome, f"{prefix}-{seed}-{index}")
+            if check_candidate(robot, rule) is None:
+                kept.append(index)
+        if progress is not None:
+            progress(index + 1, len(kept))
+    return kept
+
+
+def _grow(child: np.random.SeedSequence) -> Genome:
+    return generate_genome(np.random.default_rng(child), LIMB_TARGETS)

@@ -270,12 +270,12 @@ def cpu_supports_bf16() -> bool:
 
 def learner_supports_bf16(device: str = "auto") -> bool:
     """Native bfloat16 on the device the update will run on: the CPU's flags for a CPU
-    learner; for a GPU learner (the one :func:`~modumorph.training.distributed.pick_device`
+    learner; for a GPU learner (the one :func:`~modumorph.runs.devices.pick_device`
     gives this rank), compute capability 8 or more (Ampere and later; older GPUs only
     emulate it, slowly). Asks for the capability only, so no GPU context is created here."""
     import torch
 
-    from modumorph.training.distributed import local_rank_from_env, pick_device
+    from modumorph.runs.devices import local_rank_from_env, pick_device
 
     try:
         learner = pick_device(device, local_rank_from_env())

@@ -26,10 +26,10 @@ from pathlib import Path
 
 from modumorph.config import load_yaml, save_yaml
 from modumorph.errors import ModumorphError
-from modumorph.fileio import write_text_atomic
-from modumorph.training.checkpoint import load_checkpoint, save_checkpoint
-from modumorph.training.config import TrainConfig, config_from_saved
-from modumorph.training.logger import MetricsLogger
+from modumorph.fileio import make_folder, os_error_text, write_text_atomic
+from modumorph.runs.checkpoint import load_checkpoint, save_checkpoint
+from modumorph.runs.config import TrainConfig, config_from_saved
+from modumorph.runs.logger import MetricsLogger
 
 CONFIG = "config.yaml"
 CHECKPOINT = "checkpoint.pt"
@@ -41,11 +41,6 @@ RUN_FILES = (CONFIG, CHECKPOINT, "metrics.csv", "metrics.jsonl", "tb", "evaluati
 # one process too, so a second RunDir of the same run in this process shares the first one's
 # lock instead of refusing itself (a test, or a command that reopens its own run).
 _HELD: dict[str, list[int]] = {}
-
-
-def os_error_text(exc: OSError) -> str:
-    """``strerror`` of an OSError (e.g. 'No space left on device'), else its text."""
-    return exc.strerror or str(exc) or type(exc).__name__
 
 
 def _acquire(path: Path) -> str:
@@ -152,15 +147,7 @@ class RunDir:
     ) -> RunDir:
         """A new run in ``path``; refuses a directory holding another run unless ``force``,
         and a run another process is writing even with ``force``."""
-        path = Path(path)
-        if path.exists() and not path.is_dir():
-            raise ModumorphError(f"{path}: exists and is not a directory")
-        try:
-            path.mkdir(parents=True, exist_ok=True)
-        except OSError as exc:
-            raise ModumorphError(
-                f"{path}: cannot create the run directory ({os_error_text(exc)})"
-            ) from None
+        path = make_folder(path, str(path), "the run directory")
         lock = _acquire(path)
         try:
             existing = [name for name in RUN_FILES if (path / name).exists()]
