@@ -10,8 +10,8 @@ it). Each round runs the benchmark command in the baseline and then in this chec
 order alternates from round to round, so a machine that slows down or speeds up during the
 run favours neither), each in its own checkout with ``PYTHONPATH=<checkout>/src`` so that
 each imports its own library and runs its own copy of the script. The command must print JSON
-lines (``--json``); the numeric fields named by ``--key`` are read from every line, lines
-matched up by their position. Printed per key and line: the median of each side over the
+lines (``--json``); the numeric fields named by ``--key`` (dotted for nested ones:
+``ms_per_step.new``) are read from every line, lines matched up by their position. Printed per key and line: the median of each side over the
 rounds, the median ratio (this checkout / baseline) and the spread of the per-round ratios.
 Machines are noisy: run it on a quiet one.
 """
@@ -84,6 +84,17 @@ def run_once(tree: Path, command: list[str]) -> list[dict]:
     return rows
 
 
+def field(row: dict, key: str):
+    """``row[key]``, where a dotted key reads nested objects (``ms_per_step.new``); None if
+    absent."""
+    value = row
+    for part in key.split("."):
+        if not isinstance(value, dict) or part not in value:
+            return None
+        value = value[part]
+    return value
+
+
 def name_of(row: dict, labels: list[str], index: int) -> str:
     keys = labels or [k for k in ("part", "config", "method") if k in row]
     return "/".join(str(row[k]) for k in keys if k in row) or f"line {index}"
@@ -93,8 +104,8 @@ def summarise(base_runs, new_runs, keys, labels) -> list[dict]:
     out = []
     for i, first in enumerate(new_runs[0]):
         for key in keys:
-            b = [float(run[i][key]) for run in base_runs if key in run[i]]
-            n = [float(run[i][key]) for run in new_runs if key in run[i]]
+            b = [float(field(run[i], key)) for run in base_runs if field(run[i], key) is not None]
+            n = [float(field(run[i], key)) for run in new_runs if field(run[i], key) is not None]
             if not b or not n:
                 continue
             ratios = [x / y for x, y in zip(n, b, strict=True) if y]
@@ -123,7 +134,8 @@ def main(argv: list[str] | None = None) -> int:
                 rows = run_once(tree, command)
                 (base_runs if side == "base" else new_runs).append(rows)
                 print(f"round {r + 1}/{args.rounds} {side}: " + ", ".join(
-                    f"{k}={row[k]:.4g}" for row in rows for k in args.key if k in row
+                    f"{k}={field(row, k):.4g}" for row in rows for k in args.key
+                    if field(row, k) is not None
                 ), file=sys.stderr, flush=True)  # fmt: skip
     finally:
         if keep is None:

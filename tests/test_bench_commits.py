@@ -34,6 +34,13 @@ def test_summary_pairs_lines_by_position_and_takes_median_ratios(bench):
     assert (s["ratio_min"], s["ratio_max"]) == (pytest.approx(1.0), pytest.approx(3.0))
 
 
+def test_dotted_keys_read_nested_fields(bench):
+    base = [[{"part": "policy", "ms": {"new": 4.0}}]]
+    new = [[{"part": "policy", "ms": {"new": 2.0}}]]
+    (s,) = bench.summarise(base, new, ["ms.new", "ms.old"], [])  # a missing key is left out
+    assert s["line"] == "policy" and s["key"] == "ms.new" and s["ratio_median"] == 0.5
+
+
 def test_the_command_is_required(bench):
     with pytest.raises(SystemExit, match="after '--'"):
         bench.parse(["--key", "v"])
