@@ -185,6 +185,8 @@ def test_resume_after_a_kill_logs_each_iteration_once(tiny_suite, tmp_path, monk
     assert [int(r.split(",")[0]) for r in rows] == [1, 2, 3, 4]
     records = [json.loads(x) for x in (out / "metrics.jsonl").read_text().splitlines()]
     assert [r["iteration"] for r in records] == [1, 2, 3, 4]
+    for r in records:  # NaN where no episode ended in the iteration
+        assert r["fall_fraction"] != r["fall_fraction"] or 0.0 <= r["fall_fraction"] <= 1.0
 
 
 def test_resume_takes_only_the_overrides_that_do_not_change_the_run(
@@ -346,3 +348,34 @@ def test_a_checkpoint_with_the_normaliser_beside_the_model_resumes(tiny_suite):
         assert second.policy.obs_norm is second.obs_norm
     finally:
         second.envs.close()
+
+
+def test_episodes_are_logged_with_how_they_ended():
+    """A fall is an episode the task ended; the time limit and a physics blow-up are not."""
+    from types import SimpleNamespace
+
+    fake = SimpleNamespace(
+        shard=np.array([5, 7]), _robot_iter={}, unstable={},
+        suite=SimpleNamespace(names=[f"r{i}" for i in range(8)]),
+        dist=SimpleNamespace(gather=lambda mine, what: [mine]),
+    )  # fmt: skip
+    infos = {
+        "_episode": np.array([True, True, False]),
+        "episode": {
+            "r": np.array([3.0, 9.0, 0.0]),
+            "l": np.array([40, 1000, 0]),
+            "robot_id": np.array([0, 1, 0]),
+        },  # fmt: skip
+    }
+    terminated = np.array([True, False, False])  # env 0 fell, env 1 reached the time limit
+    assert Trainer._record_episodes(fake, infos, terminated) is None
+    blowup = {**infos, "_episode": np.array([True, False, False]),
+              "_unstable": np.array([True, False, False]), "unstable": np.array([1, 0, 0])}  # fmt: skip
+    assert Trainer._record_episodes(fake, blowup, terminated).tolist() == [True, False, False]
+    episodes, robots, unstable = Trainer._gather_episodes(fake)
+    assert [(e.ret, e.length, e.unstable, e.fell) for e in episodes] == [
+        (3.0, 40, False, True), (3.0, 40, True, False), (9.0, 1000, False, False)
+    ]  # fmt: skip
+    assert robots == {"r5": [3.0, 40.0], "r7": [9.0, 1000.0]}
+    assert unstable == {"r5": 1} and fake.unstable == {"r5": [1, 2], "r7": [0, 1]}
+    assert fake._robot_iter == {}

@@ -27,6 +27,7 @@ import os
 import time
 from dataclasses import astuple, dataclass, field
 from pathlib import Path
+from typing import NamedTuple
 
 import numpy as np
 import torch
@@ -69,6 +70,15 @@ class TrainResult:
     mean_returns: list[float] = field(default_factory=list)
     # robot -> (episodes that ended unstable, episodes), for robots that went unstable
     unstable: dict[str, tuple[int, int]] = field(default_factory=dict)
+
+
+class Episode(NamedTuple):
+    """One finished training episode, as logged."""
+
+    ret: float
+    length: int
+    unstable: bool  # ended by a physics blow-up (kept out of the normaliser)
+    fell: bool  # ended by the task's fall rule (not the time limit)
 
 
 @dataclass
@@ -207,7 +217,7 @@ class Trainer:
         self.env_steps = 0
         self.episode_returns: list[float] = []
         self.episode_lengths: list[int] = []
-        self._robot_iter: dict[int, list[tuple[float, int, bool]]] = {}
+        self._robot_iter: dict[int, list[Episode]] = {}
         self.unstable: dict[str, list[int]] = {}  # robot -> [unstable episodes, episodes]
         # The raw observation of the last step of the previous iteration, not yet counted in
         # the observation statistics (see _collect).
@@ -394,7 +404,7 @@ class Trainer:
             storage.add_outcome(t, scaled, terminated, truncated)
             if storage.truncated[t].any() and ppo.bootstrap_truncated:
                 storage.final_values[t] = self._final_values(infos, storage.truncated[t])
-            unstable = self._record_episodes(infos)
+            unstable = self._record_episodes(infos, terminated)
             if unstable is not None:  # its episode's observations leave the statistics
                 self.obs_norm.forget(np.where(unstable, infos["episode"]["l"], 0))
             if t == T - 1:
@@ -434,7 +444,7 @@ class Trainer:
         self.policy.train(training)
         return out
 
-    def _record_episodes(self, infos: dict) -> np.ndarray | None:
+    def _record_episodes(self, infos: dict, terminated: np.ndarray) -> np.ndarray | None:
         """Note the finished episodes; returns which envs' episodes ended with unstable
         physics (None if none did)."""
         if "_episode" not in infos:
@@ -447,34 +457,38 @@ class Trainer:
             r, length = float(ep["r"][i]), int(ep["l"][i])
             rid = int(self.shard[int(ep["robot_id"][i])])  # suite-wide id
             bad = bool(unstable is not None and unstable[i])
-            self._robot_iter.setdefault(rid, []).append((r, length, bad))
+            fell = bool(terminated[i]) and not bad  # the task's termination: a fall
+            self._robot_iter.setdefault(rid, []).append(Episode(r, length, bad, fell))
         return unstable if unstable is not None and unstable.any() else None
 
-    def _gather_episodes(self) -> tuple[list[float], list[int], dict, dict]:
-        """This iteration's finished episodes of every rank: returns, lengths, per robot,
-        and how many episodes of each robot that went unstable ended so."""
+    def _gather_episodes(self) -> tuple[list[Episode], dict, dict]:
+        """This iteration's finished episodes of every rank (in robot order), the mean
+        return and length per robot, and how many episodes of each robot that went unstable
+        ended so."""
         mine = self._robot_iter
         self._robot_iter = {}
-        merged: dict[int, list[tuple[float, int, bool]]] = {}
+        merged: dict[int, list[Episode]] = {}
         for part in self.dist.gather(mine, "the episode statistics gather"):
             for rid, eps in part.items():
-                merged.setdefault(rid, []).extend(eps)
-        returns = [r for rid in sorted(merged) for r, _, _ in merged[rid]]
-        lengths = [n for rid in sorted(merged) for _, n, _ in merged[rid]]
+                merged.setdefault(rid, []).extend(Episode(*e) for e in eps)
+        episodes = [e for rid in sorted(merged) for e in merged[rid]]
         names = self.suite.names
         robots = {
-            names[rid]: [float(np.mean([e[0] for e in eps])), float(np.mean([e[1] for e in eps]))]
+            names[rid]: [
+                float(np.mean([e.ret for e in eps])),
+                float(np.mean([e.length for e in eps])),
+            ]
             for rid, eps in sorted(merged.items())
         }
         unstable = {}
         for rid, eps in sorted(merged.items()):
-            bad = sum(e[2] for e in eps)
+            bad = sum(e.unstable for e in eps)
             total = self.unstable.setdefault(names[rid], [0, 0])
             total[0] += bad
             total[1] += len(eps)
             if bad:
                 unstable[names[rid]] = bad
-        return returns, lengths, robots, unstable
+        return episodes, robots, unstable
 
     # -- the run --------------------------------------------------------------------------------
     def train(self) -> TrainResult:
@@ -671,7 +685,9 @@ class Trainer:
         the row and whether some rank was asked to stop (then every rank stops now)."""
         dist = self.dist
         self.envs.end_iteration()  # with shards: merges the sampler's episode statistics
-        recent, lengths, robots, unstable = self._gather_episodes()
+        episodes, robots, unstable = self._gather_episodes()
+        recent = [e.ret for e in episodes]
+        lengths = [e.length for e in episodes]
         self.episode_returns.extend(recent)
         self.episode_lengths.extend(lengths)
         sums = UpdateSums.of(batch, stats, self._stop.requested).merged(
@@ -686,6 +702,10 @@ class Trainer:
             "env_steps": self.env_steps,
             "mean_return": float(np.mean(recent)) if recent else float("nan"),
             "mean_length": float(np.mean(lengths)) if lengths else float("nan"),
+            # of the episodes that ended this iteration, those that the task ended (a fall)
+            "fall_fraction": float(np.mean([e.fell for e in episodes]))
+            if episodes
+            else float("nan"),
             "episodes": len(recent),
             "unstable_episodes": sum(unstable.values()),
             "lr": lr,
