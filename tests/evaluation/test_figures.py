@@ -135,6 +135,28 @@ def test_curve_of_a_run_without_metrics_is_a_one_line_error(tmp_path, suite):
 
 
 # -- variants grid -------------------------------------------------------------------------------
+def test_learning_progress_reads_length_falls_and_wall_clock(tmp_path, suite):
+    run = make_run(tmp_path / "walk", suite[0].parent.parent)
+    with open(run / "metrics.csv", "w", newline="") as fh:  # the columns the trainer logs
+        w = csv.writer(fh)
+        w.writerow(["iteration", "env_steps", "mean_return", "mean_length", "fall_fraction",
+                    "steps_per_s"])  # fmt: skip
+        w.writerow([1, 100, 1.0, 50.0, 1.0, 50.0])
+        w.writerow([2, 200, "", "", "", 100.0])  # no episode ended
+        w.writerow([3, 300, 9.0, 900.0, 0.25, 25.0])
+    curve = figures.read_curve(run)
+    np.testing.assert_allclose(curve.wall_s, [2.0, 3.0, 7.0])  # 100/50, +100/100, +100/25
+    np.testing.assert_allclose(curve.fall_fraction, [1.0, np.nan, 0.25])
+    np.testing.assert_allclose(curve.mean_length, [50.0, np.nan, 900.0])
+    old = figures.read_curve(make_run(tmp_path / "old", suite[0].parent.parent))
+    assert np.isnan(old.fall_fraction).all() and np.isnan(old.wall_s).all()  # older logs
+    fig = figures.plot_learning_progress({"walk": curve, "old": old}, tmp_path / "progress")
+    check_figure(fig)
+    assert fig.panels == 6
+    with pytest.raises(ModumorphError, match="no runs"):
+        figures.plot_learning_progress({}, tmp_path / "none")
+
+
 def test_variants_grid_one_row_and_rows_per_task(tmp_path):
     scores = {m: {p: [100.0 + i, 120.0 + i, 90.0] for i, p in enumerate(figures.VARIANT_PARAMETERS)}
               for m in ("metamorph-star", "modumorph")}  # fmt: skip

@@ -104,6 +104,10 @@ class RunCurve:
     single_robot: bool
     env_steps: np.ndarray
     mean_return: np.ndarray  # NaN where no episode ended in an iteration
+    # Per iteration as logged, NaN where the column is absent (older runs) or empty:
+    mean_length: np.ndarray | None = None
+    fall_fraction: np.ndarray | None = None  # of the episodes that ended, those that fell
+    wall_s: np.ndarray | None = None  # training wall-clock at the end of the iteration
 
     @property
     def sr_kind(self) -> str | None:
@@ -129,8 +133,7 @@ def read_curve(run_dir: str | Path) -> RunCurve:
     path = run.path / "metrics.csv"
     if not path.is_file():
         raise ModumorphError(f"{run.path}: no metrics.csv (the run has not logged an iteration)")
-    steps: list[float] = []
-    returns: list[float] = []
+    columns: dict[str, list[float]] = {k: [] for k in _CURVE_COLUMNS}
     with open(path, newline="") as fh:
         reader = csv.DictReader(fh)
         missing = {"env_steps", "mean_return"} - set(reader.fieldnames or ())
@@ -138,19 +141,38 @@ def read_curve(run_dir: str | Path) -> RunCurve:
             raise ModumorphError(f"{path}: missing column(s) {', '.join(sorted(missing))}")
         for row in reader:
             try:
-                steps.append(float(row["env_steps"]))
-                returns.append(float(row["mean_return"]) if row["mean_return"] else math.nan)
-            except (TypeError, ValueError):
+                values = {k: _number(row.get(k)) for k in _CURVE_COLUMNS}
+            except ValueError:
                 continue  # a torn last line of a killed run
+            if math.isnan(values["env_steps"]):
+                continue
+            for k, v in values.items():
+                columns[k].append(v)
+    steps = np.asarray(columns["env_steps"], dtype=np.float64)
+    rate = np.asarray(columns["steps_per_s"], dtype=np.float64)
+    batch = np.diff(steps, prepend=0.0)  # samples of each iteration
     return RunCurve(
         name=run.path.name,
         method=cfg.method,
         task=cfg.task,
         total_steps=int(cfg.total_steps),
         single_robot=str(cfg.robots).endswith(".xml"),
-        env_steps=np.asarray(steps, dtype=np.float64),
-        mean_return=np.asarray(returns, dtype=np.float64),
+        env_steps=steps,
+        mean_return=np.asarray(columns["mean_return"], dtype=np.float64),
+        mean_length=np.asarray(columns["mean_length"], dtype=np.float64),
+        fall_fraction=np.asarray(columns["fall_fraction"], dtype=np.float64),
+        wall_s=np.cumsum(np.where(rate > 0, batch / np.where(rate > 0, rate, 1.0), np.nan)),
     )
+
+
+_CURVE_COLUMNS = ("env_steps", "mean_return", "mean_length", "fall_fraction", "steps_per_s")
+
+
+def _number(text: str | None) -> float:
+    """A CSV cell as a float; empty or absent is NaN, anything else unreadable raises."""
+    if text is None or text == "":
+        return math.nan
+    return float(text)
 
 
 def _smoothed(y: np.ndarray, window: int) -> np.ndarray:
@@ -317,6 +339,45 @@ def variant_scores_from_runs(run_dirs: Sequence[str | Path]) -> dict:
                     row.setdefault(str(param), []).append(score)
             break
     return out
+
+
+def plot_learning_progress(
+    curves: Mapping[str, RunCurve], stem: str | Path, *, smooth: int = 5, title: str | None = None
+) -> FigurePaths:
+    """How runs learn to walk: mean return, mean episode length and the fraction of episodes
+    that end in a fall (rows), against env steps and against training wall-clock hours
+    (columns); one line per run, labelled by the keys of ``curves``. Iterations without a
+    finished episode are left out; ``smooth`` is a causal moving average over iterations."""
+    if not curves:
+        raise ModumorphError("no runs to plot")
+    rows = (("mean_return", "mean return"), ("mean_length", "mean episode length"),
+            ("fall_fraction", "episodes ending in a fall"))  # fmt: skip
+    fig = Figure(figsize=(11, 9), layout="constrained")
+    axes = fig.subplots(3, 2, sharex="col", squeeze=False)
+    for label, curve in curves.items():
+        for r, (field, name) in enumerate(rows):
+            y = getattr(curve, field)
+            if y is None:
+                continue
+            for c, x in enumerate((curve.env_steps / 1e6, curve.wall_s / 3600.0)):
+                if x is None:
+                    continue
+                ok = np.isfinite(y) & np.isfinite(x)
+                if ok.sum() == 0:
+                    continue
+                axes[r][c].plot(x[ok], _smoothed(y[ok], smooth), label=label, lw=1.4)
+                axes[r][c].set_ylabel(name)
+    axes[2][0].set_xlabel("env steps (millions)")
+    axes[2][1].set_xlabel("training wall-clock (hours)")
+    for ax in axes[2]:
+        ax.set_ylim(-0.02, 1.02)
+    for row in axes:
+        for ax in row:
+            ax.grid(alpha=0.3)
+    axes[0][0].legend(fontsize=8)
+    if title:
+        fig.suptitle(title)
+    return save_figure(fig, stem, panels=6)
 
 
 def plot_variants_grid(

@@ -1,0 +1,81 @@
+"""Learning-to-walk progress of training runs: one figure and one table.
+
+Usage (from the repository root)::
+
+    python benchmarks/learning_progress.py RUN_DIR[=LABEL] ... --out docs/learning/exploration/progress
+
+For each run (a training run directory, or a light record holding its ``config.yaml`` and
+``metrics.csv``): mean return, mean episode length and the fraction of finished episodes that
+ended in a fall, against env steps and against training wall-clock (``STEM.png``/``.pdf``, see
+:func:`modumorph.evaluation.figures.plot_learning_progress`), and a Markdown table
+(``STEM.md``, also printed) of where each run is: env steps and hours so far, the mean over
+its last 10 % of iterations of return, length and fall fraction, and the first env step at
+which the mean return reached 300 and 500.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+from pathlib import Path
+
+import numpy as np
+
+from modumorph.evaluation import figures
+from modumorph.fileio import write_text_atomic
+
+
+def last_tenth(y: np.ndarray | None) -> float:
+    if y is None:
+        return math.nan
+    y = y[np.isfinite(y)]
+    if y.size == 0:
+        return math.nan
+    return float(y[-max(1, math.ceil(0.1 * y.size)) :].mean())
+
+
+def first_step_at(curve: figures.RunCurve, level: float) -> float:
+    ok = np.isfinite(curve.mean_return) & (curve.mean_return >= level)
+    return float(curve.env_steps[ok][0]) if ok.any() else math.nan
+
+
+def table(curves: dict[str, figures.RunCurve]) -> str:
+    head = ("| run | env steps | hours | return (last 10 %) | length | falls | "
+            "first return >= 300 | >= 500 |\n|---|---|---|---|---|---|---|---|")  # fmt: skip
+    lines = [head]
+    for label, c in curves.items():
+        hours = c.wall_s[-1] / 3600 if c.wall_s is not None and c.wall_s.size else math.nan
+
+        def steps(x: float) -> str:
+            return "not yet" if math.isnan(x) else f"{x / 1e6:.2f}M"
+
+        lines.append(
+            f"| {label} | {c.env_steps[-1] / 1e6:.2f}M | {hours:.2f} | "
+            f"{last_tenth(c.mean_return):.1f} | {last_tenth(c.mean_length):.0f} | "
+            f"{last_tenth(c.fall_fraction):.2f} | {steps(first_step_at(c, 300))} | "
+            f"{steps(first_step_at(c, 500))} |"
+        )
+    return "\n".join(lines) + "\n"
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("runs", nargs="+", metavar="RUN_DIR[=LABEL]")
+    p.add_argument("--out", required=True, help="output stem (STEM.png, STEM.pdf, STEM.md)")
+    p.add_argument("--smooth", type=int, default=5, help="moving average over iterations")
+    p.add_argument("--title")
+    args = p.parse_args(argv)
+    curves = {}
+    for spec in args.runs:
+        path, _, label = spec.partition("=")
+        curves[label or Path(path).name] = figures.read_curve(path)
+    fig = figures.plot_learning_progress(curves, args.out, smooth=args.smooth, title=args.title)
+    text = table(curves)
+    write_text_atomic(Path(f"{args.out}.md"), text)
+    print(text, end="")
+    print(f"wrote {fig.png}, {fig.pdf}, {args.out}.md")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

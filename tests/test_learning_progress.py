@@ -1,0 +1,20 @@
+"""benchmarks/learning_progress.py on a committed light record: the single-robot anchor of
+docs/learning/sr_anchor, whose README states when it first passed a return of 500."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from tests.conftest import benchmark_module
+
+ANCHOR = Path(__file__).resolve().parents[1] / "docs" / "learning" / "sr_anchor"
+
+
+def test_the_anchor_passes_500_where_its_readme_says(tmp_path, capsys):
+    with benchmark_module("learning_progress") as bench:
+        assert bench.main([f"{ANCHOR}=mlp", "--out", str(tmp_path / "p")]) == 0
+    row = next(x for x in (tmp_path / "p.md").read_text().splitlines() if x.startswith("| mlp"))
+    cells = [c.strip() for c in row.strip("|").split("|")]
+    assert cells[-1] == "0.31M"  # 311,296 steps (iteration 76 of 4096)
+    assert float(cells[3]) > 500 and cells[1] == "0.91M"
+    assert (tmp_path / "p.png").is_file() and "wrote" in capsys.readouterr().out
