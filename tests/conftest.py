@@ -20,7 +20,7 @@ import pytest
 REPO = Path(__file__).resolve().parents[1]
 SHARED = REPO.parent / "shared"
 UNIMALS = SHARED / "unimals_100"
-F1 = "floor-1409-1-6-01-07-43-16"  # 7 limbs, 10 dof (reference facts example robot)
+F1 = "floor-1409-1-6-01-07-43-16"  # 7 limbs, 10 dof (the published code's worked example)
 F3 = "floor-5506-10-1-01-12-44-00"  # 10 limbs, 12 dof: 11 tokens, the maximum
 THREADS_VAR = "MODUMORPH_TEST_TORCH_THREADS"
 _THREADS = pytest.StashKey[int | None]()

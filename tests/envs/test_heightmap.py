@@ -1,4 +1,4 @@
-"""The height matrix and the 1410-value height-map observation (reference facts 3.6)."""
+"""The height matrix and the 1410-value height-map observation (as the published code builds it)."""
 
 from __future__ import annotations
 
@@ -15,7 +15,7 @@ from modumorph.envs.heightmap import (
     torso_yaw,
 )
 
-# Facts 3.6, verbatim.
+# The published code's values, verbatim.
 X_OFFSETS = [-10, -6, -5, -3, -2, -1, 0, *range(1, 14), 15, 16, 17, 18, 20, 22, 24, 28, 32, 40]
 POSITIVE = [*range(0, 14), 15, 16, 17, 18, 20, 22, 24, 28, 32, 40]
 Y_OFFSETS = sorted({-v for v in POSITIVE} | set(POSITIVE))

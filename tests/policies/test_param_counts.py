@@ -1,4 +1,4 @@
-"""Paper-size parameter counts against the reference (reference facts table 2.9).
+"""Paper-size parameter counts against the reference (the published models' counts).
 
 Under HN the reference builds the base embedding Linear(52->128) and the base decoder but never
 uses them; we do not build them, so the expected count is the reference count minus exactly

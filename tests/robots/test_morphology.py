@@ -30,14 +30,14 @@ def test_every_shared_robot_loads_and_agrees_with_metadata(split):
         assert ctx.shape == (morph.num_tokens, F.CONTEXT_DIM)
         if split == "train":
             lo, hi = min(lo, ctx.min()), max(hi, ctx.max())
-    if split == "train":  # the fixed bounds are the training set's min/max (facts 3.5)
+    if split == "train":  # the fixed bounds are the training set's min/max (as the published code fixes them)
         assert lo == pytest.approx(-1.0, abs=1e-6) and hi == pytest.approx(1.0, abs=1e-6)
 
 
 def test_f1_tree_order_and_joint_slots(f1_path):
     morph = load_morphology(f1_path)
     names = [limb.name for limb in morph.limbs]
-    # MuJoCo body order = depth-first pre-order, torso first (facts 3.1).
+    # MuJoCo body order = depth-first pre-order, torso first, as the published code orders limbs.
     assert names == [
         "torso/0",
         "limb/0",
@@ -64,7 +64,7 @@ def test_f1_tree_order_and_joint_slots(f1_path):
     assert limb0.joints[0].gear == 200 and limb0.joints[1].gear == 250
     assert limb0.joints[0].range == pytest.approx((-np.pi / 3, np.pi / 3))
     assert morph.torso_z == pytest.approx(0.65)
-    assert morph.stand_height == pytest.approx(0.45)  # facts 4.5: orig_height of this robot
+    assert morph.stand_height == pytest.approx(0.45)  # the published code's standing height of this robot
     assert morph.limb_static[0, 2] == pytest.approx(1.65)  # torso z includes the ground offset
     assert morph.limb_static[0, 14] == pytest.approx(4 / 3 * np.pi * 0.1**3 * 1000)  # mass
 
