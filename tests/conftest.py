@@ -56,6 +56,8 @@ NUMERICS = (
     "tests/policies/test_node_wise.py::test_outputs_depend_on_the_robot_index",
     "tests/policies/test_padding.py::test_padding_changes_no_real_output[True-modumorph-ft]",
     "tests/policies/test_padding.py::test_padding_changes_no_real_output[False-metamorph-star-ft]",
+    "tests/policies/test_padding.py::"
+    "test_the_encoder_on_real_tokens_alone_equals_the_padded_encoder",
     "tests/policies/test_permutation.py::test_outputs_are_permuted_the_same_way",
     "tests/policies/test_rollout_stepper.py::test_equals_plain_path_across_episode_ends"
     "[ft-modumorph-flags0]",

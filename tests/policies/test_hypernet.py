@@ -7,6 +7,7 @@ import math
 import torch
 
 from modumorph.policies import make_policy
+from modumorph.policies.grouping import Tokens
 
 
 def test_bias_hyperinit(robots):
@@ -76,7 +77,9 @@ def test_generated_embedding_is_scaled_by_sqrt_d(robots):
     with torch.no_grad():
         policy.action_mean(inp)
     hook.remove()
-    assert torch.allclose(seen["x"], (inp.proprio @ w) * math.sqrt(64), atol=1e-5)
+    # the encoder takes the real tokens alone
+    expected = Tokens.of(inp.limb_mask).pack((inp.proprio @ w) * math.sqrt(64))
+    assert torch.allclose(seen["x"], expected, atol=1e-5)
 
 
 def test_trained_generators_make_limbs_differ(robots, perturb):

@@ -51,3 +51,30 @@ def test_padding_changes_no_real_output(method, task, with_ids, robots, obs_of, 
     changed["proprioceptive"][:, 1] += 1.0
     moved = _outputs(policy, changed, actions, rid)
     assert not torch.allclose(moved[2], ref[2], atol=1e-5)
+
+
+@pytest.mark.parametrize("method", METHODS)
+def test_the_encoder_on_real_tokens_alone_equals_the_padded_encoder(method, obs_of, perturb):
+    """The plain forward packs the real tokens for the encoder (issue 13: a third of the
+    slots are padding); the padded computation of the published code gives the same outputs
+    at every real token, to float32 tolerance, with gradients."""
+    policy = perturb(make_policy(method, "ft", size="small")).eval()
+    ids = torch.tensor([0, 1, 2, 3, 4, 5, 6, 7, 1, 3])
+    obs = obs_of(ids)
+    actions = torch.randn(len(ids), 12, 2, generator=torch.Generator().manual_seed(3))
+    results = []
+    for packed in (True, False):
+        for net in (policy.actor, policy.critic):
+            if hasattr(net, "pack_encoder"):
+                net.pack_encoder = packed
+        policy.zero_grad()
+        log_prob, _, value = policy.evaluate_actions(obs, actions, ids)
+        (log_prob.sum() + value.sum()).backward()
+        grads = [p.grad.clone() for p in policy.parameters() if p.grad is not None]
+        results.append((log_prob.detach(), value.detach(), grads))
+    (lp_a, v_a, g_a), (lp_b, v_b, g_b) = results
+    torch.testing.assert_close(lp_a, lp_b, rtol=1e-5, atol=1e-5)
+    torch.testing.assert_close(v_a, v_b, rtol=1e-5, atol=1e-5)
+    assert len(g_a) == len(g_b) > 0
+    for a, b in zip(g_a, g_b, strict=True):
+        torch.testing.assert_close(a, b, rtol=1e-4, atol=1e-5)

@@ -30,7 +30,9 @@ def test_every_shared_robot_loads_and_agrees_with_metadata(split):
         assert ctx.shape == (morph.num_tokens, F.CONTEXT_DIM)
         if split == "train":
             lo, hi = min(lo, ctx.min()), max(hi, ctx.max())
-    if split == "train":  # the fixed bounds are the training set's min/max (as the published code fixes them)
+    if (
+        split == "train"
+    ):  # the fixed bounds are the training set's min/max (as the published code fixes them)
         assert lo == pytest.approx(-1.0, abs=1e-6) and hi == pytest.approx(1.0, abs=1e-6)
 
 
@@ -64,7 +66,9 @@ def test_f1_tree_order_and_joint_slots(f1_path):
     assert limb0.joints[0].gear == 200 and limb0.joints[1].gear == 250
     assert limb0.joints[0].range == pytest.approx((-np.pi / 3, np.pi / 3))
     assert morph.torso_z == pytest.approx(0.65)
-    assert morph.stand_height == pytest.approx(0.45)  # the published code's standing height of this robot
+    assert morph.stand_height == pytest.approx(
+        0.45
+    )  # the published code's standing height of this robot
     assert morph.limb_static[0, 2] == pytest.approx(1.65)  # torso z includes the ground offset
     assert morph.limb_static[0, 14] == pytest.approx(4 / 3 * np.pi * 0.1**3 * 1000)  # mass
 

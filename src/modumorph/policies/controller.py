@@ -59,6 +59,9 @@ class TokenController(nn.Module):
         )
         self.hypernet = HyperNetwork(cfg, self.decoder_dims) if cfg.hypernet else None
         self.node_wise = NodeWiseParams(cfg, self.decoder_dims) if cfg.node_wise else None
+        # Layout, not model: False runs the encoder on the padded tokens too (as the published
+        # code does; the outputs at real tokens agree to float tolerance). Tests compare both.
+        self.pack_encoder = True
 
     # -- per-robot part -------------------------------------------------------------------------
     def compute_modulation(self, groups: RobotGroups) -> Modulation:
@@ -130,7 +133,14 @@ class TokenController(nn.Module):
         attention = None
         if mod is not None and mod.attention is not None:
             attention = [gather_robots(a, groups) for a in mod.attention]
-        x = self.encoder(x, limb_mask, attention, record, tokens)
+        if tokens is None and self.pack_encoder and not bool(limb_mask.all()):
+            # The padded layout (PPO's update, evaluation): the encoder's row-wise layers
+            # (projections, feed-forward, LayerNorm; most of the update's work) run on the
+            # real tokens alone; padded positions come out 0 and are masked downstream.
+            real = Tokens.of(limb_mask)
+            x = real.unpack(self.encoder(real.pack(x), limb_mask, attention, record, real))
+        else:
+            x = self.encoder(x, limb_mask, attention, record, tokens)
         if self.height_map is not None:
             if inp.height_map is None:
                 raise ModumorphError(
