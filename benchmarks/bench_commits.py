@@ -62,6 +62,12 @@ def checkout(base: str, where: Path | None) -> tuple[Path, str]:
     if not (path / ".git").exists():
         subprocess.run(["git", "-C", str(ROOT), "worktree", "add", "--detach", str(path), sha],
                        check=True, capture_output=True)  # fmt: skip
+    else:  # a kept worktree must hold the commit asked for, or the ratios mean nothing
+        held = subprocess.run(["git", "-C", str(path), "rev-parse", "HEAD"], check=True,
+                              capture_output=True, text=True).stdout.strip()  # fmt: skip
+        if held != sha:
+            raise SystemExit(f"bench_commits: --base-dir {path} holds {held[:10]}, not "
+                             f"{base} ({sha[:10]}); remove it or give another folder")  # fmt: skip
     return path, sha
 
 

@@ -25,15 +25,6 @@ from modumorph.evaluation import figures
 from modumorph.fileio import write_text_atomic
 
 
-def last_tenth(y: np.ndarray | None) -> float:
-    if y is None:
-        return math.nan
-    y = y[np.isfinite(y)]
-    if y.size == 0:
-        return math.nan
-    return float(y[-max(1, math.ceil(0.1 * y.size)) :].mean())
-
-
 def first_step_at(curve: figures.RunCurve, level: float) -> float:
     ok = np.isfinite(curve.mean_return) & (curve.mean_return >= level)
     return float(curve.env_steps[ok][0]) if ok.any() else math.nan
@@ -51,8 +42,8 @@ def table(curves: dict[str, figures.RunCurve]) -> str:
 
         lines.append(
             f"| {label} | {c.env_steps[-1] / 1e6:.2f}M | {hours:.2f} | "
-            f"{last_tenth(c.mean_return):.1f} | {last_tenth(c.mean_length):.0f} | "
-            f"{last_tenth(c.fall_fraction):.2f} | {steps(first_step_at(c, 300))} | "
+            f"{figures.last_fraction_mean(c.mean_return):.1f} | {figures.last_fraction_mean(c.mean_length):.0f} | "
+            f"{figures.last_fraction_mean(c.fall_fraction):.2f} | {steps(first_step_at(c, 300))} | "
             f"{steps(first_step_at(c, 500))} |"
         )
     return "\n".join(lines) + "\n"

@@ -60,10 +60,14 @@ def test_each_side_imports_its_own_checkout(bench, tmp_path, capsys):
     try:
         assert bench.main(["--base", head, "--rounds", "2", "--key", "here", "--json",
                            "--base-dir", str(base_dir), "--", "-c", code]) == 0  # fmt: skip
+        first = capsys.readouterr().out
+        with pytest.raises(SystemExit, match="holds"):  # a kept tree at another commit
+            bench.main(["--base", f"{head}~1", "--key", "here", "--base-dir", str(base_dir),
+                        "--", "-c", code])  # fmt: skip
     finally:
         subprocess.run(["git", "-C", str(ROOT), "worktree", "remove", "--force", str(base_dir)],
                        capture_output=True)  # fmt: skip
-    out = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    out = json.loads(first.strip().splitlines()[-1])
     assert out["base"] == head
     (s,) = out["results"]
     assert s["new_median"] == 1.0 and s["base_median"] == 0.0  # the base side ran its own copy

@@ -11,6 +11,8 @@ import os
 import tempfile
 from pathlib import Path
 
+from modumorph.errors import ModumorphError
+
 
 def write_text_atomic(path: str | Path, text: str) -> None:
     """Write ``text`` (UTF-8, newlines as given) to ``path`` atomically."""
@@ -42,8 +44,6 @@ def os_error_text(exc: OSError) -> str:
 def make_folder(path: str | Path, label: str, what: str) -> Path:
     """Create the folder ``path`` (with its parents) or raise a one-line error that starts
     with ``label`` and calls the folder ``what`` (e.g. "the run directory")."""
-    from modumorph.errors import ModumorphError
-
     path = Path(path)
     if path.exists() and not path.is_dir():
         raise ModumorphError(f"{label}: exists and is not a folder ({what} is a folder)")

@@ -13,6 +13,7 @@ import sys
 
 from modumorph.commands import robots as robots_cmd
 from modumorph.errors import ModumorphError
+from modumorph.fileio import os_error_text
 
 
 def _rollout(args) -> int:
@@ -155,7 +156,7 @@ def _parse(parser: argparse.ArgumentParser, argv: list[str] | None) -> argparse.
 
 def _os_error(exc: OSError) -> str:
     """One line for a file the system refused (read-only, full disk, not a directory)."""
-    reason = exc.strerror or str(exc) or type(exc).__name__
+    reason = os_error_text(exc)
     files = " -> ".join(str(f) for f in (exc.filename, exc.filename2) if f is not None)
     return f"{files}: {reason}" if files else reason
 

@@ -118,11 +118,16 @@ class RunCurve:
 
     def final_level(self, fraction: float = 0.1) -> float:
         """Mean return over the last ``fraction`` of the iterations that have one."""
-        y = self.mean_return[np.isfinite(self.mean_return)]
-        if y.size == 0:
-            return float("nan")
-        k = max(1, int(math.ceil(fraction * y.size)))
-        return float(y[-k:].mean())
+        return last_fraction_mean(self.mean_return, fraction)
+
+
+def last_fraction_mean(y: np.ndarray | None, fraction: float = 0.1) -> float:
+    """Mean of the last ``fraction`` (at least one) of the finite values of ``y``; NaN if none."""
+    y = np.empty(0) if y is None else y[np.isfinite(y)]
+    if y.size == 0:
+        return float("nan")
+    k = max(1, int(math.ceil(fraction * y.size)))
+    return float(y[-k:].mean())
 
 
 def read_curve(run_dir: str | Path) -> RunCurve:

@@ -20,6 +20,7 @@ import numpy as np
 import torch
 
 from modumorph.errors import ModumorphError
+from modumorph.fileio import os_error_text
 
 FORMAT_VERSION = 1
 
@@ -95,7 +96,7 @@ def save_checkpoint(state: dict, path: str | Path) -> None:
         tmp.unlink(missing_ok=True)
         if not isinstance(exc, OSError):
             raise
-        raise CheckpointWriteError(path, exc.strerror or str(exc) or type(exc).__name__) from None
+        raise CheckpointWriteError(path, os_error_text(exc)) from None
 
 
 def _load_problem(path: Path, exc: Exception) -> str:

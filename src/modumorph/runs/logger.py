@@ -22,7 +22,7 @@ from pathlib import Path
 import numpy as np
 
 from modumorph.errors import ModumorphError
-from modumorph.fileio import write_text_atomic
+from modumorph.fileio import os_error_text, write_text_atomic
 
 # Histogram bins of PPO's probability ratio per epoch (the update counts, the logger plots).
 RATIO_BINS = np.linspace(0.0, 2.0, 41)
@@ -37,8 +37,7 @@ def _plain(value):
 
 
 def _os_error(path: Path, what: str, exc: OSError) -> ModumorphError:
-    reason = exc.strerror or str(exc) or type(exc).__name__
-    return ModumorphError(f"{path}: cannot {what} ({reason})")
+    return ModumorphError(f"{path}: cannot {what} ({os_error_text(exc)})")
 
 
 class MetricsLogger:

@@ -262,22 +262,11 @@ def _targets(by: dict, common: dict) -> list[dict]:
             }
         )
 
-    r = by.get(("modumorph", "rollout"))
-    if r and r["ratio_to_metamorph_star"] is not None:
-        add(
-            "cached rollout <= 1.3x metamorph-star",
-            r["ratio_to_metamorph_star"],
-            "<= 1.3",
-            r["ratio_to_metamorph_star"] <= 1.3,
-        )
-    r = by.get(("modumorph", "update-fp32"))
-    if r and r["ratio_to_metamorph_star"] is not None:
-        add(
-            "update <= 2x metamorph-star",
-            r["ratio_to_metamorph_star"],
-            "<= 2.0",
-            r["ratio_to_metamorph_star"] <= 2.0,
-        )
+    for work, what, limit in (("rollout", "cached rollout <= 1.3x metamorph-star", 1.3),
+                              ("update-fp32", "update <= 2x metamorph-star", 2.0)):  # fmt: skip
+        ratio = (by.get(("modumorph", work)) or {}).get("ratio_to_metamorph_star")
+        if ratio is not None:
+            add(what, ratio, f"<= {limit:.1f}", ratio <= limit)
     for n in sorted({int(w.split("-b")[1]) for (_, w) in by if w.startswith("export-b")}):
         e, a = by.get(("modumorph", f"export-b{n}")), by.get(("modumorph", f"actor-nocache-b{n}"))
         if e and a:
