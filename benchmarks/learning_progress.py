@@ -11,6 +11,11 @@ ended in a fall, against env steps and against training wall-clock (``STEM.png``
 (``STEM.md``, also printed) of where each run is: env steps and hours so far, the mean over
 its last 10 % of iterations of return, length and fall fraction, and the first env step at
 which the mean return reached 300 and 500.
+
+"Per robot" (every robot weighted alike: each robot's last 10 episodes, then the mean over
+robots, as the paper's training curves) where the run logged it; runs of older versions
+have only the per-episode means, which weight the robots that fall early (they finish many
+short episodes) and are marked "per episode". The per-episode return is given beside it.
 """
 
 from __future__ import annotations
@@ -26,13 +31,15 @@ from modumorph.fileio import write_text_atomic
 
 
 def first_step_at(curve: figures.RunCurve, level: float) -> float:
-    ok = np.isfinite(curve.mean_return) & (curve.mean_return >= level)
+    y = curve.training_return
+    ok = np.isfinite(y) & (y >= level)
     return float(curve.env_steps[ok][0]) if ok.any() else math.nan
 
 
 def table(curves: dict[str, figures.RunCurve]) -> str:
-    head = ("| run | env steps | hours | return (last 10 %) | length | falls | "
-            "first return >= 300 | >= 500 |\n|---|---|---|---|---|---|---|---|")  # fmt: skip
+    head = ("| run | env steps | hours | mean of | return (last 10 %) | length | falls | "
+            "per-episode return | first return >= 300 | >= 500 |\n"
+            "|---|---|---|---|---|---|---|---|---|---|")  # fmt: skip
     lines = [head]
     for label, c in curves.items():
         hours = c.wall_s[-1] / 3600 if c.wall_s is not None and c.wall_s.size else math.nan
@@ -42,8 +49,10 @@ def table(curves: dict[str, figures.RunCurve]) -> str:
 
         lines.append(
             f"| {label} | {c.env_steps[-1] / 1e6:.2f}M | {hours:.2f} | "
-            f"{figures.last_fraction_mean(c.mean_return):.1f} | {figures.last_fraction_mean(c.mean_length):.0f} | "
-            f"{figures.last_fraction_mean(c.fall_fraction):.2f} | {steps(first_step_at(c, 300))} | "
+            f"{'robots' if c.per_robot else 'episodes'} | {c.final_level():.1f} | "
+            f"{figures.last_fraction_mean(c.training_length):.0f} | "
+            f"{figures.last_fraction_mean(c.training_falls):.2f} | "
+            f"{figures.last_fraction_mean(c.mean_return):.1f} | {steps(first_step_at(c, 300))} | "
             f"{steps(first_step_at(c, 500))} |"
         )
     return "\n".join(lines) + "\n"

@@ -16,5 +16,6 @@ def test_the_anchor_passes_500_where_its_readme_says(tmp_path, capsys):
     row = next(x for x in (tmp_path / "p.md").read_text().splitlines() if x.startswith("| mlp"))
     cells = [c.strip() for c in row.strip("|").split("|")]
     assert cells[-1] == "0.31M"  # 311,296 steps (iteration 76 of 4096)
-    assert float(cells[3]) > 500 and cells[1] == "0.91M"
+    assert cells[3] == "episodes"  # a record of an older version: per-episode means only
+    assert float(cells[4]) > 500 and cells[1] == "0.91M" and cells[4] == cells[7]
     assert (tmp_path / "p.png").is_file() and "wrote" in capsys.readouterr().out

@@ -8,7 +8,7 @@ import torch
 
 from modumorph.policies import make_policy, random_robots
 from modumorph.runs.config import PPOConfig
-from modumorph.training.ppo import learning_rate, ppo_update
+from modumorph.training.ppo import keep_fused, learning_rate, make_optimizer, ppo_update
 
 
 def _batch(policy, n=256, seed=0):
@@ -60,3 +60,28 @@ def test_learning_rate_schedule_matches_reference():
     warm = [0.1, 0.28, 0.46, 0.64, 0.82, 1.0]
     np.testing.assert_allclose(factors, [w * c for w, c in zip(warm, cos, strict=True)], rtol=1e-6)
     assert learning_rate(cfg, 1220, 1220) == pytest.approx(0.0, abs=1e-12)
+
+
+def test_the_fused_optimizer_takes_the_same_steps_as_the_loop():
+    """The trainer's fused Adam (CPU) against PyTorch's per-tensor Adam on the same update:
+    the same parameters to float32 rounding, and a resume from a loop optimizer's state
+    stays fused."""
+    cfg = PPOConfig(num_envs=1, rollout_steps=256, minibatch_size=64, epochs=2, kl_threshold=None)
+    torch.manual_seed(0)
+    fused_policy = make_policy("modumorph", "ft", size="small")
+    loop_policy = make_policy("modumorph", "ft", size="small")
+    loop_policy.load_state_dict(fused_policy.state_dict())
+    batch = _batch(fused_policy)
+    fused = make_optimizer(fused_policy, cfg, torch.device("cpu"))
+    trainable = [p for p in loop_policy.parameters() if p.requires_grad]
+    loop = torch.optim.Adam(trainable, lr=cfg.lr, eps=cfg.adam_eps, foreach=False)
+    assert fused.param_groups[0]["fused"]
+    for policy, opt in ((fused_policy, fused), (loop_policy, loop)):
+        ppo_update(policy, opt, batch, cfg, torch.Generator().manual_seed(0))
+    for (name, a), b in zip(fused_policy.named_parameters(), loop_policy.parameters(), strict=True):
+        torch.testing.assert_close(a, b, rtol=1e-5, atol=1e-6, msg=name)
+    fused.load_state_dict(loop.state_dict())
+    assert not fused.param_groups[0]["fused"]  # what load_state_dict does by itself
+    keep_fused(fused, torch.device("cpu"))
+    assert fused.param_groups[0]["fused"] and fused.param_groups[0]["foreach"] is None
+    ppo_update(fused_policy, fused, batch, cfg, torch.Generator().manual_seed(1))

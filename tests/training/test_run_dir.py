@@ -66,6 +66,21 @@ def test_torn_and_later_metrics_lines_are_dropped_before_either_file_is_rewritte
     logger.close()
 
 
+def test_a_resumed_run_that_logs_new_columns_keeps_them_in_its_csv(tmp_path):
+    """A run of an older version resumed by this one: the CSV gains the new columns (empty
+    in the older rows), and no temporary file is left."""
+    (tmp_path / "metrics.csv").write_text("iteration,x\n1,0.5\n2,0.6\n")
+    logger = MetricsLogger(tmp_path, resume=True)
+    logger.truncate_after(2)
+    logger.log({"iteration": 3, "x": 0.7, "robot_return": 9.5})
+    logger.log({"iteration": 4, "x": 0.8, "robot_return": 9.75})
+    logger.close()
+    assert (tmp_path / "metrics.csv").read_text() == (
+        "iteration,x,robot_return\n1,0.5,\n2,0.6,\n3,0.7,9.5\n4,0.8,9.75\n"
+    )
+    assert not list(tmp_path.glob("*.tmp"))
+
+
 def test_a_failed_checkpoint_write_keeps_the_old_one_and_leaves_no_temp_file(tmp_path, monkeypatch):
     path = tmp_path / "checkpoint.pt"
     save_checkpoint({"iteration": 1, "w": torch.ones(3)}, path)

@@ -84,6 +84,8 @@ def test_interrupted_and_resumed_run_equals_uninterrupted(tiny_suite, tmp_path, 
     assert resumed.iteration == 2
     resumed.train()
     assert resumed.iteration == 4
+    assert resumed._robot_window == full._robot_window  # the per-robot curve goes on
+    assert resumed.optimizer.param_groups[0]["fused"]
     for key, value in _params(resumed.policy).items():
         torch.testing.assert_close(value, expected[key], rtol=0, atol=0, msg=key)
 
@@ -355,7 +357,7 @@ def test_episodes_are_logged_with_how_they_ended():
     from types import SimpleNamespace
 
     fake = SimpleNamespace(
-        shard=np.array([5, 7]), _robot_iter={}, unstable={},
+        shard=np.array([5, 7]), _robot_iter={}, unstable={}, _robot_window={},
         suite=SimpleNamespace(names=[f"r{i}" for i in range(8)]),
         dist=SimpleNamespace(gather=lambda mine, what: [mine]),
     )  # fmt: skip
@@ -379,3 +381,21 @@ def test_episodes_are_logged_with_how_they_ended():
     assert robots == {"r5": [3.0, 40.0], "r7": [9.0, 1000.0]}
     assert unstable == {"r5": 1} and fake.unstable == {"r5": [1, 2], "r7": [0, 1]}
     assert fake._robot_iter == {}
+    assert {rid: len(w) for rid, w in fake._robot_window.items()} == {5: 2, 7: 1}
+
+
+def test_the_per_robot_curve_weights_every_robot_alike():
+    """Ten short falls of one robot and one 1000-step walk of another: the per-episode mean
+    follows the faller, the per-robot curve is the mean of the two robots; a robot's window
+    keeps its last ROBOT_WINDOW episodes."""
+    from collections import deque
+
+    from modumorph.training.trainer import ROBOT_WINDOW, Episode, robot_curve
+
+    faller = deque((Episode(1.0, 50, False, True) for _ in range(12)), maxlen=ROBOT_WINDOW)
+    walker = deque([Episode(500.0, 1000, False, False)], maxlen=ROBOT_WINDOW)
+    assert len(faller) == ROBOT_WINDOW == 10
+    curve = robot_curve([faller, walker, deque(maxlen=ROBOT_WINDOW)])
+    assert curve == {"robot_return": 250.5, "robot_length": 525.0,
+                     "robot_fall_fraction": 0.5, "robots_seen": 2}  # fmt: skip
+    assert robot_curve([])["robots_seen"] == 0 and np.isnan(robot_curve([])["robot_return"])

@@ -18,7 +18,8 @@ EVALUATE_USAGE = """\
 modumorph evaluate RUN_DIR [--robots DIR] [--episodes N] [--deterministic]
                    [--terminate-on-fall] [--protocol paper|published] [--workers W]
                    [--seed S] [--out NAME] [--json]
-modumorph evaluate RUN_DIR --variants DIR [--robots DIR] [...the same options]"""
+modumorph evaluate RUN_DIR --variants DIR [--robots DIR] [...the same options]
+modumorph evaluate pretrained:NAME --out DIR [...the same options]"""
 COMPARE_USAGE = """\
 modumorph compare RUN_DIR [RUN_DIR ...] [--by method] [--eval NAME]
                   [--format md|latex|csv] [--out FILE]"""
@@ -33,9 +34,11 @@ def register(subparsers) -> None:
         description="Run a run's checkpoint zero-shot (frozen normalisers) on every robot of a "
         "suite; write every episode's return to RUN_DIR/evaluation/NAME/ (returns.json, "
         "returns.csv, robots.csv) and print the per-robot table and the suite mean. "
-        "Interrupted evaluations continue where they stopped when the same command is rerun.",
+        "Interrupted evaluations continue where they stopped when the same command is rerun. "
+        "A shipped controller, pretrained:NAME, is read-only: its files go to --out DIR.",
     )
-    ev.add_argument("run_dir", metavar="RUN_DIR", help="a training run directory")
+    ev.add_argument("run_dir", metavar="RUN_DIR",
+                    help="a training run directory, or pretrained:NAME")  # fmt: skip
     ev.add_argument("--robots", help="suite dir or default[:test] (default: the run's "
                     "eval_robots, normally the test split of its training suite); with "
                     "--variants: the unvaried robots")  # fmt: skip
@@ -57,7 +60,8 @@ def register(subparsers) -> None:
     ev.add_argument("--episode-steps", type=int, default=1000,
                     help="episode time limit in steps (default 1000, the env's)")  # fmt: skip
     ev.add_argument("--out", metavar="NAME", help="output folder name under RUN_DIR/evaluation "
-                    "(default: <suite folder>_<protocol tag>)")  # fmt: skip
+                    "(default: <suite folder>_<protocol tag>); for pretrained:NAME the output "
+                    "folder itself (required)")  # fmt: skip
     ev.add_argument("--no-progress", action="store_true", help="no per-robot progress lines")
     ev.add_argument("--json", action="store_true", help="print only the summary as one JSON "
                     "object on stdout (suite mean, per-robot means, protocol); the rest goes to "
@@ -126,10 +130,18 @@ def _workers(args, cfg) -> int:
 def run_evaluate(args) -> int:
     from modumorph.evaluation.loading import load_run_policy
     from modumorph.evaluation.zero_shot import make_protocol
+    from modumorph.runs.pretrained import is_pretrained, resolve_pretrained
 
     if args.episodes is not None and args.episodes < 1:
         raise ModumorphError(f"--episodes: expected a positive number, got {args.episodes}")
-    if args.out is not None and (
+    if is_pretrained(args.run_dir):  # its folder is read-only: everything goes to --out
+        resolve_pretrained(args.run_dir)
+        if not args.out:
+            raise ModumorphError(f"{args.run_dir}: a pretrained controller is read-only; pass "
+                                 "--out DIR for the evaluation files")  # fmt: skip
+        if Path(args.out).exists() and not Path(args.out).is_dir():
+            raise ModumorphError(f"--out {args.out}: exists and is not a folder")
+    elif args.out is not None and (
         not args.out.strip() or Path(args.out).is_absolute() or ".." in Path(args.out).parts
     ):
         raise ModumorphError(
@@ -157,35 +169,53 @@ def run_evaluate(args) -> int:
 
 def _evaluate(args, loaded, protocol, workers: int, printer: _Printer) -> int:
     from modumorph.evaluation.evaluate import evaluate_run, format_table
-    from modumorph.robots.suites import resolve_suite
+    from modumorph.robots.suites import (
+        BENCHMARK,
+        DOWNLOAD_COMMAND,
+        held_out_split,
+        resolve_suite,
+    )
 
+    out = args.out
+    if loaded.pretrained:  # read-only: the evaluation folder is --out itself
+        target = Path(args.out).resolve()
+        loaded.evaluation_root, out = target.parent, target.name
     if args.variants:
         from modumorph.evaluation.variants import evaluate_variants, format_report
 
         report = evaluate_variants(loaded, args.variants, protocol, workers, args.robots,
-                                   args.out, printer)  # fmt: skip
+                                   out, printer)  # fmt: skip
         for group, ev in report.evaluations.items():
             printer.say(f"{group}: suite mean {ev.suite_mean:.2f} over {len(ev.names)} robots")
         printer.say(format_report(report))
         if args.json:
             groups = {group: json_summary(ev) for group, ev in report.evaluations.items()}
-            print(json.dumps({"run": str(loaded.path), "variants": groups}))
+            print(json.dumps({"run": loaded.label, "variants": groups}))
         return 0
     from modumorph.commands.train import eval_suite_spec
 
-    spec = args.robots or eval_suite_spec(loaded.config)
+    # a shipped controller: the held-out split of its training suite, wherever it trained
+    default = held_out_split(loaded.config.robots) if loaded.pretrained else None
+    spec = args.robots or default or eval_suite_spec(loaded.config)
     if not spec:
         cfg = loaded.config
         why = "has no eval_robots" if cfg.eval_robots is None else (
             f"trained on {cfg.robots}, which has no test split"
         )  # fmt: skip
-        raise ModumorphError(f"{loaded.path}: the run {why}; pass --robots DIR")
-    suite = resolve_suite(spec)
-    ev = evaluate_run(loaded, suite, protocol, workers, args.out, progress=printer)
+        raise ModumorphError(f"{loaded.label}: the run {why}; pass --robots DIR")
+    try:
+        suite = resolve_suite(spec)
+    except ModumorphError:
+        if not loaded.pretrained or args.robots:
+            raise
+        how = f" or run: {DOWNLOAD_COMMAND}" if spec.startswith(BENCHMARK) else ""
+        raise ModumorphError(f"{loaded.label}: its held-out robots {spec} are not installed "
+                             f"here; pass --robots DIR (e.g. --robots default:test){how}") from None  # fmt: skip
+    ev = evaluate_run(loaded, suite, protocol, workers, out, progress=printer)
     printer.say(format_table(ev))
     printer.say(f"wrote {ev.path}/returns.json, returns.csv, robots.csv")
     if args.json:
-        print(json.dumps({"run": str(loaded.path), **json_summary(ev)}))
+        print(json.dumps({"run": loaded.label, **json_summary(ev)}))
     return 0
 
 

@@ -43,9 +43,12 @@ def _report(args) -> int:
     _headless()
     import math
 
+    from modumorph.errors import ModumorphError
     from modumorph.evaluation.report import ReportOptions, build_report
     from modumorph.fileio import make_folder
 
+    if not args.out:  # checked here, not by argparse: one line, as every other input error
+        raise ModumorphError("report: pass --out DIR, the folder for index.html and its images")
     # checked before any run is loaded or rendered
     make_folder(args.out, f"--out {args.out}", "the report")
     opts = ReportOptions(
@@ -78,7 +81,8 @@ def register(subparsers) -> None:
         "tracking camera (MUJOCO_GL=egl by default; Debian: libegl1 libegl-mesa0 libgl1). "
         "GIF needs nothing extra; MP4 needs ffmpeg (imageio-ffmpeg or on PATH).",
     )
-    ren.add_argument("run_dir", help="run directory (config.yaml, checkpoint.pt)")
+    ren.add_argument("run_dir", help="run directory (config.yaml, checkpoint.pt) or "
+                     "pretrained:NAME")  # fmt: skip
     ren.add_argument("--robot", help="robot .xml (default: the first training robot)")
     ren.add_argument("--task", help="task to roll out in (default: the run's)")
     ren.add_argument("--out", help="video file, .gif or .mp4")
@@ -100,8 +104,9 @@ def register(subparsers) -> None:
         "correlation and a filmstrip for the selected robots. Single-robot runs among the "
         "runs, or given with --sr-fair/--sr-10m, become SR levels in the combined curves.",
     )
-    rep.add_argument("run_dirs", nargs="+", metavar="RUN_DIR", help="run directories")
-    rep.add_argument("--out", required=True, help="report folder (index.html)")
+    rep.add_argument("run_dirs", nargs="+", metavar="RUN_DIR",
+                     help="run directories or pretrained:NAME")  # fmt: skip
+    rep.add_argument("--out", help="report folder (index.html); required")
     rep.add_argument("--robots", nargs="+", metavar="PATH",
                      help="robot .xml files of the per-robot sections (default: each run's "
                      "first training robot)")  # fmt: skip

@@ -320,7 +320,7 @@ def evaluate_run(
     progress: Progress | None = None,
 ) -> Evaluation:
     """Evaluate a :class:`~modumorph.evaluation.loading.LoadedRun` on ``suite`` (or the
-    robots ``names`` of it) into ``RUN_DIR/evaluation/<name>``."""
+    robots ``names`` of it) into ``<loaded.evaluations>/<name>`` (``RUN_DIR/evaluation``)."""
     cfg = loaded.config
     names = tuple(suite.names if names is None else names)
     subset = Suite(suite.root, names)
@@ -342,7 +342,7 @@ def evaluate_run(
         "suite": str(suite.root.resolve()),
         "suite_name": suite.root.name,
     }
-    directory = loaded.path / "evaluation" / header["name"]
+    directory = loaded.evaluations / header["name"]
     meta = suite_robot_meta(subset) if robot_meta is None else robot_meta
     return evaluate_to(directory, header, loaded.policy, loaded.obs_norm, make_env, names,
                        protocol, workers, meta, progress)  # fmt: skip

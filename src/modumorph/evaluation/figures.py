@@ -108,6 +108,11 @@ class RunCurve:
     mean_length: np.ndarray | None = None
     fall_fraction: np.ndarray | None = None  # of the episodes that ended, those that fell
     wall_s: np.ndarray | None = None  # training wall-clock at the end of the iteration
+    # The per-robot statistics (each robot's last 10 episodes, then the mean over robots;
+    # see ``training.trainer.robot_curve``), NaN throughout for runs of older versions:
+    robot_return: np.ndarray | None = None
+    robot_length: np.ndarray | None = None
+    robot_fall_fraction: np.ndarray | None = None
 
     @property
     def sr_kind(self) -> str | None:
@@ -116,9 +121,29 @@ class RunCurve:
             return None
         return "sr-10m" if self.total_steps >= SINGLE_ROBOT_10M else "sr-fair"
 
+    @property
+    def per_robot(self) -> bool:
+        """Whether the run logged the per-robot statistics."""
+        return self.robot_return is not None and bool(np.isfinite(self.robot_return).any())
+
+    @property
+    def training_return(self) -> np.ndarray:
+        """What a training curve shows: the per-robot mean return (every robot weighted
+        alike, as in the paper's curves) where logged, else the per-episode mean."""
+        return self.robot_return if self.per_robot else self.mean_return
+
+    @property
+    def training_length(self) -> np.ndarray | None:
+        return self.robot_length if self.per_robot else self.mean_length
+
+    @property
+    def training_falls(self) -> np.ndarray | None:
+        return self.robot_fall_fraction if self.per_robot else self.fall_fraction
+
     def final_level(self, fraction: float = 0.1) -> float:
-        """Mean return over the last ``fraction`` of the iterations that have one."""
-        return last_fraction_mean(self.mean_return, fraction)
+        """Mean training return (:attr:`training_return`) over the last ``fraction`` of the
+        iterations that have one."""
+        return last_fraction_mean(self.training_return, fraction)
 
 
 def last_fraction_mean(y: np.ndarray | None, fraction: float = 0.1) -> float:
@@ -166,11 +191,15 @@ def read_curve(run_dir: str | Path) -> RunCurve:
         mean_return=np.asarray(columns["mean_return"], dtype=np.float64),
         mean_length=np.asarray(columns["mean_length"], dtype=np.float64),
         fall_fraction=np.asarray(columns["fall_fraction"], dtype=np.float64),
+        robot_return=np.asarray(columns["robot_return"], dtype=np.float64),
+        robot_length=np.asarray(columns["robot_length"], dtype=np.float64),
+        robot_fall_fraction=np.asarray(columns["robot_fall_fraction"], dtype=np.float64),
         wall_s=np.cumsum(np.where(rate > 0, batch / np.where(rate > 0, rate, 1.0), np.nan)),
     )
 
 
-_CURVE_COLUMNS = ("env_steps", "mean_return", "mean_length", "fall_fraction", "steps_per_s")
+_CURVE_COLUMNS = ("env_steps", "mean_return", "mean_length", "fall_fraction", "steps_per_s",
+                  "robot_return", "robot_length", "robot_fall_fraction")  # fmt: skip
 
 
 def _number(text: str | None) -> float:
@@ -199,9 +228,10 @@ def seed_band(
     """
     series = []
     for c in curves:
-        ok = np.isfinite(c.mean_return)
+        y = c.training_return
+        ok = np.isfinite(y)
         if ok.sum() >= 1:
-            series.append((c.env_steps[ok], _smoothed(c.mean_return[ok], smooth)))
+            series.append((c.env_steps[ok], _smoothed(y[ok], smooth)))
     if not series:
         return np.empty(0), np.empty(0), np.empty(0)
     lo = max(x[0] for x, _ in series)
@@ -351,12 +381,14 @@ def plot_learning_progress(
 ) -> FigurePaths:
     """How runs learn to walk: mean return, mean episode length and the fraction of episodes
     that end in a fall (rows), against env steps and against training wall-clock hours
-    (columns); one line per run, labelled by the keys of ``curves``. Iterations without a
-    finished episode are left out; ``smooth`` is a causal moving average over iterations."""
+    (columns); one line per run, labelled by the keys of ``curves``. Per robot (each robot's
+    last 10 episodes, then the mean over robots) where the run logged it, else per episode
+    (:attr:`RunCurve.training_return`). Iterations without a finished episode are left out;
+    ``smooth`` is a causal moving average over iterations."""
     if not curves:
         raise ModumorphError("no runs to plot")
-    rows = (("mean_return", "mean return"), ("mean_length", "mean episode length"),
-            ("fall_fraction", "episodes ending in a fall"))  # fmt: skip
+    rows = (("training_return", "mean return"), ("training_length", "mean episode length"),
+            ("training_falls", "episodes ending in a fall"))  # fmt: skip
     fig = Figure(figsize=(11, 9), layout="constrained")
     axes = fig.subplots(3, 2, sharex="col", squeeze=False)
     for label, curve in curves.items():

@@ -3,6 +3,8 @@
 Everything that can be wrong with a run directory (no config, no checkpoint, a corrupt or
 foreign checkpoint, weights that do not fit the saved config, weights or statistics that are
 not finite) is found here, before any env is built, and reported as one line naming the file.
+A shipped controller, ``pretrained:NAME`` (:mod:`modumorph.runs.pretrained`), loads the same
+way from its folder inside the package.
 """
 
 from __future__ import annotations
@@ -29,6 +31,20 @@ class LoadedRun:
     robots: tuple[str, ...]  # the training suite's robot names, sorted
     iteration: int
     env_steps: int
+    pretrained: str | None = None  # "pretrained:NAME" for a shipped controller (read-only path)
+    # Where evaluations go: RUN_DIR/evaluation by default; a read-only shipped controller
+    # gets the folder the user named instead (set by the command).
+    evaluation_root: Path | None = None
+
+    @property
+    def evaluations(self) -> Path:
+        """The folder that holds this run's evaluation folders."""
+        return self.evaluation_root or self.path / "evaluation"
+
+    @property
+    def label(self) -> str:
+        """How commands name the run: ``pretrained:NAME`` or the run directory."""
+        return self.pretrained or str(self.path)
 
     @property
     def obs_norm(self) -> ObsNormalizer:
@@ -46,7 +62,13 @@ class LoadedRun:
 
 
 def load_run_policy(run_dir: str | Path) -> LoadedRun:
-    """Open ``run_dir`` and rebuild its policy from ``config.yaml`` and ``checkpoint.pt``."""
+    """Open ``run_dir`` (or ``pretrained:NAME``) and rebuild its policy from ``config.yaml``
+    and ``checkpoint.pt``."""
+    from modumorph.runs.pretrained import is_pretrained, resolve_pretrained
+
+    pretrained = str(run_dir) if is_pretrained(run_dir) else None
+    if pretrained is not None:
+        run_dir = resolve_pretrained(pretrained)
     run, cfg = RunDir.open(run_dir, with_logger=False)
     ckpt_path = run.path / CHECKPOINT
     if not ckpt_path.is_file():
@@ -94,6 +116,7 @@ def load_run_policy(run_dir: str | Path) -> LoadedRun:
         robots=tuple(state.get("robots", ())),
         iteration=int(state.get("iteration", 0)),
         env_steps=int(state.get("env_steps", 0)),
+        pretrained=pretrained,
     )
 
 

@@ -159,7 +159,7 @@ def evaluate_variants(
     variants = open_variants(variants_dir)
     originals = originals_suite(variants, robots, loaded.config.robots)
     name = name or f"{variants.root.name}_{protocol.tag}"
-    out = loaded.path / "evaluation" / name
+    out = loaded.evaluations / name
     evaluations = {}
     jobs = [*((g, s, None) for g, s in variants.suites.items()), ("originals", originals, {})]
     for _, suite, _ in jobs:  # every suite checked before the first worker starts

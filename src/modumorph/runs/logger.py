@@ -16,6 +16,7 @@ from __future__ import annotations
 import csv
 import io
 import json
+import os
 import sys
 from pathlib import Path
 
@@ -127,6 +128,8 @@ class MetricsLogger:
                 self._columns = list(scalars)
                 with open(self.csv_path, "w", newline="") as fh:
                     csv.writer(fh).writerow(self._columns)
+            elif any(k not in self._columns for k in scalars):
+                self._widen([k for k in scalars if k not in self._columns])
             with open(self.csv_path, "a", newline="") as fh:
                 csv.writer(fh).writerow([scalars.get(c, "") for c in self._columns])
         except OSError as exc:
@@ -140,6 +143,24 @@ class MetricsLogger:
         except OSError as exc:
             raise _os_error(self.jsonl_path, "write the metrics", exc) from None
         self._log_tensorboard(row, scalars, extras or {})
+
+    def _widen(self, added: list[str]) -> None:
+        """A run resumed by a newer version logs columns its CSV lacks: rewrite the file
+        once with them appended to the header (empty in the older rows), so that the CSV
+        keeps every column; written beside and moved into place, so a kill leaves one of
+        the two whole files."""
+        with open(self.csv_path, newline="") as fh:
+            rows = list(csv.reader(fh))
+        columns = self._columns + added
+        tmp = self.csv_path.with_name(self.csv_path.name + ".tmp")
+        with open(tmp, "w", newline="") as fh:
+            writer = csv.writer(fh)
+            writer.writerow(columns)
+            writer.writerows(r + [""] * len(added) for r in rows[1:])
+            fh.flush()
+            os.fsync(fh.fileno())
+        os.replace(tmp, self.csv_path)
+        self._columns = columns
 
     def _log_tensorboard(self, row: dict, scalars: dict, extras: dict) -> None:
         """TensorBoard is a convenience next to the metrics files: if it cannot write, it is

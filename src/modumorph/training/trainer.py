@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import os
 import time
+from collections import deque
 from dataclasses import astuple, dataclass, field
 from pathlib import Path
 from typing import NamedTuple
@@ -56,7 +57,14 @@ from modumorph.runs.run_dir import CONFIG, RunDir
 from modumorph.training.distributed import DistContext, RankLostError, rank_seed
 from modumorph.training.normalize import RewardScaler, sync_statistics
 from modumorph.training.placement import check_bf16, check_layout, single_process
-from modumorph.training.ppo import NonFiniteError, UpdateStats, learning_rate, ppo_update
+from modumorph.training.ppo import (
+    NonFiniteError,
+    UpdateStats,
+    keep_fused,
+    learning_rate,
+    make_optimizer,
+    ppo_update,
+)
 from modumorph.training.shards import ShardSampler, robot_cost, shard_robots
 from modumorph.training.stop import StopSignal
 from modumorph.training.storage import Batch, RolloutStorage
@@ -72,6 +80,11 @@ class TrainResult:
     unstable: dict[str, tuple[int, int]] = field(default_factory=dict)
 
 
+# Episodes per robot behind the per-robot training curve (as the paper's training curves:
+# each robot's mean over its last 10 episodes, then the mean over robots).
+ROBOT_WINDOW = 10
+
+
 class Episode(NamedTuple):
     """One finished training episode, as logged."""
 
@@ -79,6 +92,26 @@ class Episode(NamedTuple):
     length: int
     unstable: bool  # ended by a physics blow-up (kept out of the normaliser)
     fell: bool  # ended by the task's fall rule (not the time limit)
+
+
+def robot_curve(windows) -> dict[str, float]:
+    """The per-robot training statistics: each robot's mean return, episode length and fall
+    share over its last ``ROBOT_WINDOW`` episodes, averaged over the robots met so far.
+
+    The per-episode means (``mean_return``) weight a robot by how many episodes it finished
+    in the iteration: robots that fall early finish many short ones (and the balanced
+    sampler draws them more often), while a robot that walks finishes one per 1000 steps.
+    So the per-episode mean follows the fallers; this one gives every robot the same weight,
+    like the zero-shot score and the paper's training curves."""
+    windows = [w for w in windows if len(w)]
+    if not windows:
+        nan = float("nan")
+        return {"robot_return": nan, "robot_length": nan, "robot_fall_fraction": nan,
+                "robots_seen": 0}  # fmt: skip
+    per = np.array([[np.mean([e[k] for e in w]) for k in (0, 1, 3)] for w in windows])
+    ret, length, fell = per.mean(axis=0)
+    return {"robot_return": float(ret), "robot_length": float(length),
+            "robot_fall_fraction": float(fell), "robots_seen": len(windows)}  # fmt: skip
 
 
 @dataclass
@@ -191,12 +224,7 @@ class Trainer:
             self.seed = rank_seed(cfg.seed, self.dist.rank)
             torch.manual_seed(self.seed)
         self.generator = torch.Generator().manual_seed(self.seed)
-        self.optimizer = torch.optim.Adam(
-            [p for p in self.policy.parameters() if p.requires_grad],
-            lr=ppo.lr,
-            eps=ppo.adam_eps,
-            weight_decay=ppo.weight_decay,
-        )
+        self.optimizer = make_optimizer(self.policy, ppo, self.device)
         self.reward_scaler = RewardScaler(ppo.num_envs, ppo.gamma, clip=ppo.reward_clip)
         for rms in (self.obs_norm.rms, self.reward_scaler.rms):
             rms.track_delta = self.dist.enabled  # merged across ranks every iteration
@@ -218,6 +246,8 @@ class Trainer:
         self.episode_returns: list[float] = []
         self.episode_lengths: list[int] = []
         self._robot_iter: dict[int, list[Episode]] = {}
+        # suite-wide robot id -> its last ROBOT_WINDOW finished episodes (the per-robot curve)
+        self._robot_window: dict[int, deque[Episode]] = {}
         self.unstable: dict[str, list[int]] = {}  # robot -> [unstable episodes, episodes]
         # The raw observation of the last step of the previous iteration, not yet counted in
         # the observation statistics (see _collect).
@@ -265,6 +295,7 @@ class Trainer:
             "torch_rng": torch.get_rng_state(),
             "generator": self.generator.get_state(),
             "episode_returns": list(self.episode_returns[-1000:]),
+            "robot_window": {rid: [tuple(e) for e in w] for rid, w in self._robot_window.items()},
             "world_size": self.dist.world_size,
             "config": resume_config(self.cfg),  # a hand-edited config.yaml is refused on resume
             **(
@@ -308,6 +339,7 @@ class Trainer:
             first = " ".join(str(exc).split())
             raise ModumorphError(f"checkpoint does not fit this model ({first})") from None
         self.optimizer.load_state_dict(state["optimizer"])
+        keep_fused(self.optimizer, self.device)  # a saved group's flags would replace ours
         self.reward_scaler.load_state_dict(state["reward_scaler"])
         self.envs.sampler.load_state_dict(state["sampler"])
         self.iteration = int(state["iteration"])
@@ -326,6 +358,10 @@ class Trainer:
             self._reset_seed = seed  # reseeds the env streams and this rank's sampler draws
         self.env_steps = int(state["env_steps"])
         self.episode_returns = list(state.get("episode_returns", []))
+        self._robot_window = {  # absent in checkpoints of older versions: starts afresh
+            int(rid): deque((Episode(*e) for e in eps), maxlen=ROBOT_WINDOW)
+            for rid, eps in state.get("robot_window", {}).items()
+        }
         self._saved_iteration = self.iteration
 
     def save(self) -> Path | None:
@@ -472,6 +508,8 @@ class Trainer:
             for rid, eps in part.items():
                 merged.setdefault(rid, []).extend(Episode(*e) for e in eps)
         episodes = [e for rid in sorted(merged) for e in merged[rid]]
+        for rid, eps in merged.items():
+            self._robot_window.setdefault(rid, deque(maxlen=ROBOT_WINDOW)).extend(eps)
         names = self.suite.names
         robots = {
             names[rid]: [
@@ -707,6 +745,7 @@ class Trainer:
             if episodes
             else float("nan"),
             "episodes": len(recent),
+            **robot_curve(self._robot_window.values()),
             "unstable_episodes": sum(unstable.values()),
             "lr": lr,
             "explained_variance": sums.explained_variance(),

@@ -1,0 +1,198 @@
+"""Shipped controllers, ``pretrained:NAME``: packing a trained run, resolving the name, and
+``evaluate``/``render``/``report`` on it writing to ``--out`` and never into the package."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+import torch
+
+from modumorph.commands import main
+from modumorph.errors import ModumorphError
+from modumorph.evaluation.evaluate import read_evaluation
+from modumorph.robots.generate import generate_suite
+from modumorph.runs import pretrained
+from modumorph.runs.checkpoint import load_checkpoint
+from tests.conftest import benchmark_module
+
+EVAL = ["--episodes", "2", "--episode-steps", "20", "--workers", "0", "--no-progress"]
+
+
+@pytest.fixture(scope="module")
+def trained(tmp_path_factory):
+    """A smoke run on one robot of a folder named like Unimal-100's (``unimals_100/train``,
+    with a one-robot ``test/`` beside it), evaluated, then packed as ``pretrained:tiny``."""
+    root = tmp_path_factory.mktemp("pretrained")
+    train, test = root / "unimals_100" / "train", root / "unimals_100" / "test"
+    generate_suite(train, count=1, seed=1)
+    generate_suite(test, count=1, seed=2)
+    run, pkg = root / "run", root / "pkg"
+    threads = torch.get_num_threads()
+    try:  # one thread: at this batch size a second one only adds overhead
+        assert main(["train", "--preset", "smoke", "--robots", str(train), "--out", str(run),
+                     "--no-progress", "--no-eval", "--steps", "128", "torch_threads=1"]) == 0  # fmt: skip
+        assert main(["evaluate", str(run), "--out", "base", *EVAL]) == 0  # on test/, held out
+    finally:
+        torch.set_num_threads(threads)
+    with benchmark_module("make_pretrained") as script:
+        assert script.main([str(run), "--name", "tiny", "--root", str(pkg), "--commit", "abc1",
+                            "--zero-shot", str(run / "evaluation" / "base")]) == 0  # fmt: skip
+    return {"run": run, "pkg": pkg, "train": train, "test": test}
+
+
+@pytest.fixture(autouse=True)
+def isolated(monkeypatch, tmp_path, request):
+    """No installed benchmark (an empty cache) and the tmp package root for the commands."""
+    monkeypatch.setenv("MODUMORPH_CACHE", str(tmp_path / "cache"))
+    if "trained" in request.fixturenames:
+        monkeypatch.setattr(pretrained, "ROOT", request.getfixturevalue("trained")["pkg"])
+
+
+def _snapshot(folder: Path) -> dict[str, tuple[int, int]]:
+    return {str(p.relative_to(folder)): (p.stat().st_size, p.stat().st_mtime_ns)
+            for p in sorted(folder.rglob("*"))}  # fmt: skip
+
+
+def _one_line_error(capsys) -> str:
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("modumorph: error:") and "\n" not in err, err
+    return err
+
+
+def test_suite_names_users_can_resolve(tmp_path):
+    assert pretrained.suite_name("default") == "default"
+    assert pretrained.suite_name("default:train") == "default:train"
+    assert pretrained.suite_name("unimal-100/train") == "unimal-100/train"
+    assert pretrained.suite_name("/data/unimals_100/train") == "unimal-100/train"
+    assert pretrained.suite_name("/data/unimals_100/dynamics") == "unimal-100/dynamics"
+    installed = tmp_path / "cache" / "unimal-100" / "train"  # the benchmark's own folder
+    installed.mkdir(parents=True)
+    assert pretrained.suite_name(str(installed)) == "unimal-100/train"
+    assert pretrained.suite_name("/data/my_robots/train") is None
+    assert pretrained.suite_name("/data/unimals_100/other") is None
+
+
+def test_pack_writes_a_slim_checkpoint_config_and_card(trained, capsys):
+    folder = trained["pkg"] / "tiny"
+    assert sorted(p.name for p in folder.iterdir()) == ["card.json", "checkpoint.pt",
+                                                         "config.yaml"]  # fmt: skip
+    raw = torch.load(folder / "checkpoint.pt", map_location="cpu", weights_only=True)
+    assert set(raw) == {"format_version", *pretrained.KEEP}  # no optimizer, sampler, rng
+    slim = load_checkpoint(folder / "checkpoint.pt")
+    full = load_checkpoint(trained["run"] / "checkpoint.pt")
+    assert "optimizer" in full and "optimizer" not in slim
+    assert slim["model"].keys() == full["model"].keys() and "obs_norm.mean" in slim["model"]
+    assert all(torch.equal(slim["model"][k], full["model"][k]) for k in full["model"])
+    sizes = [(f / "checkpoint.pt").stat().st_size for f in (folder, trained["run"])]
+    assert sizes[0] < sizes[1] / 2
+    text = (folder / "config.yaml").read_text()
+    assert "robots: unimal-100/train\n" in text  # a name users can resolve, not this tmp path
+    card = json.loads((folder / "card.json").read_text())
+    assert card["training_suite"] == "unimal-100/train" and card["held_out"] == "unimal-100/test"
+    assert card["trained_on"] == str(trained["train"]) and card["source_commit"] == "abc1"
+    assert (card["method"], card["task"], card["seed"]) == ("modumorph", "ft", 1409)
+    assert (card["iteration"], card["env_steps"]) == (full["iteration"], full["env_steps"])
+    base = read_evaluation(trained["run"] / "evaluation" / "base")
+    assert card["scores"]["zero_shot"]["suite_mean"] == base["suite_mean"]
+    assert "note" not in card
+    with pytest.raises(ModumorphError, match="already exists"):
+        pretrained.pack_pretrained(trained["run"], "tiny", trained["pkg"])
+    with pytest.raises(ModumorphError, match="--name"):
+        pretrained.pack_pretrained(trained["run"], "../up", trained["pkg"])
+
+
+def test_a_folder_without_a_name_is_kept_and_said_so(trained, tmp_path):
+    import dataclasses
+    import shutil
+
+    from modumorph.config import load_yaml, save_yaml
+    from modumorph.runs.config import config_from_saved
+
+    run = tmp_path / "run"
+    shutil.copytree(trained["run"], run, ignore=shutil.ignore_patterns("run.lock"))
+    cfg = config_from_saved(load_yaml(run / "config.yaml"))
+    save_yaml(dataclasses.replace(cfg, robots="default"), run / "config.yaml")
+    card = pretrained.pack_pretrained(run, "emb", tmp_path / "pkg").card
+    assert card["training_suite"] == "default" and card["held_out"] == "default:test"
+    other = tmp_path / "mine"
+    shutil.copytree(trained["train"], other)
+    save_yaml(dataclasses.replace(cfg, robots=str(other)), run / "config.yaml")
+    card = pretrained.pack_pretrained(run, "mine", tmp_path / "pkg").card
+    assert card["training_suite"] == str(other) and "not a named suite" in card["note"]
+
+
+def test_names_resolve_and_unknown_names_are_one_line(trained, tmp_path, capsys):
+    assert pretrained.available() == ["tiny"]
+    assert pretrained.resolve_pretrained("pretrained:tiny") == trained["pkg"] / "tiny"
+    with pytest.raises(ModumorphError) as exc:
+        pretrained.resolve_pretrained("pretrained:nope")
+    assert "\n" not in str(exc.value) and "available: pretrained:tiny" in str(exc.value)
+    assert pretrained.available(tmp_path / "none") == []
+    with pytest.raises(ModumorphError, match="none"):
+        pretrained.resolve_pretrained("pretrained:ft-cpu", tmp_path / "none")
+    for cmd in (["evaluate", "pretrained:nope", "--out", str(tmp_path / "o")],
+                ["render", "pretrained:nope", "--out", str(tmp_path / "v.gif")],
+                ["report", "pretrained:nope", "--out", str(tmp_path / "r")]):  # fmt: skip
+        assert main(cmd) == 2
+        assert "no such pretrained controller" in _one_line_error(capsys)
+
+
+def test_evaluate_writes_to_out_and_equals_the_run(trained, tmp_path, capsys):
+    before = _snapshot(trained["pkg"])
+    out = tmp_path / "ev"
+    rc = main(["evaluate", "pretrained:tiny", "--robots", str(trained["test"]), "--out",
+               str(out), "--json", *EVAL])  # fmt: skip
+    summary = json.loads(capsys.readouterr().out)
+    assert rc == 0 and summary["run"] == "pretrained:tiny"
+    assert summary["evaluation"] == str(out.resolve()) and summary["complete"]
+    # the same weights, seed, robots and arithmetic: the very same returns
+    mine, base = read_evaluation(out), read_evaluation(trained["run"] / "evaluation" / "base")
+    assert mine["robots"] == base["robots"] and mine["suite_mean"] == base["suite_mean"]
+    assert summary["suite_mean"] == base["suite_mean"]
+    assert json.loads((out / "returns.json").read_text())["name"] == "ev"  # the folder's name
+    assert _snapshot(trained["pkg"]) == before
+
+
+def test_evaluate_needs_out_and_installed_held_out_robots(trained, tmp_path, capsys):
+    assert main(["evaluate", "pretrained:tiny", *EVAL]) == 2
+    assert "--out DIR" in _one_line_error(capsys)
+    out = tmp_path / "ev"
+    assert main(["evaluate", "pretrained:tiny", "--out", str(out), *EVAL]) == 2
+    err = _one_line_error(capsys)
+    assert "unimal-100/test" in err and "--robots" in err
+    assert "modumorph robots download unimal-100" in err and not out.exists()
+
+
+def test_render_and_report_write_to_out(trained, tmp_path, capsys):
+    before = _snapshot(trained["pkg"])
+    robot = str(next((trained["test"] / "xml").glob("*.xml")))
+    video = tmp_path / "walk.gif"
+    rc = main(["render", "pretrained:tiny", "--robot", robot, "--out", str(video), "--steps",
+               "4", "--width", "64", "--height", "48"])  # fmt: skip
+    assert rc == 0 and video.is_file(), capsys.readouterr().err
+    rep = tmp_path / "rep"
+    rc = main(["report", "pretrained:tiny", "--out", str(rep), "--robots", robot, "--frames",
+               "2", "--steps", "4"])  # fmt: skip
+    assert rc == 0, capsys.readouterr().err
+    page = (rep / "index.html").read_text()
+    assert "tiny" in page and "filmstrip_" in page
+    assert _snapshot(trained["pkg"]) == before
+    capsys.readouterr()
+    assert main(["render", "pretrained:tiny", "--robot", robot]) == 2
+    assert "--out" in _one_line_error(capsys)
+    assert main(["report", "pretrained:tiny"]) == 2
+    assert "--out DIR" in _one_line_error(capsys)
+
+
+def test_the_script_prints_the_size_and_replaces_with_force(trained, tmp_path, capsys):
+    args = [str(trained["run"]), "--name", "tiny", "--root", str(tmp_path)]
+    with benchmark_module("make_pretrained") as script:
+        assert script.main(args) == 0
+        assert " MB" in capsys.readouterr().out
+        with pytest.raises(ModumorphError, match="--force"):
+            script.main(args)
+        assert script.main([*args, "--force"]) == 0
+    assert pretrained.available(tmp_path) == ["tiny"]  # no temporary folders left
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["tiny"]
