@@ -151,12 +151,18 @@ def collect(study: Study, docs: Path) -> None:
     for name, method, seed in done:
         rec = docs / "runs" / name
         curve = figures.read_curve(rec)
-        final = curve.final_level()  # mean return over the last 10 % of iterations
+        # mean training return over the last 10 % of iterations: per robot (each robot's
+        # last 10 episodes, then the mean over robots) where logged, as the paper's curves
+        final = curve.final_level()
         steps = int(curve.env_steps[-1]) if curve.env_steps.size else 0
         ev = json.loads((rec / "evaluation" / EVAL_NAME / "returns.json").read_text())
         summary.append({
             "run": name, "method": method, "seed": seed, "task": study.task,
             "env_steps": steps, "train_return_final": final,
+            "train_return_final_of": "robots" if curve.per_robot else "episodes",
+            "train_return_final_per_episode": figures.last_fraction_mean(curve.mean_return),
+            "train_length_final": figures.last_fraction_mean(curve.training_length),
+            "train_fall_fraction_final": figures.last_fraction_mean(curve.training_falls),
             "zero_shot_mean": ev["suite_mean"], "zero_shot_robots": ev["num_robots"],
             "episodes_per_robot": study.episodes,
         })  # fmt: skip
