@@ -66,6 +66,13 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--robots", default="default", help="training suite (default: embedded)")
     p.add_argument("--seed", type=int, default=1409)
     p.add_argument("--runs-dir", default=str(Path(tempfile.gettempdir()) / "modumorph-bench-train"))
+    p.add_argument("--physics-seconds", type=float, default=0.0,
+                   help="after each configuration, this long of raw MuJoCo on the same robots "
+                   "with the same envs and workers: the physics limit the training is a "
+                   "fraction of (0: skip)")  # fmt: skip
+    p.add_argument("--cpu-ppo", nargs="+", default=[], metavar="KEY=VALUE",
+                   help="PPO sizes of the cpu configuration instead of the preset's (e.g. "
+                   "num_envs=32 rollout_steps=512 minibatch_size=2048)")  # fmt: skip
     p.add_argument("--quick", action="store_true",
                    help="tiny shapes to check the script (not a measurement)")  # fmt: skip
     return p.parse_args(argv)
@@ -83,8 +90,9 @@ def make_config(args, preset: str, method: str):
         layer.update(workers=2, ppo=ppo)
         iterations = args.iterations
     else:
+        layer["ppo"] = {k: int(v) for k, v in (kv.split("=", 1) for kv in args.cpu_ppo)}
         if args.quick:
-            layer["ppo"] = {"rollout_steps": 32, "minibatch_size": 256, "epochs": 1}
+            layer["ppo"].update(rollout_steps=32, minibatch_size=256, epochs=1)
         if args.cpu_bf16 != "preset":
             layer["bf16"] = args.cpu_bf16 == "on"
         iterations = args.cpu_iterations
@@ -106,11 +114,10 @@ class _Capture:
 
 def time_update(policy, batch, ppo_cfg, epochs: int, bf16: bool, seed: int) -> dict:
     """Seconds per minibatch step of a PPO update on ``batch`` with a copy of ``policy``."""
-    from modumorph.training.ppo import ppo_update
+    from modumorph.training.ppo import make_optimizer, ppo_update
 
     pol = copy.deepcopy(policy)
-    opt = torch.optim.Adam([p for p in pol.parameters() if p.requires_grad], lr=ppo_cfg.lr,
-                           eps=ppo_cfg.adam_eps)  # fmt: skip
+    opt = make_optimizer(pol, ppo_cfg, next(pol.parameters()).device)  # the trainer's Adam
     cfg = dataclasses.replace(ppo_cfg, epochs=epochs, kl_early_stop=False)
     gen = torch.Generator().manual_seed(seed)
     t0 = time.perf_counter()
@@ -178,6 +185,9 @@ def bench_one(args, preset: str, method: str) -> dict:
         "train_wall_s": train_wall,
         "quick": args.quick,
     }
+    if args.physics_seconds > 0:
+        episodes = sum(int(r["episodes"]) for r in rows)
+        out["physics"] = physics_limit(cfg, args.physics_seconds, out, episodes)
     if args.bf16_epochs > 0 and capture.last is not None:
         batch_data, ppo_cfg, _ = capture.last
         fp32 = time_update(trainer.policy, batch_data, ppo_cfg, args.bf16_epochs, False, args.seed)
@@ -196,6 +206,42 @@ def bench_one(args, preset: str, method: str) -> dict:
     return out
 
 
+def physics_limit(cfg, seconds: float, out: dict, episodes: int) -> dict:
+    """Raw ``mj_step`` x frame skip on the same robots, envs and worker processes as the
+    training (``modumorph bench env``'s physics loop, robots switched as often as the
+    training's episodes end): the training's env steps/s as a fraction of it, and the
+    iteration's time split against what physics alone would take."""
+    from modumorph.commands.bench.env import BenchOptions, PhysicsRunner, real_env_factory
+
+    factory, num_robots = real_env_factory(cfg.robots, cfg.task)
+    opts = BenchOptions(robots=str(cfg.robots), num_envs=cfg.ppo.num_envs,
+                        workers=max(1, cfg.workers), seed=cfg.seed)  # fmt: skip
+    per_episode = max(1, round(out["samples"] / max(episodes, 1)))
+    runner = PhysicsRunner(factory, num_robots, opts)
+    try:
+        runner.run(min(2.0, seconds / 4), per_episode)  # warm-up
+        rate = runner.run(seconds, per_episode)
+    finally:
+        runner.close()
+    physics_s = out["samples"] / rate
+    t = out["time_s"]
+    wall = sum(t.values())
+    return {
+        "physics_steps_per_s": rate,
+        "train_fraction_of_physics": out["steps_per_s"] / rate,
+        "steps_per_reset": per_episode,
+        # of the training's wall time: the physics itself, the env stack around it (the
+        # rest of the simulation wait), inference, update and the rest
+        "share": {
+            "physics": physics_s / wall,
+            "env_overhead": (t["sim"] - physics_s) / wall,
+            "inference": t["inference"] / wall,
+            "update": t["update"] / wall,
+            "other": t["other"] / wall,
+        },  # fmt: skip
+    }
+
+
 def print_table(results: list[dict]) -> None:
     head = (f"{'config':<7}{'method':<16}{'prec.':>6}{'params':>9}{'samples':>9}{'steps/s':>9}{'it. s':>8}"
             f"{'sim s':>8}{'infer s':>9}{'upd s':>8}{'sim':>6}{'infer':>7}{'update':>8}"
@@ -211,6 +257,16 @@ def print_table(results: list[dict]) -> None:
               f"{f['update']:>8.0%}{f['other']:>7.0%}{r['update_s_per_minibatch']:>7.2f}")  # fmt: skip
     print("it. s / sim s / infer s / upd s: seconds per iteration; fractions of the iteration "
           "wall time; s/mb: update seconds per minibatch step")  # fmt: skip
+    ph = [r for r in results if "physics" in r]
+    if ph:
+        print(f"\n{'config':<7}{'method':<16}{'train/s':>9}{'physics/s':>11}{'fraction':>10}"
+              f"   wall time: physics / env stack / inference / update / other")  # fmt: skip
+        for r in ph:
+            p = r["physics"]
+            sh = " / ".join(f"{p['share'][k]:.0%}" for k in
+                            ("physics", "env_overhead", "inference", "update", "other"))  # fmt: skip
+            print(f"{r['config']:<7}{r['method']:<16}{r['steps_per_s']:>9.0f}"
+                  f"{p['physics_steps_per_s']:>11.0f}{p['train_fraction_of_physics']:>10.3f}   {sh}")  # fmt: skip
     bf = [r for r in results if "bf16_update" in r]
     if bf:
         print(f"\n{'config':<7}{'method':<16}{'fp32 s/mb':>11}{'bf16 s/mb':>11}{'bf16/fp32':>11}"
