@@ -23,6 +23,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
+import re
 import shutil
 import subprocess
 import sys
@@ -32,6 +33,7 @@ from pathlib import Path
 import numpy as np
 
 EVAL_NAME = "study_test"
+OVERRIDE = re.compile(r"[A-Za-z_][\w.]*=")  # a train override, KEY=VALUE
 # The paper's zero-shot table (test robots, 100M steps for FT, 3 seeds).
 PAPER_FT = {
     "metamorph": (1384, 62),
@@ -227,8 +229,13 @@ def main(argv: list[str] | None = None) -> int:
     grid.add_argument("--test-robots")
     grid.add_argument("--episodes", type=int)
     grid.add_argument("--preset")
-    args, overrides = ap.parse_known_args(argv)
-    bad = [o for o in overrides if "=" not in o or o.startswith("-")]
+    # KEY=VALUE may stand anywhere, even after a list (--seeds 1 2 ppo.epochs=1), which
+    # argparse would otherwise take as one more seed or method
+    argv = sys.argv[1:] if argv is None else list(argv)
+    overrides = [a for a in argv if OVERRIDE.match(a)]
+    args, unknown = ap.parse_known_args([a for a in argv if not OVERRIDE.match(a)])
+    bad = [o for o in unknown if "=" not in o or o.startswith("-")]
+    overrides += [o for o in unknown if o not in bad]
     if bad:
         fail(f"unrecognised arguments: {' '.join(bad)} (overrides are KEY=VALUE)")
     given = {k: getattr(args, k) for k in ("task", "methods", "seeds", "steps", "robots",

@@ -1,0 +1,152 @@
+"""benchmarks/reproduce.py as a user runs it, on a tiny grid: the smoke preset, two generated
+suites of two robots, 2 methods x 2 seeds of 256 steps, one evaluation episode per robot.
+The study is trained once (module fixture); the other tests rerun the driver against it."""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+from types import SimpleNamespace
+
+import pytest
+import yaml
+
+from modumorph.robots.generate import generate_suite
+from tests.conftest import benchmark_module
+
+METHODS = ("modumorph", "metamorph-star")
+SEEDS = (1409, 1410)
+STEPS = 256  # 2 iterations of the smoke preset's 2 envs x 64 steps
+RUNS = [f"{m}-s{s}" for s in SEEDS for m in METHODS]
+
+
+def reproduce(*args: str) -> int:
+    """The driver's main, with its exit status whether it returns or raises SystemExit."""
+    with benchmark_module("reproduce") as bench:
+        try:
+            return bench.main([str(a) for a in args])
+        except SystemExit as stop:
+            return stop.code
+
+
+def grid(suites: SimpleNamespace, steps: int = STEPS) -> list[str]:
+    """The study's options; its train overrides stand after list options, as users write."""
+    return ["--preset", "smoke", "--robots", str(suites.train), "--test-robots",
+            str(suites.test), "--steps", str(steps), "--episodes", "1",
+            "--methods", *METHODS, "ppo.epochs=1", "--seeds", *map(str, SEEDS),
+            "workers=0"]  # fmt: skip
+
+
+def ran_commands(output: str) -> list[str]:
+    """The modumorph commands the driver ran (it prints each as ``+ python -m ...``)."""
+    return [line for line in output.splitlines() if line.startswith("+ ")]
+
+
+@pytest.fixture(scope="module")
+def study(tmp_path_factory) -> SimpleNamespace:
+    root = tmp_path_factory.mktemp("study")
+    s = SimpleNamespace(train=root / "train", test=root / "test", out=root / "out",
+                        docs=root / "docs")  # fmt: skip
+    generate_suite(s.train, count=2, seed=11)
+    generate_suite(s.test, count=2, seed=12)
+    s.code = reproduce("run", "--out", s.out, "--docs", s.docs, *grid(s))
+    return s
+
+
+def test_run_trains_evaluates_and_records_every_run(study):
+    assert study.code == 0
+    summary = json.loads((study.docs / "summary.json").read_text())
+    assert sorted(r["run"] for r in summary) == sorted(RUNS)
+    assert {(r["method"], r["seed"]) for r in summary} == {(m, s) for m in METHODS for s in SEEDS}
+    for r in summary:
+        assert r["env_steps"] == STEPS
+        assert math.isfinite(r["train_return_final"])
+        assert r["train_return_final_of"] == "robots"  # per-robot columns of metrics.csv
+        assert math.isfinite(r["zero_shot_mean"]) and r["zero_shot_robots"] == 2
+        assert r["episodes_per_robot"] == 1
+    table = (study.docs / "table.md").read_text()
+    assert "FA+HN" in table and "MetaMorph*" in table  # modumorph, metamorph-star
+    assert any("Welch's t-test p =" in line for line in table.splitlines())
+    assert (study.docs / "table.tex").is_file()
+    assert (study.docs / "curves.png").is_file()
+    status = (study.docs / "status.md").read_text()
+    for name in RUNS:
+        assert f"- {name}: done" in status
+    assert "to do" not in status
+    saved = json.loads((study.docs / "study.json").read_text())
+    assert saved == json.loads((study.out / "study.json").read_text())
+    assert saved["steps"] == STEPS and saved["overrides"] == ["ppo.epochs=1", "workers=0"]
+    assert saved["methods"] == list(METHODS) and saved["seeds"] == list(SEEDS)
+    assert sorted(p.name for p in (study.docs / "runs").iterdir()) == sorted(RUNS)  # no .tmp
+    for name in RUNS:
+        rec = study.docs / "runs" / name
+        for f in ("config.yaml", "metrics.csv", "evaluation/study_test/returns.json"):
+            assert (rec / f).is_file(), f"{name}: {f}"
+        assert json.loads((rec / "evaluation/study_test/returns.json").read_text())["complete"]
+        config = yaml.safe_load((rec / "config.yaml").read_text())
+        assert f"{config['method']}-s{config['seed']}" == name and config["ppo"]["epochs"] == 1
+        assert (study.out / "runs" / name / "checkpoint.pt").is_file()
+    assert not list(study.docs.rglob("checkpoint.pt"))  # light records only
+
+
+def test_a_second_run_trains_nothing(study, capfd):
+    def stamps() -> dict[Path, int]:
+        files = [*study.out.glob("runs/*/metrics.csv"), *study.docs.glob("runs/*/metrics.csv"),
+                 *study.out.glob("runs/*/evaluation/study_test/returns.json")]  # fmt: skip
+        assert len(files) == 3 * len(RUNS)
+        return {f: f.stat().st_mtime_ns for f in files}
+
+    before = stamps()
+    capfd.readouterr()
+    assert reproduce("run", "--out", study.out, "--docs", study.docs, *grid(study)) == 0
+    out = capfd.readouterr().out
+    assert ran_commands(out) == []
+    for name in RUNS:
+        assert f"{name}: done (recorded in {study.docs})" in out
+    assert stamps() == before
+    assert len(json.loads((study.docs / "summary.json").read_text())) == len(RUNS)
+
+
+def test_another_grid_is_refused(study, capfd):
+    saved = (study.out / "study.json").read_text()
+    capfd.readouterr()
+    for out in (study.out, study.out.with_name("other_out")):  # held by --out, then by --docs
+        code = reproduce("run", "--out", out, "--docs", study.docs, *grid(study, steps=128))
+        assert code == 2
+        captured = capfd.readouterr()
+        err = captured.err.strip().splitlines()
+        assert len(err) == 1 and "study.json" in err[0] and "another grid" in err[0]
+        assert ran_commands(captured.out) == []
+    assert not study.out.with_name("other_out").exists()
+    assert (study.out / "study.json").read_text() == saved
+    assert (study.docs / "study.json").read_text() == saved
+
+
+def test_a_fresh_out_with_the_same_docs_skips_the_recorded_runs(study, tmp_path, capfd):
+    out = tmp_path / "elsewhere"  # another machine: only the committed docs folder
+    capfd.readouterr()
+    assert reproduce("run", "--out", out, "--docs", study.docs, *grid(study)) == 0
+    printed = capfd.readouterr().out
+    assert ran_commands(printed) == []
+    for name in RUNS:
+        assert f"{name}: done (recorded in {study.docs})" in printed
+    assert not (out / "runs").exists()
+    assert json.loads((out / "study.json").read_text())["steps"] == STEPS
+
+
+def test_status(study, tmp_path, capfd):
+    capfd.readouterr()
+    assert reproduce("status", "--out", study.out, "--docs", study.docs) == 0
+    captured = capfd.readouterr()
+    assert ran_commands(captured.out) == []
+    assert captured.out.splitlines() == [f"{name}: done" for name in RUNS]
+    # a run trained but not recorded in docs; a folder without a study
+    other_docs = tmp_path / "docs"
+    assert reproduce("status", "--out", study.out, "--docs", other_docs) == 0
+    assert capfd.readouterr().out.splitlines() == [
+        f"{name}: trained, not evaluated" for name in RUNS
+    ]
+    assert reproduce("status", "--out", tmp_path / "none", "--docs", tmp_path / "none") == 2
+    err = capfd.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "no study.json" in err[0]
