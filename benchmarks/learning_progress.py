@@ -22,10 +22,12 @@ from __future__ import annotations
 
 import argparse
 import math
+import sys
 from pathlib import Path
 
 import numpy as np
 
+from modumorph.errors import ModumorphError
 from modumorph.evaluation import figures
 from modumorph.fileio import write_text_atomic
 
@@ -68,7 +70,11 @@ def main(argv: list[str] | None = None) -> int:
     curves = {}
     for spec in args.runs:
         path, _, label = spec.partition("=")
-        curves[label or Path(path).name] = figures.read_curve(path)
+        try:
+            curves[label or Path(path).name] = figures.read_curve(path)
+        except ModumorphError as exc:
+            print(f"learning_progress: error: {exc}", file=sys.stderr)
+            return 2
     fig = figures.plot_learning_progress(curves, args.out, smooth=args.smooth, title=args.title)
     text = table(curves)
     write_text_atomic(Path(f"{args.out}.md"), text)

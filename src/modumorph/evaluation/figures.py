@@ -387,23 +387,34 @@ def plot_learning_progress(
     ``smooth`` is a causal moving average over iterations."""
     if not curves:
         raise ModumorphError("no runs to plot")
-    rows = (("training_return", "mean return"), ("training_length", "mean episode length"),
-            ("training_falls", "episodes ending in a fall"))  # fmt: skip
+    rows = (("robot_return", "mean_return", "mean return"),
+            ("robot_length", "mean_length", "mean episode length"),
+            ("robot_fall_fraction", "fall_fraction", "episodes ending in a fall"))  # fmt: skip
     fig = Figure(figsize=(11, 9), layout="constrained")
     axes = fig.subplots(3, 2, sharex="col", squeeze=False)
-    for label, curve in curves.items():
-        for r, (field, name) in enumerate(rows):
-            y = getattr(curve, field)
-            if y is None:
-                continue
-            for c, x in enumerate((curve.env_steps / 1e6, curve.wall_s / 3600.0)):
-                if x is None:
+    for i, (label, curve) in enumerate(curves.items()):
+        color = f"C{i % 10}"
+        for r, (robot_field, episode_field, name) in enumerate(rows):
+            # per robot solid where logged; per episode dashed beside it (solid if alone)
+            lines = [(getattr(curve, episode_field), "--" if curve.per_robot else "-", 0.9)]
+            if curve.per_robot:
+                lines.append((getattr(curve, robot_field), "-", 1.6))
+            for y, style, lw in lines:
+                if y is None:
                     continue
-                ok = np.isfinite(y) & np.isfinite(x)
-                if ok.sum() == 0:
-                    continue
-                axes[r][c].plot(x[ok], _smoothed(y[ok], smooth), label=label, lw=1.4)
-                axes[r][c].set_ylabel(name)
+                for c, x in enumerate((curve.env_steps / 1e6, curve.wall_s / 3600.0)):
+                    if x is None:
+                        continue
+                    ok = np.isfinite(y) & np.isfinite(x)
+                    if ok.sum() == 0:
+                        continue
+                    axes[r][c].plot(x[ok], _smoothed(y[ok], smooth), style, color=color, lw=lw,
+                                    label=label if style == "-" and c == 0 and r == 0 else None)  # fmt: skip
+                    axes[r][c].set_ylabel(name)
+    if any(c.per_robot for c in curves.values()):
+        axes[2][1].text(0.02, 0.04, "solid: per robot (last 10 episodes each, mean over robots)\n"
+                        "dashed: per episode (the episodes that ended)", va="bottom",
+                        transform=axes[2][1].transAxes, fontsize=8)  # fmt: skip
     axes[2][0].set_xlabel("env steps (millions)")
     axes[2][1].set_xlabel("training wall-clock (hours)")
     for ax in axes[2]:
