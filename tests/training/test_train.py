@@ -325,6 +325,11 @@ def test_training_evaluates_on_its_own_suites_test_split(tmp_path, monkeypatch, 
     assert f"no test split for the training suite {alone}" in out
     assert f"no zero-shot evaluation: the training suite {alone} has no test split" in out
     assert len(calls) == 1  # nothing evaluated
+    # --no-eval is remembered: a resume (here, to a larger budget) neither evaluates nor says so
+    assert main([*base, "--robots", str(train), "--out", str(tmp_path / "c"), "--no-eval"]) == 0
+    capsys.readouterr()
+    assert main(["train", "--resume", str(tmp_path / "c"), "--no-progress"]) == 0
+    assert "zero-shot" not in capsys.readouterr().out and len(calls) == 1
 
 
 def test_a_checkpoint_with_the_normaliser_beside_the_model_resumes(tiny_suite):

@@ -163,7 +163,7 @@ def run_train(args) -> int:
             print(f"run {run.path}: {cfg.method} on {cfg.task}, {len(suite)} robots from "
                   f"{suite.root}{ranks}, {cfg.total_steps} steps "
                   f"({max(1, cfg.total_steps // batch)} iterations of {batch})")  # fmt: skip
-            if cfg.eval_robots and not args.no_eval:
+            if cfg.eval_robots and not (args.no_eval or run.options.get("no_eval")):
                 spec = eval_suite_spec(cfg)
                 print(f"then zero-shot on {spec}" if spec else
                       f"no test split for the training suite {cfg.robots}: no zero-shot "
