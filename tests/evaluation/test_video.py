@@ -112,6 +112,7 @@ def test_render_cli_bad_input_is_one_line(tmp_path, setup, capsys):
         ["render", str(run_dir), "--robot", str(tmp_path / "none.xml"), "--out", "x.gif"],
         ["render", str(run_dir), "--robot", str(robot), "--out", str(tmp_path / "x.webm")],
         ["render", str(run_dir), "--robot", str(robot)],
+        ["render", str(run_dir), "--robot", "unimal-100/test/nope", "--out", "x.gif"],
     ):
         assert _cli(argv) == 2, argv
         err = capsys.readouterr().err.strip()

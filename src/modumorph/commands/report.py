@@ -20,9 +20,11 @@ def _render(args) -> int:
     _headless()
     from modumorph.evaluation.analysis import load_run, training_robot_paths
     from modumorph.evaluation.video import render
+    from modumorph.robots.suites import resolve_robot
 
     run = load_run(args.run_dir)
-    robot = Path(args.robot) if args.robot else training_robot_paths(run)[0]
+    # a file, or a robot of a named suite (unimal-100/test/floor-1409-7-12-01-11-47-40)
+    robot = resolve_robot(args.robot) if args.robot else training_robot_paths(run)[0]
     result = render(
         run, robot, video=args.out, filmstrip=args.filmstrip, filmstrip_frames=args.frames,
         steps=args.steps, task=args.task, seed=args.seed, deterministic=args.deterministic,
@@ -83,7 +85,8 @@ def register(subparsers) -> None:
     )
     ren.add_argument("run_dir", help="run directory (config.yaml, checkpoint.pt) or "
                      "pretrained:NAME")  # fmt: skip
-    ren.add_argument("--robot", help="robot .xml (default: the first training robot)")
+    ren.add_argument("--robot", help="robot .xml or SUITE/NAME, e.g. unimal-100/test/NAME "
+                     "(default: the first training robot)")  # fmt: skip
     ren.add_argument("--task", help="task to roll out in (default: the run's)")
     ren.add_argument("--out", help="video file, .gif or .mp4")
     ren.add_argument("--filmstrip", metavar="FILE.png", help="also/instead: N frames in one PNG")
