@@ -16,7 +16,6 @@ from __future__ import annotations
 import csv
 import io
 import json
-import os
 import sys
 from pathlib import Path
 
@@ -147,19 +146,15 @@ class MetricsLogger:
     def _widen(self, added: list[str]) -> None:
         """A run resumed by a newer version logs columns its CSV lacks: rewrite the file
         once with them appended to the header (empty in the older rows), so that the CSV
-        keeps every column; written beside and moved into place, so a kill leaves one of
-        the two whole files."""
+        keeps every column; atomically, so a kill leaves one of the two whole files."""
         with open(self.csv_path, newline="") as fh:
             rows = list(csv.reader(fh))
         columns = self._columns + added
-        tmp = self.csv_path.with_name(self.csv_path.name + ".tmp")
-        with open(tmp, "w", newline="") as fh:
-            writer = csv.writer(fh)
-            writer.writerow(columns)
-            writer.writerows(r + [""] * len(added) for r in rows[1:])
-            fh.flush()
-            os.fsync(fh.fileno())
-        os.replace(tmp, self.csv_path)
+        text = io.StringIO()
+        writer = csv.writer(text)
+        writer.writerow(columns)
+        writer.writerows(r + [""] * len(added) for r in rows[1:])
+        write_text_atomic(self.csv_path, text.getvalue())
         self._columns = columns
 
     def _log_tensorboard(self, row: dict, scalars: dict, extras: dict) -> None:

@@ -108,7 +108,8 @@ def robot_curve(windows) -> dict[str, float]:
         nan = float("nan")
         return {"robot_return": nan, "robot_length": nan, "robot_fall_fraction": nan,
                 "robots_seen": 0}  # fmt: skip
-    per = np.array([[np.mean([e[k] for e in w]) for k in (0, 1, 3)] for w in windows])
+    per = np.array([[np.mean([e.ret for e in w]), np.mean([e.length for e in w]),
+                     np.mean([e.fell for e in w])] for w in windows])  # fmt: skip
     ret, length, fell = per.mean(axis=0)
     return {"robot_return": float(ret), "robot_length": float(length),
             "robot_fall_fraction": float(fell), "robots_seen": len(windows)}  # fmt: skip
