@@ -21,6 +21,7 @@ different grid is refused. Extra ``KEY=VALUE`` arguments are passed to every ``t
 from __future__ import annotations
 
 import argparse
+import csv
 import dataclasses
 import json
 import re
@@ -127,6 +128,26 @@ def run_one(study: Study, out: Path, docs: Path, name: str, method: str, seed: i
     if code != 0:
         fail(f"evaluating {name} stopped (exit {code}); rerun the same command to continue")
     record(run, docs / "runs" / name)
+
+
+def in_progress(run: Path, steps: int) -> str:
+    """How far a started run is, from the last row of its metrics.csv (the checkpoint may
+    be up to one checkpoint interval behind it)."""
+    logged = None
+    try:
+        with open(run / "metrics.csv", newline="") as f:
+            rows = list(csv.DictReader(f))
+        logged = int(float(rows[-1]["env_steps"])) if rows else None
+    except (OSError, KeyError, ValueError, csv.Error):
+        pass
+    if logged is None:
+        return "in progress (resumes from its checkpoint)"
+
+    def amount(n: int) -> str:
+        return f"{n / 1e6:.2f}M" if n >= 1e6 else f"{n:,}"
+
+    return (f"in progress: {amount(logged)} of {amount(steps)} env steps logged "
+            "(resumes from its checkpoint)")  # fmt: skip
 
 
 def record(run: Path, dest: Path) -> None:
@@ -259,7 +280,7 @@ def main(argv: list[str] | None = None) -> int:
         run = args.out / "runs" / name
         state = ("done" if is_recorded(args.docs, name) else
                  "trained, not evaluated" if (run / "study_trained").is_file() else
-                 "in progress (resumes from its checkpoint)" if (run / "checkpoint.pt").is_file()
+                 in_progress(run, study.steps) if (run / "checkpoint.pt").is_file()
                  else "to do")  # fmt: skip
         print(f"{name}: {state}")
     return 0

@@ -147,6 +147,17 @@ def test_status(study, tmp_path, capfd):
     assert capfd.readouterr().out.splitlines() == [
         f"{name}: trained, not evaluated" for name in RUNS
     ]
+    # a run under way elsewhere: how far its metrics go
+    out = tmp_path / "out"
+    (out / "runs" / RUNS[0]).mkdir(parents=True)
+    (out / "study.json").write_text((study.out / "study.json").read_text())
+    (out / "runs" / RUNS[0] / "checkpoint.pt").write_bytes(b"")
+    (out / "runs" / RUNS[0] / "metrics.csv").write_text("iteration,env_steps\n1,128\n")
+    assert reproduce("status", "--out", out, "--docs", other_docs) == 0
+    assert capfd.readouterr().out.splitlines()[:2] == [
+        f"{RUNS[0]}: in progress: 128 of 256 env steps logged (resumes from its checkpoint)",
+        f"{RUNS[1]}: to do",
+    ]
     assert reproduce("status", "--out", tmp_path / "none", "--docs", tmp_path / "none") == 2
     err = capfd.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "no study.json" in err[0]
