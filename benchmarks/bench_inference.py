@@ -41,10 +41,6 @@ class OldPath:
     def act(self, obs, robot_ids=None, deterministic=False, dropout_seeds=None):
         return self.policy.act(obs, robot_ids, deterministic, dropout_seeds=dropout_seeds)
 
-    def act_parts(self, obs, robot_ids=None, dropout_seeds=None):
-        action, log_prob, value = self.act(obs, robot_ids, dropout_seeds=dropout_seeds)
-        return action, log_prob, lambda: value
-
     def value(self, obs, robot_ids=None, dropout_seeds=None):
         return self.policy.value(obs, robot_ids, dropout_seeds=dropout_seeds)
 

@@ -85,30 +85,6 @@ def test_equals_plain_path_across_episode_ends(method, flags, task, robots, obs_
     assert changed_steps >= 5
 
 
-@pytest.mark.parametrize("method", ["modumorph", "metamorph", "mlp"])
-def test_act_in_parts_gives_the_bits_of_act(method, robots, obs_of, perturb):
-    """The trainer sends the action before the critic runs (``act_parts``): the same
-    operations and random draws as ``act``, so bitwise the same action, log-probability and
-    value, across episode ends (metamorph: dropout draws in both networks)."""
-    policy = _policy(method, perturb=perturb)
-    policy.train(method == "metamorph")
-    whole, parts = RolloutStepper(policy), RolloutStepper(policy)
-    g = torch.Generator().manual_seed(3)
-    ids = torch.tensor([0, 3, 3, 5, 1, 7])
-    with torch.inference_mode():
-        for t in range(12):
-            obs = obs_of(ids, seed=t)
-            torch.manual_seed(t)
-            want = whole.act(obs, ids)
-            torch.manual_seed(t)
-            action, log_prob, value_of = parts.act_parts(obs, ids)
-            got = (action, log_prob, value_of())
-            for a, b in zip(got, want, strict=True):
-                assert torch.equal(a, b)
-            ends = torch.rand(len(ids), generator=g) < 0.3
-            ids = torch.where(ends, torch.randint(0, 8, ids.shape, generator=g), ids)
-
-
 def test_recomputes_only_new_robots(robots, obs_of, perturb):
     policy = _policy("modumorph", perturb=perturb)
     stepper = RolloutStepper(policy)

@@ -26,10 +26,6 @@ class _PlainStepper:
         self.twin.train(self.policy.training)
         return self.twin.act(obs, robot_ids, deterministic, dropout_seeds)
 
-    def act_parts(self, obs, robot_ids=None, dropout_seeds=None):
-        action, log_prob, value = self.act(obs, robot_ids, dropout_seeds=dropout_seeds)
-        return action, log_prob, lambda: value
-
     def value(self, obs, robot_ids=None, dropout_seeds=None):
         self.twin.train(self.policy.training)
         return self.twin.value(obs, robot_ids, dropout_seeds)

@@ -7,8 +7,6 @@ Split from :mod:`.actor_critic` because it is an optimisation of :meth:`ActorCri
 
 from __future__ import annotations
 
-from collections.abc import Callable
-
 import torch
 from torch import Tensor
 
@@ -120,27 +118,6 @@ class RolloutStepper:
         inp = self.prepare(obs, robot_ids)
         inp.dropout_seeds = dropout_seeds
         return self.policy.act_on(inp, deterministic, generator)
-
-    def act_parts(
-        self,
-        obs: Obs,
-        robot_ids: Tensor | None = None,
-        dropout_seeds: Tensor | None = None,
-    ) -> tuple[Tensor, Tensor, Callable[[], Tensor]]:
-        """:meth:`act` (sampling) in two parts: the action and its log-probability now, the
-        value when the returned function is called.
-
-        Why: acting needs the actor alone, so a rollout can send the action to the envs and
-        run the critic while they step (``Trainer._collect``). The operations and random
-        draws are those of :meth:`act`, in the same order, so the outputs are the same bits.
-        Call the function before the next call of this stepper (it reads this step's store).
-        """
-        inp = self.prepare(obs, robot_ids)
-        inp.dropout_seeds = dropout_seeds
-        policy = self.policy
-        action, mean = policy.sample_action(inp)
-        log_prob = policy.log_prob(mean, action, inp.action_mask)
-        return action, log_prob, lambda: policy.value_of(inp)
 
     def value(
         self, obs: Obs, robot_ids: Tensor | None = None, dropout_seeds: Tensor | None = None

@@ -124,8 +124,6 @@ class Collected:
     last_values: np.ndarray  # V(obs) of the observation after the last step
     obs: dict[str, torch.Tensor]
     robot_ids: torch.Tensor
-    # Wall seconds: waiting for the env workers after the action was sent, and the rest of
-    # the rollout (policy, normalisation, buffer writes; the critic runs while the envs step).
     time_sim: float
     time_inference: float
 
@@ -434,13 +432,11 @@ class Trainer:
             if seeded:
                 step_seeds = torch.randint(0, 2**31 - 1, (N,), generator=self.generator).to(dev)
             with torch.inference_mode():
-                action, log_prob, value_of = stepper.act_parts(obs, robot_ids, step_seeds)
-                self.envs.step_async(action.cpu().numpy())
-                # The value is not needed to act: the critic runs while the envs step.
-                storage.add(t, obs, action, log_prob, value_of(), robot_ids, step_seeds)
+                action, log_prob, value = stepper.act(obs, robot_ids, dropout_seeds=step_seeds)
             t1 = time.perf_counter()
-            next_obs, reward, terminated, truncated, infos = self.envs.step_wait()
+            next_obs, reward, terminated, truncated, infos = self.envs.step(action.cpu().numpy())
             t2 = time.perf_counter()
+            storage.add(t, obs, action, log_prob, value, robot_ids, step_seeds)
             scaled = self.reward_scaler(reward.astype(np.float64), terminated | truncated)
             storage.add_outcome(t, scaled, terminated, truncated)
             if storage.truncated[t].any() and ppo.bootstrap_truncated:
