@@ -521,3 +521,25 @@ def test_the_worker_steps_any_env_that_offers_the_fast_step_contract():
     assert _stepper(env)(np.zeros(2), rows) == (1.5, False, True, {})
     assert env.calls == ["step_state", ("write_obs", True, False, True)]
     assert (rows["x"] == 3).all()
+
+
+def test_a_polling_first_worker_changes_timing_only():
+    """``spin_wait_s`` (the first worker polls before it blocks) gives the same episodes as
+    workers that block at once; a negative budget is a config error."""
+    out = []
+    for spin in (0.0, 0.05):
+        envs = MultiRobotVectorEnv(make_dummy, 3, 4, num_workers=2, seed=5, spin_wait_s=spin)
+        try:
+            obs, _ = envs.reset(seed=5)
+            rows = [obs["proprioceptive"].copy()]
+            for t in range(6):
+                time.sleep(0.01 * (t % 2))  # idle gaps longer and shorter than the budget
+                obs, reward, *_ = envs.step(np.full((4, S, 2), 0.1 * t))
+                rows += [obs["proprioceptive"].copy(), reward.copy()]
+        finally:
+            envs.close()
+        out.append(rows)
+    for a, b in zip(*out, strict=True):
+        assert np.array_equal(a, b)
+    with pytest.raises(ConfigError, match="spin_wait_s"):
+        MultiRobotVectorEnv(make_dummy, 2, 2, num_workers=1, spin_wait_s=-1.0)

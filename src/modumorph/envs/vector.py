@@ -92,6 +92,14 @@ class VectorEnvOptions:
     as the worker is alive (a dead worker is always detected)."""
     start_timeout_s: float = 300.0
     """Time a worker may take to start (import, unpickle the factory) or to preload."""
+    spin_wait_s: float = 0.02
+    """The first worker polls for its next command for up to this long before it blocks
+    (0: every worker blocks at once). Why: where an idle CPU halts (a VM's vCPU), waking a
+    process on it is slow (about 0.4-0.5 ms median, over 1 ms at the 90th percentile on the
+    project's 2-core VM, against 25 us for a partner that is awake), and every step starts
+    after the policy acted for a few ms. One polling worker keeps one CPU awake, and the
+    others wake beside the parent, which blocks as soon as it has sent the step. Only one
+    polls, so that the policy's CPU stays the policy's."""
     max_cached_envs: int | None = None
     """Per worker: close the least recently used free env objects beyond this many (in use
     plus free; envs in use are never closed). None: keep every env built (one per robot
@@ -103,6 +111,8 @@ class VectorEnvOptions:
                 f"context: expected 'forkserver' or 'spawn', got {self.context!r} ('fork' is "
                 "unsafe with a threaded parent)"
             )
+        if not self.spin_wait_s >= 0:
+            raise ConfigError(f"spin_wait_s: expected >= 0, got {self.spin_wait_s}")
         if self.num_workers is not None and self.num_workers < 0:
             raise ConfigError(f"num_workers: expected >= 0 or None, got {self.num_workers}")
 
@@ -304,6 +314,7 @@ class MultiRobotVectorEnv(VectorEnv):
                     shared,
                     self._obs_spec,
                     self.options.max_cached_envs,
+                    self.options.spin_wait_s if index == 0 else 0.0,
                 ),
                 daemon=True,
             )

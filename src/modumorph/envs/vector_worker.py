@@ -21,6 +21,7 @@ from __future__ import annotations
 import math
 import pickle
 import signal
+import time
 from collections import OrderedDict
 from collections.abc import Callable, Sequence
 from multiprocessing.connection import Connection
@@ -316,8 +317,12 @@ def _worker_main(
     shared: Any,
     obs_spec: dict[str, tuple[tuple[int, ...], np.dtype]],
     max_envs: int | None,
+    spin_s: float = 0.0,
 ) -> None:
     """Body of a worker process: answer control messages until "close" or a closed pipe.
+
+    ``spin_s``: poll for the next message this long before blocking on it (see
+    ``VectorEnvOptions.spin_wait_s``).
 
     Every reply is ``("ok", result)`` or ``("error", one-line message)``; results carry the
     worker's count of built envs so that the parent can report compile activity.
@@ -332,6 +337,10 @@ def _worker_main(
     try:
         conn.send(("ok", None))
         while True:
+            if spin_s > 0 and not conn.poll(0):
+                deadline = time.perf_counter() + spin_s
+                while not conn.poll(0) and time.perf_counter() < deadline:
+                    pass
             raw = conn.recv_bytes()
             command, arg = ("step", None) if raw == _STEP else pickle.loads(raw)
             if command == "close":
