@@ -543,3 +543,15 @@ def test_a_polling_first_worker_changes_timing_only():
         assert np.array_equal(a, b)
     with pytest.raises(ConfigError, match="spin_wait_s"):
         MultiRobotVectorEnv(make_dummy, 2, 2, num_workers=1, spin_wait_s=-1.0)
+
+
+def test_no_worker_polls_on_a_single_cpu(monkeypatch):
+    """With one CPU a polling worker would take it from the parent while the policy acts."""
+    monkeypatch.setattr(os, "sched_getaffinity", lambda pid: {0}, raising=False)
+    envs = MultiRobotVectorEnv(make_dummy, 2, 2, in_process=True, spin_wait_s=0.05)
+    assert envs._spin_s == 0.0
+    envs.close()
+    monkeypatch.setattr(os, "sched_getaffinity", lambda pid: {0, 1}, raising=False)
+    envs = MultiRobotVectorEnv(make_dummy, 2, 2, in_process=True, spin_wait_s=0.05)
+    assert envs._spin_s == 0.05
+    envs.close()

@@ -99,7 +99,8 @@ class VectorEnvOptions:
     project's 2-core VM, against 25 us for a partner that is awake), and every step starts
     after the policy acted for a few ms. One polling worker keeps one CPU awake, and the
     others wake beside the parent, which blocks as soon as it has sent the step. Only one
-    polls, so that the policy's CPU stays the policy's."""
+    polls, so that the policy's CPU stays the policy's; none polls where the process has a
+    single CPU. Several training ranks on one machine leave it off (``Trainer``)."""
     max_cached_envs: int | None = None
     """Per worker: close the least recently used free env objects beyond this many (in use
     plus free; envs in use are never closed). None: keep every env built (one per robot
@@ -256,14 +257,13 @@ class MultiRobotVectorEnv(VectorEnv):
         ]
         self._layout = _Layout(specs)
 
+        cpus = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else None
+        cpus = cpus or os.cpu_count() or 1
+        # One CPU alone: a polling worker would take it from the parent while it acts.
+        self._spin_s = self.options.spin_wait_s if cpus >= 2 else 0.0
         workers = self.options.num_workers
         if workers is None:
-            workers = min(
-                n,
-                len(os.sched_getaffinity(0))
-                if hasattr(os, "sched_getaffinity")
-                else (os.cpu_count() or 1),
-            )
+            workers = min(n, cpus)
         workers = 0 if self.options.in_process else min(int(workers), n)
         self.num_workers = workers
         self._robot_ids = np.zeros(n, dtype=np.int64)
@@ -314,7 +314,7 @@ class MultiRobotVectorEnv(VectorEnv):
                     shared,
                     self._obs_spec,
                     self.options.max_cached_envs,
-                    self.options.spin_wait_s if index == 0 else 0.0,
+                    self._spin_s if index == 0 else 0.0,
                 ),
                 daemon=True,
             )

@@ -241,6 +241,9 @@ class Trainer:
             sampler,
             num_workers=0 if cfg.deterministic else cfg.workers,
             seed=self.seed,
+            # Ranks sharing a machine would each keep a CPU busy polling (measured: one
+            # polling worker per process pays on 2 cores, every worker polling does not).
+            **({"spin_wait_s": 0.0} if self.dist.local_world_size > 1 else {}),
         )
         self.iteration = 0
         self.env_steps = 0
