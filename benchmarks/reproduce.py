@@ -21,7 +21,6 @@ different grid is refused. Extra ``KEY=VALUE`` arguments are passed to every ``t
 from __future__ import annotations
 
 import argparse
-import csv
 import dataclasses
 import json
 import re
@@ -131,22 +130,22 @@ def run_one(study: Study, out: Path, docs: Path, name: str, method: str, seed: i
 
 
 def in_progress(run: Path, steps: int) -> str:
-    """How far a started run is, from the last row of its metrics.csv (the checkpoint may
-    be up to one checkpoint interval behind it)."""
-    logged = None
+    """How far a started run is, from its logged curve (the checkpoint may be up to one
+    checkpoint interval behind it)."""
+    from modumorph.errors import ModumorphError
+    from modumorph.evaluation import figures
+
     try:
-        with open(run / "metrics.csv", newline="") as f:
-            rows = list(csv.DictReader(f))
-        logged = int(float(rows[-1]["env_steps"])) if rows else None
-    except (OSError, KeyError, ValueError, csv.Error):
-        pass
-    if logged is None:
+        logged = figures.read_curve(run).env_steps
+    except ModumorphError:  # no config or metrics yet: the checkpoint alone says it started
+        logged = ()
+    if not len(logged):
         return "in progress (resumes from its checkpoint)"
 
     def amount(n: int) -> str:
         return f"{n / 1e6:.2f}M" if n >= 1e6 else f"{n:,}"
 
-    return (f"in progress: {amount(logged)} of {amount(steps)} env steps logged "
+    return (f"in progress: {amount(int(logged[-1]))} of {amount(steps)} env steps logged "
             "(resumes from its checkpoint)")  # fmt: skip
 
 

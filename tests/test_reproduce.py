@@ -152,7 +152,11 @@ def test_status(study, tmp_path, capfd):
     (out / "runs" / RUNS[0]).mkdir(parents=True)
     (out / "study.json").write_text((study.out / "study.json").read_text())
     (out / "runs" / RUNS[0] / "checkpoint.pt").write_bytes(b"")
-    (out / "runs" / RUNS[0] / "metrics.csv").write_text("iteration,env_steps\n1,128\n")
+    config = (study.out / "runs" / RUNS[0] / "config.yaml").read_text()
+    (out / "runs" / RUNS[0] / "config.yaml").write_text(config)
+    (out / "runs" / RUNS[0] / "metrics.csv").write_text(
+        "iteration,env_steps,mean_return\n1,128,0.5\n"
+    )
     assert reproduce("status", "--out", out, "--docs", other_docs) == 0
     assert capfd.readouterr().out.splitlines()[:2] == [
         f"{RUNS[0]}: in progress: 128 of 256 env steps logged (resumes from its checkpoint)",
