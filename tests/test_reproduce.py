@@ -6,6 +6,11 @@ from __future__ import annotations
 
 import json
 import math
+import os
+import signal
+import subprocess
+import sys
+import time
 from pathlib import Path
 from types import SimpleNamespace
 
@@ -13,7 +18,7 @@ import pytest
 import yaml
 
 from modumorph.robots.generate import generate_suite
-from tests.conftest import benchmark_module
+from tests.conftest import REPO, benchmark_module
 
 METHODS = ("modumorph", "metamorph-star")
 SEEDS = (1409, 1410)
@@ -165,3 +170,113 @@ def test_status(study, tmp_path, capfd):
     assert reproduce("status", "--out", tmp_path / "none", "--docs", tmp_path / "none") == 2
     err = capfd.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "no study.json" in err[0]
+
+
+def test_parallel_runs_train_side_by_side_with_a_share_of_the_cpus(study, tmp_path, capfd):
+    out, docs = tmp_path / "out", tmp_path / "docs"
+    options = ["--preset", "smoke", "--robots", str(study.train), "--test-robots",
+               str(study.test), "--steps", str(STEPS), "--episodes", "1",
+               "--methods", *METHODS, "--seeds", "1409", "ppo.epochs=1", "workers=0"]  # fmt: skip
+    capfd.readouterr()
+    assert reproduce("run", "--out", out, "--docs", docs, "--parallel", "2", *options) == 0
+    printed = capfd.readouterr().out
+    with benchmark_module("reproduce") as bench:
+        share = max(1, bench.usable_cpus() // 2)
+    trains = [c for c in ran_commands(printed) if " train " in c]
+    evals = [c for c in ran_commands(printed) if " evaluate " in c]
+    assert len(trains) == 2 and len(evals) == 2
+    # the grid sets workers=0, so only the torch threads are shared out
+    assert all(c.endswith(f"workers=0 torch_threads={share}") for c in trains)
+    assert not any("--workers" in c for c in evals)
+    summary = json.loads((docs / "summary.json").read_text())
+    assert sorted(r["run"] for r in summary) == sorted(f"{m}-s1409" for m in METHODS)
+    for m in METHODS:
+        config = yaml.safe_load((docs / "runs" / f"{m}-s1409" / "config.yaml").read_text())
+        assert config["torch_threads"] == share and config["workers"] == 0
+        log = (out / "logs" / f"{m}-s1409.log").read_text()  # the run's own output
+        assert f"run {out / 'runs' / f'{m}-s1409'}" in log and "suite mean" in log.lower()
+    assert json.loads((docs / "study.json").read_text())["overrides"] == [
+        "ppo.epochs=1",
+        "workers=0",
+    ]
+
+
+def test_the_share_of_a_parallel_run(tmp_path, capfd):
+    with benchmark_module("reproduce") as bench:
+        plain = bench.Study(overrides=("ppo.epochs=1",))
+        assert bench.Slots(1, 2).train_overrides(plain) == ()
+        assert bench.Slots(1, 2).eval_options(plain) == ()
+        assert bench.Slots(2, 1).train_overrides(plain) == ("workers=1", "torch_threads=1")
+        assert bench.Slots(2, 1).eval_options(plain) == ("--workers", "1")
+        assert bench.Slots(3, 4).train_overrides(plain) == ("workers=4", "torch_threads=4")
+        pinned = bench.Study(overrides=("workers=0", "torch_threads=2"))
+        assert bench.Slots(2, 1).train_overrides(pinned) == ()
+        assert bench.Slots(2, 1).eval_options(pinned) == ()
+    capfd.readouterr()
+    assert reproduce("run", "--out", tmp_path, "--docs", tmp_path, "--parallel", "0") == 2
+    err = capfd.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "--parallel" in err[0] and ">= 1, got 0" in err[0]
+    assert not list(tmp_path.iterdir())  # refused before anything is written
+
+
+def _processes_mentioning(text: str) -> list[int]:
+    """Live processes whose command line holds ``text`` (Linux /proc)."""
+    found = []
+    for pid in filter(str.isdigit, os.listdir("/proc")):
+        try:
+            cmdline = Path(f"/proc/{pid}/cmdline").read_bytes().replace(b"\0", b" ").decode()
+        except OSError:
+            continue
+        if text in cmdline:
+            found.append(int(pid))
+    return found
+
+
+@pytest.mark.skipif(not Path("/proc/self/cmdline").exists(), reason="needs Linux /proc")
+@pytest.mark.parametrize("how", ["sigterm-to-driver", "ctrl-c"])
+def test_a_stopped_driver_lets_its_training_save_and_exits_with_one_line(study, tmp_path, how):
+    """The driver never kills a training: SIGTERM is passed on to it, and on Ctrl-C (SIGINT
+    to the whole process group) the driver waits while the training saves its checkpoint."""
+    out, docs = tmp_path / "out", tmp_path / "docs"
+    run = out / "runs" / "modumorph-s1409"
+    cmd = [sys.executable, str(REPO / "benchmarks" / "reproduce.py"), "run", "--out", str(out),
+           "--docs", str(docs), "--preset", "smoke", "--robots", str(study.train),
+           "--test-robots", str(study.test), "--steps", "1000000", "--episodes", "1",
+           "--methods", "modumorph", "--seeds", "1409", "workers=0", "checkpoint_every=1000"]  # fmt: skip
+    # a child of a shell that ignores SIGINT (a background job) would inherit that; files,
+    # not pipes, so that a training left running could not hold the test up
+    with open(tmp_path / "stdout", "w") as so, open(tmp_path / "stderr", "w") as se:
+        driver = subprocess.Popen(
+            cmd, stdout=so, stderr=se, start_new_session=True,
+            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL),
+        )  # fmt: skip
+    try:
+        deadline = time.monotonic() + 120
+        metrics = run / "metrics.csv"
+        while not metrics.is_file() or metrics.read_text().count("\n") < 3:
+            assert driver.poll() is None, (tmp_path / "stderr").read_text()
+            assert time.monotonic() < deadline, "the training did not start"
+            time.sleep(0.2)
+        assert not (run / "checkpoint.pt").exists()  # the next periodic save is far away
+        if how == "ctrl-c":
+            os.killpg(driver.pid, signal.SIGINT)
+        else:
+            driver.send_signal(signal.SIGTERM)
+        driver.wait(timeout=120)
+        time.sleep(0.5)
+        left = _processes_mentioning(str(run))
+    finally:
+        try:  # whatever is left of the driver's session (the training on a failure)
+            os.killpg(driver.pid, signal.SIGKILL)
+        except ProcessLookupError:
+            pass
+        driver.wait()
+    stdout, stderr = (tmp_path / "stdout").read_text(), (tmp_path / "stderr").read_text()
+    assert driver.returncode == 2
+    err = stderr.strip().splitlines()
+    assert err[-1].startswith("reproduce: error: training modumorph-s1409 stopped")
+    assert "rerun the same command" in err[-1] and "Traceback" not in stderr
+    assert "interrupted at iteration" in stdout + stderr  # the trainer's own clean stop
+    assert (run / "checkpoint.pt").is_file()  # saved on the stop, not periodically
+    assert not (run / "study_trained").exists()
+    assert left == []  # nothing left running
