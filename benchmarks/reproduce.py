@@ -34,7 +34,6 @@ import argparse
 import concurrent.futures as futures
 import dataclasses
 import json
-import os
 import re
 import shutil
 import signal
@@ -79,6 +78,10 @@ class Study:
         interrupted study has every method at the same number of seeds."""
         return [(f"{m}-s{s}", m, s) for s in self.seeds for m in self.methods]
 
+    def override_keys(self) -> set[str]:
+        """The config fields the grid's KEY=VALUE overrides set."""
+        return {o.split("=", 1)[0] for o in self.overrides}
+
 
 def fail(message: str) -> None:
     print(f"reproduce: error: {message}", file=sys.stderr)
@@ -101,19 +104,13 @@ class Slots:
         """workers and torch_threads for one run's share, where the grid leaves them."""
         if self.parallel == 1:
             return ()
-        given = {o.split("=", 1)[0] for o in study.overrides}
+        given = study.override_keys()
         return tuple(f"{k}={self.cpus}" for k in ("workers", "torch_threads") if k not in given)
 
     def eval_options(self, study: Study) -> tuple[str, ...]:
-        given = {o.split("=", 1)[0] for o in study.overrides}
-        return () if self.parallel == 1 or "workers" in given else ("--workers", str(self.cpus))
-
-
-def usable_cpus() -> int:
-    try:
-        return len(os.sched_getaffinity(0))
-    except AttributeError:  # not Linux
-        return os.cpu_count() or 1
+        if self.parallel == 1 or "workers" in study.override_keys():
+            return ()
+        return ("--workers", str(self.cpus))
 
 
 class Children:
@@ -127,8 +124,9 @@ class Children:
         self.stopping = threading.Event()
 
     def run(self, cmd: list[str], log: Path | None) -> int:
-        """Run ``cmd`` to its end and return its exit status. A Ctrl-C reaches the child as
-        well (same process group): the driver keeps waiting while the child saves."""
+        """Run ``cmd`` to its end and return its exit status. Called from the grid's worker
+        threads, so a Ctrl-C (which reaches the child too: same process group) never
+        interrupts this wait; the main thread notes it (``run_grid``)."""
         if self.stopping.is_set():
             return 130
         out = open(log, "a") if log is not None else None  # noqa: SIM115 (closed below)
@@ -137,11 +135,7 @@ class Children:
             with self._lock:
                 proc = subprocess.Popen(cmd, stdout=out, stderr=subprocess.STDOUT if out else None)
                 self._live.add(proc)
-            while True:
-                try:
-                    return proc.wait()
-                except KeyboardInterrupt:
-                    self.stopping.set()
+            return proc.wait()
         finally:
             if proc is not None:
                 with self._lock:
@@ -414,6 +408,8 @@ def main(argv: list[str] | None = None) -> int:
     if args.action == "run":
         previous = signal.signal(signal.SIGTERM, CHILDREN.terminate)
         try:
+            from modumorph.envs.vector import usable_cpus
+
             slots = Slots(args.parallel, max(1, usable_cpus() // args.parallel))
             run_grid(study, args.out, args.docs, slots)
         finally:

@@ -17,6 +17,7 @@ from types import SimpleNamespace
 import pytest
 import yaml
 
+from modumorph.envs.vector import usable_cpus
 from modumorph.robots.generate import generate_suite
 from tests.conftest import REPO, benchmark_module
 
@@ -180,8 +181,7 @@ def test_parallel_runs_train_side_by_side_with_a_share_of_the_cpus(study, tmp_pa
     capfd.readouterr()
     assert reproduce("run", "--out", out, "--docs", docs, "--parallel", "2", *options) == 0
     printed = capfd.readouterr().out
-    with benchmark_module("reproduce") as bench:
-        share = max(1, bench.usable_cpus() // 2)
+    share = max(1, usable_cpus() // 2)
     trains = [c for c in ran_commands(printed) if " train " in c]
     evals = [c for c in ran_commands(printed) if " evaluate " in c]
     assert len(trains) == 2 and len(evals) == 2

@@ -67,6 +67,13 @@ from modumorph.errors import ConfigError, ModumorphError
 __all__ = ["MultiRobotVectorEnv", "VectorEnvOptions", "EnvFactory"]
 
 
+def usable_cpus() -> int:
+    """The CPUs this process may run on (its affinity mask on Linux, else the CPU count)."""
+    if hasattr(os, "sched_getaffinity"):
+        return len(os.sched_getaffinity(0)) or 1
+    return os.cpu_count() or 1
+
+
 @dataclass(frozen=True)
 class VectorEnvOptions:
     """How a :class:`MultiRobotVectorEnv` runs (everything except the envs and the sampler)."""
@@ -257,8 +264,7 @@ class MultiRobotVectorEnv(VectorEnv):
         ]
         self._layout = _Layout(specs)
 
-        cpus = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else None
-        cpus = cpus or os.cpu_count() or 1
+        cpus = usable_cpus()
         # One CPU alone: a polling worker would take it from the parent while it acts.
         self._spin_s = self.options.spin_wait_s if cpus >= 2 else 0.0
         workers = self.options.num_workers

@@ -23,7 +23,6 @@ from the seed, the rank and the iteration).
 
 from __future__ import annotations
 
-import os
 import time
 from collections import deque
 from dataclasses import astuple, dataclass, field
@@ -37,7 +36,7 @@ from modumorph.config import to_dict
 from modumorph.envs.factory import suite_env_factory
 from modumorph.envs.sampling import make_sampler
 from modumorph.envs.unimal_env import EnvConfig
-from modumorph.envs.vector import MultiRobotVectorEnv
+from modumorph.envs.vector import MultiRobotVectorEnv, usable_cpus
 from modumorph.errors import ModumorphError
 from modumorph.fileio import os_error_text
 from modumorph.policies.actor_critic import ActorCritic
@@ -208,9 +207,7 @@ class Trainer:
         if cfg.torch_threads > 0:
             torch.set_num_threads(cfg.torch_threads)
         elif self.dist.enabled:  # ranks on one node share its cores
-            torch.set_num_threads(
-                max(1, len(os.sched_getaffinity(0)) // self.dist.local_world_size)
-            )
+            torch.set_num_threads(max(1, usable_cpus() // self.dist.local_world_size))
         # Same initial parameters on every rank; then per-rank streams.
         torch.manual_seed(cfg.seed)
         obs_norm = ObsNormalizer(
