@@ -179,3 +179,19 @@ def test_the_entry_point_is_the_commands_main_and_package_data_exists():
     assert getattr(importlib.import_module(module), name) is main
     for pattern in project["tool"]["setuptools"]["package-data"]["modumorph"]:
         assert list((root / "src" / "modumorph").glob(pattern)), pattern
+
+
+def test_evaluate_uses_no_more_workers_than_the_cpus_it_may_run_on(monkeypatch):
+    """Under an affinity mask (taskset, a cluster's cgroup) the config's workers are capped at
+    the CPUs this process may use, not at all the machine's; an explicit --workers is kept."""
+    from types import SimpleNamespace
+
+    import modumorph.envs.vector as vector
+    from modumorph.commands.evaluate import _workers
+
+    monkeypatch.setattr(vector, "usable_cpus", lambda: 1)
+    cfg = SimpleNamespace(workers=2)
+    assert _workers(SimpleNamespace(workers=None), cfg) == 1
+    assert _workers(SimpleNamespace(workers=3), cfg) == 3
+    monkeypatch.setattr(vector, "usable_cpus", lambda: 4)
+    assert _workers(SimpleNamespace(workers=None), cfg) == 2

@@ -8,7 +8,6 @@ stays instant.
 from __future__ import annotations
 
 import json
-import os
 import sys
 from pathlib import Path
 
@@ -124,7 +123,9 @@ def _workers(args, cfg) -> int:
     workers = cfg.workers if args.workers is None else args.workers
     if workers < 0:
         raise ModumorphError(f"--workers: expected 0 or more, got {workers}")
-    return min(workers, os.cpu_count() or 1) if args.workers is None else workers
+    from modumorph.envs.vector import usable_cpus  # (the CPUs this process may use, not all)
+
+    return min(workers, usable_cpus()) if args.workers is None else workers
 
 
 def run_evaluate(args) -> int:
