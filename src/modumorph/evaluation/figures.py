@@ -299,7 +299,9 @@ def plot_training_curves(
                 )  # fmt: skip
         ax.set_title(task)
         ax.set_xlabel("environment steps")
-        ax.set_ylabel("mean episode return")
+        # say which return: per robot (as the paper's curves) or over the episodes that ended
+        per_robot = bool(here) and all(c.per_robot for c in here)
+        ax.set_ylabel("training return per robot" if per_robot else "mean episode return")
         ax.grid(alpha=0.3)
         if ax.get_legend_handles_labels()[0]:
             ax.legend(fontsize=8)
