@@ -41,6 +41,11 @@ class OldPath:
     def act(self, obs, robot_ids=None, deterministic=False, dropout_seeds=None):
         return self.policy.act(obs, robot_ids, deterministic, dropout_seeds=dropout_seeds)
 
+    def sample(self, obs, robot_ids=None, deterministic=False, dropout_seeds=None):
+        inp = self.policy.prepare(obs, robot_ids)
+        inp.dropout_seeds = dropout_seeds
+        return self.policy.sample_on(inp, deterministic)
+
     def value(self, obs, robot_ids=None, dropout_seeds=None):
         return self.policy.value(obs, robot_ids, dropout_seeds=dropout_seeds)
 

@@ -26,6 +26,9 @@ class _PlainStepper:
         self.twin.train(self.policy.training)
         return self.twin.act(obs, robot_ids, deterministic, dropout_seeds)
 
+    def sample(self, obs, robot_ids=None, deterministic=False, dropout_seeds=None):
+        return self.act(obs, robot_ids, deterministic, dropout_seeds)[:2]
+
     def value(self, obs, robot_ids=None, dropout_seeds=None):
         self.twin.train(self.policy.training)
         return self.twin.value(obs, robot_ids, dropout_seeds)
@@ -62,3 +65,36 @@ def test_collect_equals_the_plain_path(suite, method, monkeypatch):
         assert torch.allclose(fast[key], plain[key], atol=1e-5), key
     for key, value in fast["obs"].items():
         assert torch.allclose(value.float(), plain["obs"][key].float(), atol=1e-5), key
+
+
+class _RecordingStepper(trainer_module.RolloutStepper):
+    """The trainer's stepper that also records, at every step, the critic's value of what
+    the actor saw (the per-step values the trainer computed before it batched them)."""
+
+    seen: list[torch.Tensor] = []
+
+    def sample(self, obs, robot_ids=None, deterministic=False, dropout_seeds=None):
+        _RecordingStepper.seen.append(self.value(obs, robot_ids, dropout_seeds))
+        return super().sample(obs, robot_ids, deterministic, dropout_seeds)
+
+
+@pytest.mark.parametrize("method", ["modumorph", "metamorph"])
+def test_batched_rollout_values_equal_the_per_step_critic(suite, method, monkeypatch):
+    """The trainer takes the rollout's values in one batch after the loop; they are the
+    critic's values at each step (metamorph: with its seeded embedding dropout, in train
+    mode, as the actions were sampled)."""
+    _RecordingStepper.seen = []
+    monkeypatch.setattr(trainer_module, "RolloutStepper", _RecordingStepper)
+    layer = {"robots": str(suite), "method": method, "eval_robots": None, "deterministic": True,
+             "ppo": {"num_envs": 4, "rollout_steps": 40, "minibatch_size": 48}}  # fmt: skip
+    trainer = Trainer(resolve_train_config("smoke", layer), open_suite(suite), None, False)
+    try:
+        assert trainer.policy.cfg.embed_dropout == (0.1 if method == "metamorph" else 0.0)
+        obs, robot_ids = trainer._reset_envs()
+        batch = trainer._returns(trainer._collect(obs, robot_ids))
+    finally:
+        trainer.envs.close()
+    per_step = torch.cat(_RecordingStepper.seen)
+    assert per_step.shape == batch["values"].shape == (160,)  # 40 steps x 4 envs, 4 chunks
+    assert per_step.abs().max() > 0
+    assert torch.allclose(batch["values"], per_step, atol=1e-5, rtol=1e-5)

@@ -173,8 +173,20 @@ class ActorCritic(nn.Module):
         generator: torch.Generator | None = None,
     ) -> tuple[Tensor, Tensor, Tensor]:
         """:meth:`act` on a prepared input (shared by ``RolloutStepper``)."""
+        action, log_prob = self.sample_on(inp, deterministic, generator)
+        return action, log_prob, self.value_of(inp)
+
+    def sample_on(
+        self,
+        inp: PolicyInput,
+        deterministic: bool = False,
+        generator: torch.Generator | None = None,
+    ) -> tuple[Tensor, Tensor]:
+        """:meth:`act_on` without the critic: the action and its log-probability, with the
+        same random draws. The trainer's rollout acts with this and computes the values of
+        all its steps afterwards in one batch, where they cost a third as much."""
         action, mean = self.sample_action(inp, deterministic, generator)
-        return action, self.log_prob(mean, action, inp.action_mask), self.value_of(inp)
+        return action, self.log_prob(mean, action, inp.action_mask)
 
     def sample_action(
         self,

@@ -119,6 +119,19 @@ class RolloutStepper:
         inp.dropout_seeds = dropout_seeds
         return self.policy.act_on(inp, deterministic, generator)
 
+    def sample(
+        self,
+        obs: Obs,
+        robot_ids: Tensor | None = None,
+        deterministic: bool = False,
+        dropout_seeds: Tensor | None = None,
+        generator: torch.Generator | None = None,
+    ) -> tuple[Tensor, Tensor]:
+        """Same as :meth:`ActorCritic.sample_on` (the actor alone: action, log-probability)."""
+        inp = self.prepare(obs, robot_ids)
+        inp.dropout_seeds = dropout_seeds
+        return self.policy.sample_on(inp, deterministic, generator)
+
     def value(
         self, obs: Obs, robot_ids: Tensor | None = None, dropout_seeds: Tensor | None = None
     ) -> Tensor:

@@ -58,14 +58,17 @@ class RolloutStorage:
         obs: dict[str, Tensor],
         action: Tensor,
         log_prob: Tensor,
-        value: Tensor,
+        value: Tensor | None,
         robot_ids: Tensor,
         seeds: Tensor | None = None,
     ) -> None:
-        """What the policy saw and did at step ``t`` (the env's answer: :meth:`add_outcome`)."""
+        """What the policy saw and did at step ``t`` (the env's answer: :meth:`add_outcome`).
+        ``value`` None: the caller fills :attr:`values` later (the trainer does, in one batch)."""
         for key, value_t in obs.items():
             self.obs[key][t] = value_t
-        self.actions[t], self.log_probs[t], self.values[t] = action, log_prob, value
+        self.actions[t], self.log_probs[t] = action, log_prob
+        if value is not None:
+            self.values[t] = value
         self.robot_ids[t] = robot_ids
         if self.seeds is not None and seeds is not None:
             self.seeds[t] = seeds

@@ -431,12 +431,12 @@ class Trainer:
             step_seeds = None
             if seeded:
                 step_seeds = torch.randint(0, 2**31 - 1, (N,), generator=self.generator).to(dev)
-            with torch.inference_mode():
-                action, log_prob, value = stepper.act(obs, robot_ids, dropout_seeds=step_seeds)
+            with torch.inference_mode():  # the values come after the loop, in one batch
+                action, log_prob = stepper.sample(obs, robot_ids, dropout_seeds=step_seeds)
             t1 = time.perf_counter()
             next_obs, reward, terminated, truncated, infos = self.envs.step(action.cpu().numpy())
             t2 = time.perf_counter()
-            storage.add(t, obs, action, log_prob, value, robot_ids, step_seeds)
+            storage.add(t, obs, action, log_prob, None, robot_ids, step_seeds)
             scaled = self.reward_scaler(reward.astype(np.float64), terminated | truncated)
             storage.add_outcome(t, scaled, terminated, truncated)
             if storage.truncated[t].any() and ppo.bootstrap_truncated:
@@ -453,12 +453,37 @@ class Trainer:
             robot_ids = self._robot_ids(infos["robot_id"])
             t_sim += t2 - t1
             t_inf += t1 - t0 + (time.perf_counter() - t2)
+        t0 = time.perf_counter()
         self.policy.eval()  # bootstrap values without dropout noise
         with torch.inference_mode():
             last_values = stepper.value(obs, robot_ids).cpu().numpy()
         torch.set_num_threads(update_threads)
+        self.policy.train(dropout)  # the values as the actions were taken
+        with torch.inference_mode():
+            self._rollout_values(storage)
+        self.policy.eval()
+        t_inf += time.perf_counter() - t0
         self.obs_norm.commit()  # before the statistics are merged across ranks and saved
         return Collected(storage, last_values, obs, robot_ids, t_sim, t_inf)
+
+    def _rollout_values(self, storage: RolloutStorage) -> None:
+        """V(obs) of every step of the rollout, in chunks of a minibatch, into ``storage``.
+
+        Why after the loop and not at each step: nothing needs a value before the returns,
+        and one critic pass over the whole rollout on the update's threads costs about a
+        third of 256 passes over 16 envs on one thread (whose time is mostly per-call
+        overhead). The numbers are the per-step ones to float rounding: same inputs, same
+        weights, same precision (fp32, like the actor's rollout), the stored dropout seeds."""
+        t, n = storage.steps, storage.num_envs
+        obs = {k: v.reshape(t * n, *v.shape[2:]) for k, v in storage.obs.items()}
+        ids = storage.robot_ids.reshape(-1)
+        seeds = None if storage.seeds is None else storage.seeds.reshape(-1)
+        out = storage.values.view(-1)
+        size = max(1, self.ppo.minibatch_size)
+        for lo in range(0, t * n, size):
+            part = slice(lo, lo + size)
+            chunk = {k: v[part] for k, v in obs.items()}
+            out[part] = self.policy.value(chunk, ids[part], None if seeds is None else seeds[part])
 
     def _returns(self, rollout: Collected) -> Batch:
         """GAE returns of ``rollout`` (truncated episodes bootstrapped), as one batch."""
