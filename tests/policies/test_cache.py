@@ -26,6 +26,31 @@ def test_grouped_linear_matches_per_sample_einsum():
     assert torch.allclose(grouped_linear(x, w, bias, groups), want, atol=1e-6)
 
 
+def test_grouped_linear_computes_real_slots_and_zeros_the_padding():
+    """Robots with different real token slots: each real slot through its robot's weights
+    (values and gradients as the per-sample einsum), the padded slots exactly 0."""
+    g = torch.Generator().manual_seed(1)
+    inverse = torch.tensor([0] * 17 + [1] * 3 + [2] + [3] * 9 + [4] * 2)
+    inverse = inverse[torch.randperm(inverse.numel(), generator=g)]
+    u, b, s = 5, inverse.numel(), 6
+    mask = torch.tensor([[1, 1, 0, 1, 0, 0], [1, 0, 0, 0, 0, 0], [1, 1, 1, 1, 1, 1],
+                         [0, 1, 1, 0, 0, 1], [1, 1, 1, 0, 0, 0]], dtype=torch.bool)  # fmt: skip
+    groups = RobotGroups(inverse, None, mask, None, identity=False)
+    x = torch.randn(b, s, 7, generator=g, requires_grad=True)
+    w = torch.randn(u, s, 7, 5, generator=g, requires_grad=True)
+    bias = torch.randn(u, s, 5, generator=g, requires_grad=True)
+    real = mask[inverse].unsqueeze(-1)
+    got = grouped_linear(x, w, bias, groups)
+    want = torch.einsum("bsi,bsio->bso", x, w[inverse]) + bias[inverse]
+    assert torch.allclose(got, want * real, atol=1e-6)
+    assert torch.equal(got[~mask[inverse]], torch.zeros(int((~mask[inverse]).sum()), 5))
+    up = torch.randn(b, s, 5, generator=g) * real  # consumers read the real slots alone
+    grads = torch.autograd.grad((got * up).sum(), (x, w, bias))
+    wants = torch.autograd.grad((want * up).sum(), (x, w, bias))
+    for name, a, e in zip(("x", "weight", "bias"), grads, wants, strict=True):
+        assert torch.allclose(a, e, atol=1e-5), name
+
+
 @pytest.mark.parametrize("method", ["fa", "hn", "modumorph"])
 @pytest.mark.parametrize("task", ["ft", "obstacles"])
 def test_cache_equals_plain_forward(method, task, robots, obs_of, perturb):

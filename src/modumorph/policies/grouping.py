@@ -8,9 +8,10 @@ minibatch).
 
 :func:`grouped_linear` applies per-(robot, limb slot) weights (U, S, i, o) to tokens (B, S, i).
 Samples are sorted by robot and cut into equal chunks of ``c = ceil(B / U)`` samples, each chunk
-belonging to one robot, so the whole layer is a single ``bmm`` over (chunks x S) small matrices.
-With U robots present, at most ``U + B / c <= 2U`` weight blocks are gathered: one per
-sample only when every sample is a different robot (and then B = U).
+belonging to one robot, so the whole layer is a single ``bmm`` over (chunk, real token slot)
+small matrices: padded slots (a quarter of Unimal-100's, more of the generated robots') are
+not computed and come out 0. With U robots present, at most ``U + B / c <= 2U`` chunks are
+formed: one per sample only when every sample is a different robot (and then B = U).
 """
 
 from __future__ import annotations
@@ -54,6 +55,44 @@ class GroupPlan:
 
 
 @dataclass
+class SlotPlan:
+    """The chunked ``bmm`` on real token slots alone: one entry per (chunk, real slot of the
+    chunk's robot), so a layer reads and writes its rows with one gather each way.
+
+    Why: the (chunk, every slot) layout computed the padded slots too and needed two
+    transposing copies around the ``bmm``; this one does the same per-row arithmetic on the
+    real rows only (0.87x the update time of ModuMorph's cpu preset, the same numbers).
+    """
+
+    entries: int  # E
+    chunk_size: int  # c
+    rows: Tensor  # (E * c,) row b * S + s of the flat input per entry position; B * S: zeros
+    weights: Tensor  # (E,) flat index robot * S + slot of each entry's weight
+    outputs: Tensor  # (B * S,) row of the flat output per token slot; E * c: zeros (padding)
+
+    @staticmethod
+    def build(plan: GroupPlan, limb_mask: Tensor) -> SlotPlan:
+        """``limb_mask`` (U, S): the real slots of each robot."""
+        k, c = plan.chunk_robot.numel(), plan.chunk_size
+        s = limb_mask.shape[1]
+        b = plan.position.numel()
+        dev = limb_mask.device
+        entry_chunk, entry_slot = torch.nonzero(
+            limb_mask.index_select(0, plan.chunk_robot), as_tuple=True
+        )
+        e = entry_chunk.numel()
+        entry_of = torch.full((k, s), -1, dtype=torch.long, device=dev)
+        entry_of[entry_chunk, entry_slot] = torch.arange(e, device=dev)
+        samples = plan.gather.view(k, c).index_select(0, entry_chunk)  # (E, c); b: padding
+        rows = torch.where(samples == b, b * s, samples * s + entry_slot[:, None])
+        weights = plan.chunk_robot.index_select(0, entry_chunk) * s + entry_slot
+        chunk, place = plan.position // c, plan.position % c  # of each sample
+        entry = entry_of.index_select(0, chunk)  # (B, S): -1 on padded slots
+        outputs = torch.where(entry >= 0, entry * c + place[:, None], e * c)
+        return SlotPlan(e, c, rows.reshape(-1), weights, outputs.reshape(-1))
+
+
+@dataclass
 class RobotGroups:
     """Which robot each sample of a batch belongs to, and the per-robot inputs.
 
@@ -68,6 +107,7 @@ class RobotGroups:
     identity: bool
     present: int | None = None  # robots that occur in the batch, when fewer than U
     _plan: GroupPlan | None = field(default=None, repr=False)
+    _slot_plan: SlotPlan | None = field(default=None, repr=False)
 
     @property
     def num_robots(self) -> int:
@@ -82,6 +122,12 @@ class RobotGroups:
         if self._plan is None:
             self._plan = GroupPlan.build(self.inverse, self.num_robots, self.num_present)
         return self._plan
+
+    @property
+    def slot_plan(self) -> SlotPlan:
+        if self._slot_plan is None:
+            self._slot_plan = SlotPlan.build(self.plan, self.limb_mask)
+        return self._slot_plan
 
     @staticmethod
     def build(
@@ -122,7 +168,9 @@ def gather_robots(t: Tensor, groups: RobotGroups) -> Tensor:
 
 
 def grouped_linear(x: Tensor, weight: Tensor, bias: Tensor, groups: RobotGroups) -> Tensor:
-    """``y[b, s] = x[b, s] @ weight[r(b), s] + bias[r(b), s]``.
+    """``y[b, s] = x[b, s] @ weight[r(b), s] + bias[r(b), s]`` at the real slots of robot
+    r(b) (``groups.limb_mask``); 0 at its padded slots, or computed there too on the plain
+    per-sample paths (every consumer masks them).
 
     ``x`` (B, S, i); ``weight`` (U, S, i, o) in (in, out) layout; ``bias`` (U, S, o).
     """
@@ -133,15 +181,13 @@ def grouped_linear(x: Tensor, weight: Tensor, bias: Tensor, groups: RobotGroups)
     if b <= groups.num_present:  # one sample per robot: a plain gather is no larger
         w = weight.index_select(0, groups.inverse)
         return _per_sample(x, w, bias.index_select(0, groups.inverse))
-    plan = groups.plan
-    c, k = plan.chunk_size, plan.chunk_robot.numel()
-    x_pad = torch.cat([x, x.new_zeros(1, s, i)], dim=0).index_select(0, plan.gather)
-    x_chunks = x_pad.view(k, c, s, i).transpose(1, 2).reshape(k * s, c, i)
-    w = weight.index_select(0, plan.chunk_robot).reshape(k * s, i, o)
-    bb = bias.index_select(0, plan.chunk_robot).reshape(k * s, 1, o)
-    y = torch.baddbmm(bb, x_chunks, w)
-    y = y.view(k, s, c, o).transpose(1, 2).reshape(k * c, s, o)
-    return y.index_select(0, plan.position)
+    plan = groups.slot_plan
+    e, c = plan.entries, plan.chunk_size
+    rows = torch.cat([x.reshape(b * s, i), x.new_zeros(1, i)]).index_select(0, plan.rows)
+    w = weight.reshape(-1, i, o).index_select(0, plan.weights)
+    bb = bias.reshape(-1, 1, o).index_select(0, plan.weights)
+    y = torch.baddbmm(bb, rows.view(e, c, i), w).reshape(e * c, o)
+    return torch.cat([y, y.new_zeros(1, o)]).index_select(0, plan.outputs).view(b, s, o)
 
 
 def _per_sample(x: Tensor, weight: Tensor, bias: Tensor) -> Tensor:
