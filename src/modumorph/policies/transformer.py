@@ -19,6 +19,22 @@ from torch import Tensor, nn
 from .grouping import Tokens
 
 
+def softmax_rows(scores: Tensor) -> Tensor:
+    """``softmax(scores.float(), -1)`` for attention scores (..., S, S) with a short last dim.
+
+    Why not ``torch.softmax(..., -1)`` on CPU: PyTorch's CPU kernel over a last dim of 12
+    is slow (3 ms for the cpu preset's 1024 x 2 x 12 x 12 scores on two threads, about
+    20 ns an element); the same softmax taken over dim 0 of the transposed (S, N) view runs
+    its vectorised kernel across rows (0.8 ms forward, 1.6 ms against 5.4 ms with the
+    backward). Same values to float rounding; other devices keep the plain call.
+    """
+    scores = scores.float()
+    if scores.device.type != "cpu":
+        return torch.softmax(scores, dim=-1)
+    rows = scores.reshape(-1, scores.shape[-1])
+    return torch.softmax(rows.t(), dim=0).t().reshape(scores.shape)
+
+
 class EncoderLayer(nn.Module):
     """``x <- x + Attn(LN1(x)); x <- x + FF(LN2(x))`` (pre-LN, no dropout).
 
@@ -67,7 +83,7 @@ class EncoderLayer(nn.Module):
         q, k = self._proj(c, 0), self._proj(c, 1)
         scores = torch.matmul(q, k.transpose(-1, -2)) / math.sqrt(q.shape[-1])
         scores = scores.masked_fill(~limb_mask[:, None, None, :], float("-inf"))
-        return torch.softmax(scores.float(), dim=-1)
+        return softmax_rows(scores).contiguous()  # kept per robot (and as export constants)
 
     def forward(
         self,
@@ -93,7 +109,7 @@ class EncoderLayer(nn.Module):
             else:
                 scores = torch.matmul(q, k.transpose(-1, -2)) / math.sqrt(q.shape[-1])
                 scores = scores.masked_fill(~limb_mask[:, None, None, :], float("-inf"))
-                probs = torch.softmax(scores.float(), dim=-1)
+                probs = softmax_rows(scores)
                 if record is not None:
                     record.append(probs)
                 o = torch.matmul(probs.to(v.dtype), v)
