@@ -83,7 +83,9 @@ class EncoderLayer(nn.Module):
         q, k = self._proj(c, 0), self._proj(c, 1)
         scores = torch.matmul(q, k.transpose(-1, -2)) / math.sqrt(q.shape[-1])
         scores = scores.masked_fill(~limb_mask[:, None, None, :], float("-inf"))
-        return softmax_rows(scores).contiguous()  # kept per robot (and as export constants)
+        return torch.softmax(
+            scores.float(), dim=-1
+        )  # per robot: small, and the rollout keeps its bits
 
     def forward(
         self,

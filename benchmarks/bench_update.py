@@ -1,0 +1,164 @@
+"""The trainer's two halves timed apart: the PPO update replayed on a recorded batch, and the
+rollout's inference.
+
+Usage (from the repository root)::
+
+    # record one cpu-preset batch per method (the trainer's own rollouts, Unimal-100 robots)
+    python benchmarks/bench_update.py record --robots ../shared/unimals_100/train \\
+        --methods modumorph metamorph-star --out /tmp/batches
+    # time the update on them (one JSON line per batch)
+    python benchmarks/bench_update.py update --batches /tmp/batches --json
+    # time the rollout (``Trainer._collect``): inference and simulation per collect
+    python benchmarks/bench_update.py collect --robots ../shared/unimals_100/train --json
+
+Why: a whole training iteration on a noisy 2-core VM swings by +-30 % from one run to the
+next, more than most changes to one half of it. ``update`` takes the trainer's last rollout
+batch and policy (``record``) and times the same update on them: the preset's epochs and
+minibatches, KL early stopping off (so both sides do every minibatch), bf16 as the preset
+resolves it, the trainer's threads; the median and the fastest of ``--repeats`` updates
+(the fastest is the least disturbed by other tenants of a shared machine); it also prints a
+checksum of the updated parameters,
+so two checkouts can be seen to compute the same numbers. ``collect`` times
+``Trainer._collect`` after a warm-up collect (every robot compiled first).
+
+Against another commit, run this checkout's script in both (an absolute path: bench_commits
+then imports each checkout's library with this script)::
+
+    python benchmarks/bench_commits.py --base <commit> --rounds 8 --key ms_per_minibatch \\
+        --key ms_per_minibatch_min -- "$PWD/benchmarks/bench_update.py" update \\
+        --batches /tmp/batches --repeats 5 --json
+"""
+
+from __future__ import annotations
+
+import argparse
+import copy
+import dataclasses
+import json
+import statistics
+import sys
+import time
+from pathlib import Path
+
+import torch
+
+
+def _config(method: str, robots: str):
+    from modumorph.runs.config import resolve_train_config
+
+    layer = {"method": method, "eval_robots": None, "total_steps": 10**9, "robots": robots}
+    return resolve_train_config("cpu", layer)
+
+
+def _trainer(method: str, robots: str):
+    from modumorph.robots.suites import resolve_suite
+    from modumorph.training.trainer import Trainer
+
+    cfg = _config(method, robots)
+    trainer = Trainer(cfg, resolve_suite(cfg.robots), None, progress=False)
+    trainer.envs.preload()
+    return trainer
+
+
+def record(args) -> None:
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    for method in args.methods:
+        trainer = _trainer(method, args.robots)
+        try:
+            got = trainer._collect(*trainer._reset_envs())
+            for _ in range(args.collects - 1):
+                got = trainer._collect(got.obs, got.robot_ids)
+            batch = trainer._returns(got)
+            trainer._normalise_advantages(batch)
+        finally:
+            trainer.envs.close()
+        path = out / f"{method}.pt"
+        torch.save({"method": method, "robots": args.robots, "batch": batch,
+                    "policy": trainer.policy.state_dict()}, path)  # fmt: skip
+        print(f"recorded {path}: {batch['actions'].shape[0]} samples")
+
+
+def update(args) -> list[dict]:
+    from modumorph.policies.actor_critic import ActorCritic
+    from modumorph.training.ppo import make_optimizer, ppo_update
+
+    rows = []
+    for path in sorted(Path(args.batches).glob("*.pt")):
+        saved = torch.load(path, weights_only=True)
+        cfg = _config(saved["method"], saved["robots"])
+        policy = ActorCritic(cfg.policy)
+        policy.load_state_dict(saved["policy"])
+        ppo = dataclasses.replace(cfg.ppo, kl_early_stop=False)
+        torch.set_num_threads(cfg.torch_threads or torch.get_num_threads())
+        times, checksum = [], 0.0
+        for k in range(args.repeats + 1):  # the first one warms up
+            pol = copy.deepcopy(policy)
+            opt = make_optimizer(pol, ppo, torch.device("cpu"))
+            gen = torch.Generator().manual_seed(args.seed)
+            t0 = time.perf_counter()
+            stats = ppo_update(pol, opt, saved["batch"], ppo, gen, cfg.bf16)
+            if k:
+                times.append((time.perf_counter() - t0) / stats.minibatches)
+            checksum = float(sum(p.detach().double().sum() for p in pol.parameters()))
+        rows.append({"part": "update", "method": saved["method"], "bf16": cfg.bf16,
+                     "minibatches": stats.minibatches, "repeats": args.repeats,
+                     "ms_per_minibatch": 1e3 * statistics.median(times),
+                     "ms_per_minibatch_min": 1e3 * min(times),
+                     "parameter_checksum": checksum})  # fmt: skip
+    return rows
+
+
+def collect(args) -> list[dict]:
+    rows = []
+    for method in args.methods:
+        trainer = _trainer(method, args.robots)
+        try:
+            got = trainer._collect(*trainer._reset_envs())  # warm-up
+            inf, sim, wall = [], [], []
+            for _ in range(args.repeats):
+                t0 = time.perf_counter()
+                got = trainer._collect(got.obs, got.robot_ids)
+                wall.append(time.perf_counter() - t0)
+                inf.append(got.time_inference)
+                sim.append(got.time_sim)
+        finally:
+            trainer.envs.close()
+        rows.append({"part": "collect", "method": method, "repeats": args.repeats,
+                     "inference_s": statistics.median(inf), "sim_s": statistics.median(sim),
+                     "wall_s": statistics.median(wall)})  # fmt: skip
+    return rows
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    sub = p.add_subparsers(dest="what", required=True)
+    r = sub.add_parser("record", help="record one rollout batch and policy per method")
+    r.add_argument("--out", required=True)
+    r.add_argument("--collects", type=int, default=2, help="rollouts before the recorded one")
+    u = sub.add_parser("update", help="time the PPO update on recorded batches")
+    u.add_argument("--batches", required=True, help="folder of record's .pt files")
+    u.add_argument("--seed", type=int, default=0)
+    c = sub.add_parser("collect", help="time Trainer._collect")
+    for s in (r, c):
+        s.add_argument("--robots", default="default")
+        s.add_argument("--methods", nargs="+", default=["modumorph", "metamorph-star"])
+    for s in (u, c):
+        s.add_argument("--repeats", type=int, default=3)
+        s.add_argument("--json", action="store_true")
+    args = p.parse_args(argv)
+    if args.what == "record":
+        record(args)
+        return 0
+    rows = update(args) if args.what == "update" else collect(args)
+    for row in rows:
+        if args.json:
+            print(json.dumps(row))
+        else:
+            print("  ".join(f"{k}={v:.4g}" if isinstance(v, float) else f"{k}={v}"
+                            for k, v in row.items()))  # fmt: skip
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
