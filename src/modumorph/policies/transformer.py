@@ -83,9 +83,9 @@ class EncoderLayer(nn.Module):
         q, k = self._proj(c, 0), self._proj(c, 1)
         scores = torch.matmul(q, k.transpose(-1, -2)) / math.sqrt(q.shape[-1])
         scores = scores.masked_fill(~limb_mask[:, None, None, :], float("-inf"))
-        return torch.softmax(
-            scores.float(), dim=-1
-        )  # per robot: small, and the rollout keeps its bits
+        # torch.softmax, not softmax_rows: per robot the tensor is small, and the rollout
+        # (which reads these weights) keeps its bits.
+        return torch.softmax(scores.float(), dim=-1)
 
     def forward(
         self,
