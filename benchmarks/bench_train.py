@@ -20,7 +20,8 @@ Configurations (task ft, the embedded default train suite of 100 robots, seed 14
 Every robot is compiled in every worker (``envs.preload()``) before the clock starts, so the
 figures are the steady state, not the first-use compile cost. Per configuration the trainer's
 own per-iteration timers are summed: ``time_sim`` (waiting for the env workers to step),
-``time_inference`` (policy forward and sampling, observation normalisation, buffer writes) and
+``time_inference`` (the actor's forward and sampling, observation normalisation, buffer
+writes, and the critic's one batched pass over the rollout after it) and
 ``time_update`` (the PPO update, KL early stopping on as in training); "other" is the rest of
 the iteration's wall time (GAE, advantage normalisation). ``steps/s`` = samples / iteration
 wall time. ``setup`` (worker start + preload) and ``train_wall`` (``Trainer.train()``,

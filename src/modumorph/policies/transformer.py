@@ -69,11 +69,25 @@ class EncoderLayer(nn.Module):
         b = self.in_proj_bias[part * d : (part + 1) * d]
         return F.linear(x, w, b)
 
-    def _proj(self, x: Tensor, part: int, tokens: Tokens | None = None) -> Tensor:
-        """Query, key or value (B, H, S, d/H); from real tokens (R, d) alone with ``tokens``
-        (projected first, then laid out with zeros on the padding)."""
-        t = self._linear(x, part)
-        return self._split_heads(t if tokens is None else tokens.unpack(t))
+    def _proj(self, x: Tensor, part: int) -> Tensor:
+        """Query, key or value (U, H, S, d/H) of the fixed attention's context (U, S, d)."""
+        return self._split_heads(self._linear(x, part))
+
+    def _heads(self, h: Tensor, first: int, count: int, tokens: Tokens | None) -> Tensor:
+        """Projections ``first`` .. ``first + count - 1`` (0 query, 1 key, 2 value) of ``h``
+        as heads, one contiguous (count, B, H, S, d/H) tensor, zeros on the padding.
+
+        Why together: one linear layer, one unpack to the padded layout and one head
+        transpose for all of them, instead of one each (the same numbers: the rows of one
+        in-projection); the attention's matrix products then read contiguous heads."""
+        d = self.d_model
+        w = self.in_proj_weight[first * d : (first + count) * d]
+        bias = self.in_proj_bias[first * d : (first + count) * d]
+        t = F.linear(h, w, bias)
+        if tokens is not None:
+            t = tokens.unpack(t)
+        b, s = t.shape[:2]
+        return t.view(b, s, count, self.num_heads, -1).permute(2, 0, 3, 1, 4).contiguous()
 
     def fixed_attention_weights(self, context_embedding: Tensor, limb_mask: Tensor) -> Tensor:
         """Softmax attention (U, H, S, S) from a context embedding (U, S, d); padded keys get 0."""
@@ -103,7 +117,7 @@ class EncoderLayer(nn.Module):
         d = self.d_model
         h = self.norm1(x)
         if attention is None:
-            q, k, v = (self._proj(h, i, tokens) for i in range(3))
+            q, k, v = self._heads(h, 0, 3, tokens).unbind(0)
             # PyTorch's fused CPU attention is good in fp32 but several times slower than the
             # explicit form under bf16 autocast (12 tokens are too few for its tiling).
             if record is None and not torch.is_autocast_enabled(x.device.type):
@@ -116,7 +130,7 @@ class EncoderLayer(nn.Module):
                     record.append(probs)
                 o = torch.matmul(probs.to(v.dtype), v)
         else:
-            v = self._proj(h, 2, tokens)
+            v = self._heads(h, 2, 1, tokens)[0]
             if record is not None:
                 record.append(attention)
             o = torch.matmul(attention.to(v.dtype), v)
