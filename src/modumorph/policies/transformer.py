@@ -59,20 +59,6 @@ class EncoderLayer(nn.Module):
         nn.init.xavier_uniform_(self.in_proj_weight)
         nn.init.zeros_(self.out_proj.bias)
 
-    def _split_heads(self, t: Tensor) -> Tensor:
-        b, s, _ = t.shape
-        return t.view(b, s, self.num_heads, -1).transpose(1, 2)
-
-    def _linear(self, x: Tensor, part: int) -> Tensor:
-        d = self.d_model
-        w = self.in_proj_weight[part * d : (part + 1) * d]
-        b = self.in_proj_bias[part * d : (part + 1) * d]
-        return F.linear(x, w, b)
-
-    def _proj(self, x: Tensor, part: int) -> Tensor:
-        """Query, key or value (U, H, S, d/H) of the fixed attention's context (U, S, d)."""
-        return self._split_heads(self._linear(x, part))
-
     def _heads(self, h: Tensor, first: int, count: int, tokens: Tokens | None) -> Tensor:
         """Projections ``first`` .. ``first + count - 1`` (0 query, 1 key, 2 value) of ``h``
         as heads, one contiguous (count, B, H, S, d/H) tensor, zeros on the padding.
@@ -94,7 +80,7 @@ class EncoderLayer(nn.Module):
         if self.norm_context is None:
             raise RuntimeError("this layer was built without fixed attention")
         c = self.norm_context(context_embedding)
-        q, k = self._proj(c, 0), self._proj(c, 1)
+        q, k = self._heads(c, 0, 2, None).unbind(0)
         scores = torch.matmul(q, k.transpose(-1, -2)) / math.sqrt(q.shape[-1])
         scores = scores.masked_fill(~limb_mask[:, None, None, :], float("-inf"))
         # torch.softmax, not softmax_rows: per robot the tensor is small, and the rollout
