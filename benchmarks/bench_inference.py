@@ -41,19 +41,18 @@ class OldPath:
     def act(self, obs, robot_ids=None, deterministic=False, dropout_seeds=None):
         return self.policy.act(obs, robot_ids, deterministic, dropout_seeds=dropout_seeds)
 
-    def sample(self, obs, robot_ids=None, deterministic=False, dropout_seeds=None):
-        inp = self.policy.prepare(obs, robot_ids)
-        inp.dropout_seeds = dropout_seeds
-        return self.policy.sample_on(inp, deterministic)
+    def sample(self, obs, robot_ids=None, dropout_seeds=None):
+        return self.act(obs, robot_ids, dropout_seeds=dropout_seeds)[:2]
 
     def value(self, obs, robot_ids=None, dropout_seeds=None):
         return self.policy.value(obs, robot_ids, dropout_seeds=dropout_seeds)
 
 
-def _config(method: str):
+def _config(method: str, robots: str = "default"):
+    """The cpu preset of ``method`` on ``robots`` (also bench_update.py's)."""
     from modumorph.runs.config import resolve_train_config
 
-    layer = {"method": method, "eval_robots": None, "total_steps": 10**9}
+    layer = {"method": method, "eval_robots": None, "total_steps": 10**9, "robots": robots}
     return resolve_train_config("cpu", layer)
 
 

@@ -41,13 +41,7 @@ import time
 from pathlib import Path
 
 import torch
-
-
-def _config(method: str, robots: str):
-    from modumorph.runs.config import resolve_train_config
-
-    layer = {"method": method, "eval_robots": None, "total_steps": 10**9, "robots": robots}
-    return resolve_train_config("cpu", layer)
+from bench_inference import _config  # the cpu preset of a method on a suite
 
 
 def _trainer(method: str, robots: str):

@@ -26,8 +26,8 @@ class _PlainStepper:
         self.twin.train(self.policy.training)
         return self.twin.act(obs, robot_ids, deterministic, dropout_seeds)
 
-    def sample(self, obs, robot_ids=None, deterministic=False, dropout_seeds=None):
-        return self.act(obs, robot_ids, deterministic, dropout_seeds)[:2]
+    def sample(self, obs, robot_ids=None, dropout_seeds=None):
+        return self.act(obs, robot_ids, dropout_seeds=dropout_seeds)[:2]
 
     def value(self, obs, robot_ids=None, dropout_seeds=None):
         self.twin.train(self.policy.training)
@@ -73,9 +73,9 @@ class _RecordingStepper(trainer_module.RolloutStepper):
 
     seen: list[torch.Tensor] = []
 
-    def sample(self, obs, robot_ids=None, deterministic=False, dropout_seeds=None):
+    def sample(self, obs, robot_ids=None, dropout_seeds=None):
         _RecordingStepper.seen.append(self.value(obs, robot_ids, dropout_seeds))
-        return super().sample(obs, robot_ids, deterministic, dropout_seeds)
+        return super().sample(obs, robot_ids, dropout_seeds)
 
 
 @pytest.mark.parametrize("method", ["modumorph", "metamorph"])

@@ -24,8 +24,9 @@ def _filled(t: int = 5, n: int = 3) -> RolloutStorage:
             "proprioceptive": torch.randn(n, 4, 52, generator=g),
             "limb_mask": example["limb_mask"],
         }
-        st.add(k, obs, torch.randn(n, 4, 2, generator=g), torch.randn(n, generator=g),
-               torch.randn(n, generator=g), torch.arange(n) + k, torch.arange(n) * 10 + k)  # fmt: skip
+        action, log_prob = torch.randn(n, 4, 2, generator=g), torch.randn(n, generator=g)
+        st.add(k, obs, action, log_prob, torch.arange(n) + k, torch.arange(n) * 10 + k)
+        st.values[k] = torch.randn(n, generator=g)  # the trainer fills them after the rollout
         term = rng.random(n) < 0.2
         trunc = rng.random(n) < 0.2
         st.add_outcome(k, rng.normal(size=n).astype(np.float32), term, trunc)

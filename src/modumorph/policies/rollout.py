@@ -120,17 +120,13 @@ class RolloutStepper:
         return self.policy.act_on(inp, deterministic, generator)
 
     def sample(
-        self,
-        obs: Obs,
-        robot_ids: Tensor | None = None,
-        deterministic: bool = False,
-        dropout_seeds: Tensor | None = None,
-        generator: torch.Generator | None = None,
+        self, obs: Obs, robot_ids: Tensor | None = None, dropout_seeds: Tensor | None = None
     ) -> tuple[Tensor, Tensor]:
-        """Same as :meth:`ActorCritic.sample_on` (the actor alone: action, log-probability)."""
+        """A sampled action and its log-probability, the actor alone (the trainer's
+        rollout, which takes the values afterwards); :meth:`ActorCritic.sample_on`."""
         inp = self.prepare(obs, robot_ids)
         inp.dropout_seeds = dropout_seeds
-        return self.policy.sample_on(inp, deterministic, generator)
+        return self.policy.sample_on(inp)
 
     def value(
         self, obs: Obs, robot_ids: Tensor | None = None, dropout_seeds: Tensor | None = None

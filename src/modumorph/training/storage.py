@@ -58,17 +58,15 @@ class RolloutStorage:
         obs: dict[str, Tensor],
         action: Tensor,
         log_prob: Tensor,
-        value: Tensor | None,
         robot_ids: Tensor,
         seeds: Tensor | None = None,
     ) -> None:
         """What the policy saw and did at step ``t`` (the env's answer: :meth:`add_outcome`).
-        ``value`` None: the caller fills :attr:`values` later (the trainer does, in one batch)."""
+        :attr:`values` is filled after the rollout, for all steps at once (see
+        :meth:`inputs`)."""
         for key, value_t in obs.items():
             self.obs[key][t] = value_t
         self.actions[t], self.log_probs[t] = action, log_prob
-        if value is not None:
-            self.values[t] = value
         self.robot_ids[t] = robot_ids
         if self.seeds is not None and seeds is not None:
             self.seeds[t] = seeds
@@ -90,21 +88,30 @@ class RolloutStorage:
             self.final_values, last_values, gamma, lam, bootstrap_truncated,
         )  # fmt: skip
 
+    def inputs(self) -> tuple[dict[str, Tensor], Tensor, Tensor | None]:
+        """What the policy saw, as ``T * N`` samples (time-major): observations, robot ids
+        and dropout seeds (None without), views of the storage."""
+        t, n = self.steps, self.num_envs
+        obs = {k: v.reshape(t * n, *v.shape[2:]) for k, v in self.obs.items()}
+        seeds = None if self.seeds is None else self.seeds.reshape(-1)
+        return obs, self.robot_ids.reshape(-1), seeds
+
     def batch(self) -> Batch:
         """The rollout as ``T * N`` samples (time-major), after :meth:`compute_returns`."""
         assert self.advantages is not None and self.returns is not None
         t, n, dev = self.steps, self.num_envs, self.device
+        obs, robot_ids, seeds = self.inputs()
         out = {
-            "obs": {k: v.reshape(t * n, *v.shape[2:]) for k, v in self.obs.items()},
+            "obs": obs,
             "actions": self.actions.reshape(t * n, self.num_tokens, 2),
             "log_probs": self.log_probs.reshape(-1),
             "values": self.values.reshape(-1),
             "advantages": torch.from_numpy(self.advantages.reshape(-1)).to(dev),
             "returns": torch.from_numpy(self.returns.reshape(-1)).to(dev),
-            "robot_ids": self.robot_ids.reshape(-1),
+            "robot_ids": robot_ids,
         }
-        if self.seeds is not None:
-            out["dropout_seeds"] = self.seeds.reshape(-1)
+        if seeds is not None:
+            out["dropout_seeds"] = seeds
         return out
 
 

@@ -436,7 +436,7 @@ class Trainer:
             t1 = time.perf_counter()
             next_obs, reward, terminated, truncated, infos = self.envs.step(action.cpu().numpy())
             t2 = time.perf_counter()
-            storage.add(t, obs, action, log_prob, None, robot_ids, step_seeds)
+            storage.add(t, obs, action, log_prob, robot_ids, step_seeds)
             scaled = self.reward_scaler(reward.astype(np.float64), terminated | truncated)
             storage.add_outcome(t, scaled, terminated, truncated)
             if storage.truncated[t].any() and ppo.bootstrap_truncated:
@@ -474,13 +474,10 @@ class Trainer:
         third of 256 passes over 16 envs on one thread (whose time is mostly per-call
         overhead). The numbers are the per-step ones to float rounding: same inputs, same
         weights, same precision (fp32, like the actor's rollout), the stored dropout seeds."""
-        t, n = storage.steps, storage.num_envs
-        obs = {k: v.reshape(t * n, *v.shape[2:]) for k, v in storage.obs.items()}
-        ids = storage.robot_ids.reshape(-1)
-        seeds = None if storage.seeds is None else storage.seeds.reshape(-1)
+        obs, ids, seeds = storage.inputs()
         out = storage.values.view(-1)
         size = max(1, self.ppo.minibatch_size)
-        for lo in range(0, t * n, size):
+        for lo in range(0, out.numel(), size):
             part = slice(lo, lo + size)
             chunk = {k: v[part] for k, v in obs.items()}
             out[part] = self.policy.value(chunk, ids[part], None if seeds is None else seeds[part])
