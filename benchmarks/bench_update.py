@@ -78,7 +78,11 @@ def update(args) -> list[dict]:
     from modumorph.training.ppo import make_optimizer, ppo_update
 
     rows = []
-    for path in sorted(Path(args.batches).glob("*.pt")):
+    paths = sorted(Path(args.batches).glob("*.pt"))
+    if not paths:
+        raise SystemExit(f"bench_update: no recorded batches (*.pt) in {args.batches}; "
+                         "run 'bench_update.py record --out DIR' first")  # fmt: skip
+    for path in paths:
         saved = torch.load(path, weights_only=True)
         cfg = _config(saved["method"], saved["robots"])
         policy = ActorCritic(cfg.policy)
