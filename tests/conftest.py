@@ -49,6 +49,8 @@ def threads_from_env(environ=os.environ) -> int | None:
 # (evaluation and training rollouts), which another thread count would not change.
 NUMERICS = (
     "tests/policies/test_actor_critic.py::test_log_prob_entropy_and_value",
+    "tests/policies/test_attention_paths.py::"
+    "test_a_large_batch_explicit_equals_the_fused_attention_of_small_slices",
     "tests/policies/test_cache.py::test_grouped_linear_matches_per_sample_einsum",
     "tests/policies/test_cache.py::test_cache_equals_plain_forward[ft-modumorph]",
     "tests/policies/test_export.py::test_eager_export_matches[ft-modumorph]",

@@ -35,6 +35,22 @@ def softmax_rows(scores: Tensor) -> Tensor:
     return torch.softmax(rows.t(), dim=0).t().reshape(scores.shape)
 
 
+# On CPU, PyTorch's fused attention wins only for the rollout's few samples: for a batch
+# of 1,024 (a minibatch, the batched value pass) it is 3x slower than the explicit form on
+# two threads (7.6 against 2.3 ms; its backward 16.8 against 2.8 ms), and several times
+# slower under bf16 autocast at any size (12 tokens are too few for its tiling).
+FUSED_ATTENTION_MAX_BATCH_CPU = 64
+
+
+def _fused_attention_pays(x: Tensor, batch: int) -> bool:
+    """Whether ``F.scaled_dot_product_attention`` beats the explicit form here (measured in
+    ``docs/training.md``, session 11): never under autocast; in fp32 on accelerators, and
+    on CPU for small batches only."""
+    if torch.is_autocast_enabled(x.device.type):
+        return False
+    return x.device.type != "cpu" or batch <= FUSED_ATTENTION_MAX_BATCH_CPU
+
+
 class EncoderLayer(nn.Module):
     """``x <- x + Attn(LN1(x)); x <- x + FF(LN2(x))`` (pre-LN, no dropout).
 
@@ -104,9 +120,7 @@ class EncoderLayer(nn.Module):
         h = self.norm1(x)
         if attention is None:
             q, k, v = self._heads(h, 0, 3, tokens).unbind(0)
-            # PyTorch's fused CPU attention is good in fp32 but several times slower than the
-            # explicit form under bf16 autocast (12 tokens are too few for its tiling).
-            if record is None and not torch.is_autocast_enabled(x.device.type):
+            if record is None and _fused_attention_pays(x, b):
                 o = F.scaled_dot_product_attention(q, k, v, attn_mask=limb_mask[:, None, None, :])
             else:
                 scores = torch.matmul(q, k.transpose(-1, -2)) / math.sqrt(q.shape[-1])
