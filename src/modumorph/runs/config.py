@@ -154,6 +154,9 @@ class TrainConfig:
     deterministic: bool = False  # single worker, fresh episodes at each checkpoint: exact resume
     bf16: bool = False  # bfloat16 autocast for the update on CPU (fp32 is the reference)
     torch_threads: int = 0  # 0 = torch's default (distributed: the node's cores / local ranks)
+    # CPU learner: glibc's malloc keeps freed memory for the next minibatch instead of
+    # returning it and faulting it in again (runs/allocator.py; the process keeps its peak).
+    keep_freed_memory: bool = True
     device: str = "auto"  # learner and inference: auto (this rank's GPU if any), cpu, cuda[:N]
     # The torso's static position features (FA/HN context row, proprioceptive body_pos) at
     # the task's start pose, as the published code (envs/unimal_env.start_pose_morphology).
@@ -251,7 +254,7 @@ PAPER_STEPS = {
     "obstacles": 200_000_000,
 }
 # What may change when a run is resumed: where and how fast it runs, never what it trains.
-RESUME_OVERRIDES = ("device", "workers", "torch_threads", "dist_timeout_s")
+RESUME_OVERRIDES = ("device", "workers", "torch_threads", "keep_freed_memory", "dist_timeout_s")
 
 
 def cpu_supports_bf16() -> bool:

@@ -45,6 +45,7 @@ from modumorph.policies.normalize import UNSTABLE_LOOKBACK, ObsNormalizer, with_
 from modumorph.policies.rollout import RolloutStepper
 from modumorph.robots.morphology import load_morphology
 from modumorph.robots.suites import Suite
+from modumorph.runs.allocator import keep_freed_memory
 from modumorph.runs.checkpoint import (
     CheckpointWriteError,
     first_non_finite,
@@ -204,6 +205,8 @@ class Trainer:
         check_bf16(cfg, self.device)
         self.ppo = ppo = check_layout(cfg, self.dist.world_size)
         self.global_batch_size = ppo.batch_size * self.dist.world_size
+        if cfg.keep_freed_memory and self.device.type == "cpu":
+            keep_freed_memory()  # the update's large tensors reuse memory (runs/allocator.py)
         if cfg.torch_threads > 0:
             torch.set_num_threads(cfg.torch_threads)
         elif self.dist.enabled:  # ranks on one node share its cores

@@ -1,0 +1,41 @@
+"""The process's C allocator, set for a CPU learner: freed memory stays in the process.
+
+Why: glibc's malloc serves every block above 32 MB (and, until a block that size was freed,
+above 128 kB) with a fresh ``mmap`` and unmaps it on ``free``. PyTorch's CPU tensors come
+from malloc, so every large activation of a PPO update (the paper size's feed-forward
+output is 46,000 x 1,024 floats, 190 MB) is new memory whose pages the kernel faults in and
+zeroes one by one at first touch: a ReLU over it took 83 ms, 10 ms into reused memory (2
+threads, the AVX2 EPYC of ``docs/training.md``). With ``M_MMAP_MAX`` 0 and a trim threshold
+of 2 GB, malloc takes every block from its heap and keeps freed blocks there for the next
+minibatch, as PyTorch's GPU caching allocator does for GPU memory. The cost: the process
+keeps its peak memory until it exits (a training run allocates the same shapes at every
+step, so the peak is reached in the first iteration anyway).
+
+Only glibc has these settings; elsewhere (macOS, musl) nothing changes.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import sys
+
+_M_TRIM_THRESHOLD = -1  # glibc's malloc.h
+_M_MMAP_MAX = -4
+_TRIM_THRESHOLD = 2**31 - 1  # mallopt takes an int: the largest, about 2 GB
+
+
+def keep_freed_memory() -> bool:
+    """Ask glibc's malloc to keep freed memory in the process; True if it took effect."""
+    if not sys.platform.startswith("linux"):
+        return False
+    try:
+        libc = ctypes.CDLL(None)  # the symbols already loaded: the process's C library
+        # glibc alone defines gnu_get_libc_version (musl's mallopt does nothing).
+        mallopt = libc.mallopt if hasattr(libc, "gnu_get_libc_version") else None
+    except (OSError, AttributeError):
+        return False
+    if mallopt is None:
+        return False
+    mallopt.argtypes = [ctypes.c_int, ctypes.c_int]
+    mallopt.restype = ctypes.c_int
+    return mallopt(_M_MMAP_MAX, 0) == 1 and mallopt(_M_TRIM_THRESHOLD, _TRIM_THRESHOLD) == 1
