@@ -21,6 +21,7 @@ Usage (needs a checkout of the published repository; nothing to install beyond t
         --quick                        # minibatch 512, 2 rounds: checks the harness in ~1 min
     ... --json                         # one JSON object per line
     ... --profile                      # a torch.profiler table of our MetaMorph* step
+    ... --keep-freed-memory --methods metamorph-star   # malloc keeps freed memory (runs/allocator.py)
 """
 
 from __future__ import annotations
@@ -54,6 +55,7 @@ from _reference_harness import (  # noqa: E402
 
 from modumorph.errors import ModumorphError  # noqa: E402
 from modumorph.policies import SyntheticRobots, make_policy, random_robots  # noqa: E402
+from modumorph.runs.allocator import keep_freed_memory  # noqa: E402
 from modumorph.runs.config import cpu_supports_bf16  # noqa: E402
 
 PRECISIONS = ("fp32", "bf16")
@@ -230,6 +232,8 @@ def _spread(xs: list[float]) -> dict[str, float]:
 
 def run(args: argparse.Namespace, log: Callable[[str], None]) -> list[dict]:
     ref = load_reference(args.reference_dir)
+    # As the trainer's keep_freed_memory=true (runs/allocator.py); process-wide: both models.
+    args.kept_freed_memory = getattr(args, "keep_freed_memory", False) and keep_freed_memory()
     methods = [m.strip() for m in args.methods.split(",") if m.strip()]
     asked = [p.strip() for p in args.precisions.split(",") if p.strip()]
     for m in methods:
@@ -296,6 +300,7 @@ def run(args: argparse.Namespace, log: Callable[[str], None]) -> list[dict]:
         "native_bf16": cpu_supports_bf16(),
         "torch": torch.__version__,
         "robots": args.robots_dir or "synthetic 3-11 tokens",
+        "kept_freed_memory": getattr(args, "kept_freed_memory", False),
     }
     rows: list[dict] = []
     for m in methods:
@@ -527,6 +532,12 @@ def main(argv: list[str] | None = None) -> int:
         "--profile", action="store_true", help="profile one step of our MetaMorph* after timing"
     )
     parser.add_argument("--profile-rows", type=int, default=15)
+    parser.add_argument(
+        "--keep-freed-memory",
+        action="store_true",
+        help="glibc's malloc keeps freed memory, as the trainer's keep_freed_memory=true "
+        "(process-wide: both models run with it; needs far more memory, one method at a time)",
+    )
     args = parser.parse_args(argv)
     args.minibatch = args.minibatch or (512 if args.quick else 5120)
     args.rounds = args.rounds or (2 if args.quick else 5)

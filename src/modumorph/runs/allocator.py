@@ -7,9 +7,14 @@ output is 46,000 x 1,024 floats, 190 MB) is new memory whose pages the kernel fa
 zeroes one by one at first touch: a ReLU over it took 83 ms, 10 ms into reused memory (2
 threads, the AVX2 EPYC of ``docs/training.md``). With ``M_MMAP_MAX`` 0 and a trim threshold
 of 2 GB, malloc takes every block from its heap and keeps freed blocks there for the next
-minibatch, as PyTorch's GPU caching allocator does for GPU memory. The cost: the process
-keeps its peak memory until it exits (a training run allocates the same shapes at every
-step, so the peak is reached in the first iteration anyway).
+minibatch, as PyTorch's GPU caching allocator does for GPU memory.
+
+The cost is memory, which is why it is opt-in (``TrainConfig.keep_freed_memory``): the
+process keeps its peak until it exits, and glibc's heap serves PyTorch's 64-byte-aligned
+blocks with slack (a loop of 64 MB tensors settles at about nine blocks' worth). The
+paper-size learner benchmark peaked at 13.7 GiB against 8.0 GiB with one method, and with
+both methods' models in one process it outgrew a 24 GiB machine. The cpu preset's small
+tensors gain little (its update 0.93-0.96x).
 
 Only glibc has these settings; elsewhere (macOS, musl) nothing changes.
 """

@@ -154,9 +154,10 @@ class TrainConfig:
     deterministic: bool = False  # single worker, fresh episodes at each checkpoint: exact resume
     bf16: bool = False  # bfloat16 autocast for the update on CPU (fp32 is the reference)
     torch_threads: int = 0  # 0 = torch's default (distributed: the node's cores / local ranks)
-    # CPU learner: glibc's malloc keeps freed memory for the next minibatch instead of
-    # returning it and faulting it in again (runs/allocator.py; the process keeps its peak).
-    keep_freed_memory: bool = True
+    # CPU learner, opt-in: glibc's malloc keeps freed memory for the next minibatch instead of
+    # returning it and faulting it in again (runs/allocator.py): faster at paper size, but the
+    # process keeps its peak and glibc's heap adds slack (measured: 8.0 -> 13.7 GiB).
+    keep_freed_memory: bool = False
     device: str = "auto"  # learner and inference: auto (this rank's GPU if any), cpu, cuda[:N]
     # The torso's static position features (FA/HN context row, proprioceptive body_pos) at
     # the task's start pose, as the published code (envs/unimal_env.start_pose_morphology).
