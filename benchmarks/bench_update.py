@@ -88,6 +88,10 @@ def update(args) -> list[dict]:
         policy = ActorCritic(cfg.policy)
         policy.load_state_dict(saved["policy"])
         ppo = dataclasses.replace(cfg.ppo, kl_early_stop=False)
+        if getattr(cfg, "keep_freed_memory", False):  # as the trainer (older commits: absent)
+            from modumorph.runs.allocator import keep_freed_memory
+
+            keep_freed_memory()
         torch.set_num_threads(cfg.torch_threads or torch.get_num_threads())
         times, checksum = [], 0.0
         for k in range(args.repeats + 1):  # the first one warms up

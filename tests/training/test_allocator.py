@@ -49,3 +49,12 @@ def test_freed_memory_stays_in_the_process_and_is_reused():
     default_kept, _, least_returned, _ = _run("default")
     assert not default_kept
     assert least_returned > 56  # glibc's default unmaps a block that large at once
+
+
+def test_only_the_cpu_preset_keeps_freed_memory():
+    """Small tensors: no memory cost; paper size: +70 % peak memory, so opt-in there."""
+    from modumorph.runs.config import resolve_train_config
+
+    assert resolve_train_config("cpu", {}).keep_freed_memory
+    assert not resolve_train_config("paper", {}).keep_freed_memory
+    assert resolve_train_config("paper", {"keep_freed_memory": True}).keep_freed_memory

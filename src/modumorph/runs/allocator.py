@@ -9,12 +9,13 @@ threads, the AVX2 EPYC of ``docs/training.md``). With ``M_MMAP_MAX`` 0 and a tri
 of 2 GB, malloc takes every block from its heap and keeps freed blocks there for the next
 minibatch, as PyTorch's GPU caching allocator does for GPU memory.
 
-The cost is memory, which is why it is opt-in (``TrainConfig.keep_freed_memory``): the
+The cost is memory, which is why only the cpu preset turns it on
+(``TrainConfig.keep_freed_memory``; its small tensors cost nothing, about 750 MB peak either
+way, and MetaMorph*'s update gains; elsewhere it is opt-in): the
 process keeps its peak until it exits, and glibc's heap serves PyTorch's 64-byte-aligned
 blocks with slack (a loop of 64 MB tensors settles at about nine blocks' worth). The
 paper-size learner benchmark peaked at 13.7 GiB against 8.0 GiB with one method, and with
-both methods' models in one process it outgrew a 24 GiB machine. The cpu preset's small
-tensors gain little (its update 0.93-0.96x).
+both methods' models in one process it outgrew a 24 GiB machine.
 
 Only glibc has these settings; elsewhere (macOS, musl) nothing changes.
 """

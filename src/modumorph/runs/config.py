@@ -154,9 +154,10 @@ class TrainConfig:
     deterministic: bool = False  # single worker, fresh episodes at each checkpoint: exact resume
     bf16: bool = False  # bfloat16 autocast for the update on CPU (fp32 is the reference)
     torch_threads: int = 0  # 0 = torch's default (distributed: the node's cores / local ranks)
-    # CPU learner, opt-in: glibc's malloc keeps freed memory for the next minibatch instead of
-    # returning it and faulting it in again (runs/allocator.py): faster at paper size, but the
-    # process keeps its peak and glibc's heap adds slack (measured: 8.0 -> 13.7 GiB).
+    # CPU learner: glibc's malloc keeps freed memory for the next minibatch instead of
+    # returning it and faulting it in again (runs/allocator.py). Faster, but the process keeps
+    # its peak and glibc's heap adds slack (paper size: 8.0 -> 13.7 GiB), so only the cpu
+    # preset turns it on; elsewhere it is opt-in.
     keep_freed_memory: bool = False
     device: str = "auto"  # learner and inference: auto (this rank's GPU if any), cpu, cuda[:N]
     # The torso's static position features (FA/HN context row, proprioceptive body_pos) at
@@ -224,6 +225,9 @@ PRESETS: dict[str, dict[str, Any]] = {
         "workers": 2,
         "checkpoint_every": 5,
         "eval_episodes": 2,
+        # Small tensors: reused memory costs nothing here (peak RSS ~750 MB either way) and
+        # MetaMorph*'s update gains (runs/allocator.py; docs/training.md, session 11).
+        "keep_freed_memory": True,
         "ppo": {"num_envs": 16, "rollout_steps": 256, "epochs": 3, "minibatch_size": 1024},
         "policy": {"num_layers": 2, "ff_dim": 128},
     },
