@@ -12,8 +12,9 @@ workers: 2
 sampler: balanced
 checkpoint_every: 5
 deterministic: false
-bf16: true
+bf16: false
 torch_threads: 0
+keep_freed_memory: true
 device: auto
 torso_start_pose: true
 global_batch: false
