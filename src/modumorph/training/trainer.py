@@ -206,7 +206,7 @@ class Trainer:
         self.ppo = ppo = check_layout(cfg, self.dist.world_size)
         self.global_batch_size = ppo.batch_size * self.dist.world_size
         if cfg.keep_freed_memory and self.device.type == "cpu":
-            keep_freed_memory()  # opt-in: the update's large tensors reuse memory
+            keep_freed_memory()  # the update's large tensors reuse memory (runs/allocator.py)
         if cfg.torch_threads > 0:
             torch.set_num_threads(cfg.torch_threads)
         elif self.dist.enabled:  # ranks on one node share its cores
