@@ -300,7 +300,7 @@ def run(args: argparse.Namespace, log: Callable[[str], None]) -> list[dict]:
         "native_bf16": cpu_supports_bf16(),
         "torch": torch.__version__,
         "robots": args.robots_dir or "synthetic 3-11 tokens",
-        "kept_freed_memory": getattr(args, "kept_freed_memory", False),
+        "kept_freed_memory": args.kept_freed_memory,
     }
     rows: list[dict] = []
     for m in methods:

@@ -10,12 +10,13 @@ import sys
 import pytest
 
 _SCRIPT = """
-import sys, torch
+import os, sys, torch
 from modumorph.runs.allocator import keep_freed_memory
 kept = keep_freed_memory() if sys.argv[1] == "keep" else False
+PAGE = os.sysconf("SC_PAGE_SIZE")
 def rss_mb():
     with open("/proc/self/statm") as f:
-        return int(f.read().split()[1]) * 4096 / 2**20
+        return int(f.read().split()[1]) * PAGE / 2**20
 returned = []
 for _ in range(24):  # glibc's aligned blocks take a few rounds to reach a steady layout
     x = torch.ones(64 * 2**20 // 4)  # 64 MB, touched

@@ -36,12 +36,11 @@ def keep_freed_memory() -> bool:
         return False
     try:
         libc = ctypes.CDLL(None)  # the symbols already loaded: the process's C library
-        # glibc alone defines gnu_get_libc_version (musl's mallopt does nothing).
-        mallopt = libc.mallopt if hasattr(libc, "gnu_get_libc_version") else None
-    except (OSError, AttributeError):
+    except OSError:
         return False
-    if mallopt is None:
+    if not hasattr(libc, "gnu_get_libc_version"):  # not glibc (musl's mallopt does nothing)
         return False
+    mallopt = libc.mallopt
     mallopt.argtypes = [ctypes.c_int, ctypes.c_int]
     mallopt.restype = ctypes.c_int
     return mallopt(_M_MMAP_MAX, 0) == 1 and mallopt(_M_TRIM_THRESHOLD, _TRIM_THRESHOLD) == 1
