@@ -5,6 +5,7 @@ Usage (from the repository root)::
     python benchmarks/bench_learning.py [--out docs/learning] [--steps 491520] [--seed 1409]
         [--robots 10] [--methods metamorph-star modumorph] [--no-bf16] [--quick]
     python benchmarks/bench_learning.py --replot      # redo CSV/PNG/summary from saved runs
+    python benchmarks/bench_learning.py --combine DIR [DIR ...] --out DIR  # seeds side by side
 
 What it does, all on the SAME robots (the first ``--robots`` robots, in sorted name order, of
 the embedded default train suite, i.e. ``default`` = 100 generated robots, seed 1409), the
@@ -84,6 +85,9 @@ def parse_args(argv=None) -> argparse.Namespace:
                    help="tiny budget to check the script (smoke-sized rollouts)")  # fmt: skip
     p.add_argument("--replot", action="store_true",
                    help="no training: rebuild the results from --runs-dir")  # fmt: skip
+    p.add_argument("--combine", nargs="+", metavar="DIR",
+                   help="no training: one table over several seeds' results folders "
+                        "(their summary.json), written to --out/seeds.json")  # fmt: skip
     return p.parse_args(argv)
 
 
@@ -413,8 +417,61 @@ def bf16_verdict(summaries: dict) -> dict | None:
     }
 
 
+def combine(dirs: list[str], out: Path) -> dict:
+    """Final returns of several seeds' runs side by side, with Welch's t-test of each method
+    against the first (``--methods`` order), and the random level of each seed.
+
+    Why: one seed of this benchmark is one sample; its run-to-run spread, which decides
+    whether two methods (or two commits) differ, is only seen across seeds."""
+    from modumorph.evaluation.stats import mean_std, welch
+
+    seeds: dict[int, dict] = {}
+    for d in dirs:
+        path = Path(d) / "summary.json"
+        if not path.is_file():
+            raise SystemExit(f"bench_learning: no summary.json in {d} (run the benchmark there)")
+        summary = json.loads(path.read_text())
+        seed = summary["meta"]["seed"]
+        if seed in seeds:
+            raise SystemExit(f"bench_learning: seed {seed} appears twice ({d})")
+        seeds[seed] = summary
+    names = list(dict.fromkeys(n for s in seeds.values() for n in s["runs"]))
+    random = [s["random"]["mean"] for s in seeds.values()]
+    table: dict = {"seeds": sorted(seeds), "random": {"per_seed": random}, "runs": {}}
+    table["random"]["mean"], table["random"]["std"] = mean_std(random, ddof=1)
+    finals = {}
+    for name in names:
+        per_seed = {seed: s["runs"][name]["final_return"]
+                    for seed, s in sorted(seeds.items()) if name in s["runs"]}  # fmt: skip
+        finals[name] = list(per_seed.values())
+        ratios = [s["runs"][name]["ratio_to_random"] for s in seeds.values() if name in s["runs"]]
+        mean, std = mean_std(finals[name], ddof=1)
+        table["runs"][name] = {"final_per_seed": per_seed, "mean": mean, "std": std,
+                               "x_random_per_seed": ratios}  # fmt: skip
+    for name in names[1:]:
+        test = welch(finals[name], finals[names[0]])
+        table["runs"][name][f"welch_vs_{names[0]}"] = {"t": test.t, "p": test.p}
+    print(f"{'run':<16}" + "".join(f"{'seed ' + str(k):>11}" for k in sorted(seeds))
+          + f"{'mean':>9}{'std':>7}{'Welch p':>9}")  # fmt: skip
+    print(f"{'random policy':<16}" + "".join(f"{v:>11.2f}" for v in random)
+          + f"{table['random']['mean']:>9.2f}{table['random']['std']:>7.2f}")  # fmt: skip
+    for name in names:
+        r = table["runs"][name]
+        p = r.get(f"welch_vs_{names[0]}", {}).get("p")
+        cells = "".join(f"{r['final_per_seed'].get(k, float('nan')):>11.2f}" for k in sorted(seeds))
+        print(f"{name:<16}{cells}{r['mean']:>9.2f}{r['std']:>7.2f}"
+              f"{'' if p is None else f'{p:>9.3f}'}")  # fmt: skip
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "seeds.json").write_text(json.dumps(table, indent=1) + "\n")
+    print(f"wrote {out / 'seeds.json'}")
+    return table
+
+
 def main(argv=None) -> int:
     args = parse_args(argv)
+    if args.combine:
+        combine(args.combine, Path(args.out))
+        return 0
     os.environ.setdefault("MPLBACKEND", "Agg")
     out, runs_dir = Path(args.out), Path(args.runs_dir)
     out.mkdir(parents=True, exist_ok=True)
