@@ -233,9 +233,14 @@ class Tokens:
         return t.reshape(self.batch * self.slots, *t.shape[2:]).index_select(0, self.index)
 
     def unpack(self, t: Tensor) -> Tensor:
-        """(R, ...) -> (B, S, ...) with zeros on the padded tokens."""
+        """(R, ...) -> (B, S, ...) with zeros on the padded tokens.
+
+        In place into the zeros (``index_copy_``): the out-of-place form first clones the
+        zeros, one more pass over the padded tensor (9 MB for MetaMorph*'s query, key and
+        value of a 1,024-sample minibatch). The zeros need no gradient, so autograd keeps
+        only the source's (``index_select`` of the gradient), as before."""
         out = t.new_zeros(self.batch * self.slots, *t.shape[1:])
-        return out.index_copy(0, self.index, t).view(self.batch, self.slots, *t.shape[1:])
+        return out.index_copy_(0, self.index, t).view(self.batch, self.slots, *t.shape[1:])
 
 
 def token_linear(x: Tensor, weight: Tensor, bias: Tensor) -> Tensor:
