@@ -8,6 +8,8 @@ Usage (from the repository root)::
         --methods modumorph metamorph-star --out /tmp/batches
     # time the update on them (one JSON line per batch)
     python benchmarks/bench_update.py update --batches /tmp/batches --json
+    # torch.compile (inductor) against eager, alternating in one process
+    python benchmarks/bench_update.py update --batches /tmp/batches --compile layers --repeats 4
     # time the rollout (``Trainer._collect``): inference and simulation per collect
     python benchmarks/bench_update.py collect --robots ../shared/unimals_100/train --json
 
@@ -73,9 +75,35 @@ def record(args) -> None:
         print(f"recorded {path}: {batch['actions'].shape[0]} samples")
 
 
+def _replay(policy, saved, ppo, cfg, seed: int):
+    """One update on a copy of ``policy``: (seconds per minibatch, the updated copy)."""
+    from modumorph.training.ppo import make_optimizer, ppo_update
+
+    pol = copy.deepcopy(policy)
+    opt = make_optimizer(pol, ppo, torch.device("cpu"))
+    gen = torch.Generator().manual_seed(seed)
+    t0 = time.perf_counter()
+    stats = ppo_update(pol, opt, saved["batch"], ppo, gen, cfg.bf16)
+    return (time.perf_counter() - t0) / stats.minibatches, pol, stats.minibatches
+
+
+def _compiled(policy, what: str):
+    """A copy of ``policy`` with ``torch.compile`` (inductor, dynamic shapes) applied to every
+    encoder layer (``layers``) or to the whole ``evaluate_actions`` (``whole``)."""
+    from modumorph.policies.transformer import EncoderLayer
+
+    out = copy.deepcopy(policy)
+    if what == "whole":
+        out.evaluate_actions = torch.compile(out.evaluate_actions, dynamic=True)
+    else:
+        for m in out.modules():
+            if isinstance(m, EncoderLayer):
+                m.forward = torch.compile(m.forward, dynamic=True)
+    return out
+
+
 def update(args) -> list[dict]:
     from modumorph.policies.actor_critic import ActorCritic
-    from modumorph.training.ppo import make_optimizer, ppo_update
 
     rows = []
     paths = sorted(Path(args.batches).glob("*.pt"))
@@ -93,22 +121,49 @@ def update(args) -> list[dict]:
 
             keep_freed_memory()
         torch.set_num_threads(cfg.torch_threads or torch.get_num_threads())
+        if getattr(args, "compile", None):
+            rows.append(_compare_compiled(args, saved, policy, ppo, cfg))
+            continue
         times, checksum = [], 0.0
         for k in range(args.repeats + 1):  # the first one warms up
-            pol = copy.deepcopy(policy)
-            opt = make_optimizer(pol, ppo, torch.device("cpu"))
-            gen = torch.Generator().manual_seed(args.seed)
-            t0 = time.perf_counter()
-            stats = ppo_update(pol, opt, saved["batch"], ppo, gen, cfg.bf16)
+            dt, pol, minibatches = _replay(policy, saved, ppo, cfg, args.seed)
             if k:
-                times.append((time.perf_counter() - t0) / stats.minibatches)
+                times.append(dt)
             checksum = float(sum(p.detach().double().sum() for p in pol.parameters()))
         rows.append({"part": "update", "method": saved["method"], "bf16": cfg.bf16,
-                     "minibatches": stats.minibatches, "repeats": args.repeats,
+                     "minibatches": minibatches, "repeats": args.repeats,
                      "ms_per_minibatch": 1e3 * statistics.median(times),
                      "ms_per_minibatch_min": 1e3 * min(times),
                      "parameter_checksum": checksum})  # fmt: skip
     return rows
+
+
+def _compare_compiled(args, saved, policy, ppo, cfg) -> dict:
+    """Eager and compiled updates alternated in this process (so that the machine's drift
+    and the process's own speed hit both alike); their ratio per pair."""
+    compiled = _compiled(policy, args.compile)
+    t0 = time.perf_counter()
+    _replay(compiled, saved, ppo, cfg, args.seed)  # compiles (dynamic shapes: once)
+    compile_s = time.perf_counter() - t0
+    _replay(policy, saved, ppo, cfg, args.seed)  # warms eager up
+    eager, comp, ratios, diff = [], [], [], 0.0
+    for k in range(args.repeats):
+        first, second = (policy, compiled) if k % 2 == 0 else (compiled, policy)
+        a, pa, _ = _replay(first, saved, ppo, cfg, args.seed)
+        b, pb, _ = _replay(second, saved, ppo, cfg, args.seed)
+        (te, pe), (tc, pc) = ((a, pa), (b, pb)) if first is policy else ((b, pb), (a, pa))
+        eager.append(te)
+        comp.append(tc)
+        ratios.append(tc / te)
+        pairs = zip(pe.parameters(), pc.parameters(), strict=True)
+        diff = max(float((x - y).detach().abs().max()) for x, y in pairs)
+    return {"part": f"update, compiled ({args.compile})", "method": saved["method"],
+            "bf16": cfg.bf16, "pairs": args.repeats, "compile_s": compile_s,
+            "ms_per_minibatch_eager": 1e3 * statistics.median(eager),
+            "ms_per_minibatch_compiled": 1e3 * statistics.median(comp),
+            "ratio_compiled_over_eager": statistics.median(ratios),
+            "ratio_min": min(ratios), "ratio_max": max(ratios),
+            "max_parameter_difference": diff}  # fmt: skip
 
 
 def collect(args) -> list[dict]:
@@ -141,6 +196,9 @@ def main(argv=None) -> int:
     u = sub.add_parser("update", help="time the PPO update on recorded batches")
     u.add_argument("--batches", required=True, help="folder of record's .pt files")
     u.add_argument("--seed", type=int, default=0)
+    u.add_argument("--compile", choices=["layers", "whole"],
+                   help="torch.compile the encoder layers or the whole evaluate_actions and "
+                        "time it against eager, alternating in this process (--repeats pairs)")  # fmt: skip
     c = sub.add_parser("collect", help="time Trainer._collect")
     for s in (r, c):
         s.add_argument("--robots", default="default")
