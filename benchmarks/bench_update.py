@@ -138,32 +138,53 @@ def update(args) -> list[dict]:
     return rows
 
 
+def _replay_in_place(model, state: dict, saved, ppo, cfg, seed: int):
+    """:func:`_replay` on ``model`` itself, its weights first reset to ``state``. Why not a
+    copy: ``deepcopy`` of a module whose ``forward`` was compiled keeps the compiled function
+    of the original, which then runs (and takes gradients for) the original's parameters."""
+    from modumorph.training.ppo import make_optimizer, ppo_update
+
+    model.load_state_dict(state)
+    opt = make_optimizer(model, ppo, torch.device("cpu"))
+    gen = torch.Generator().manual_seed(seed)
+    t0 = time.perf_counter()
+    stats = ppo_update(model, opt, saved["batch"], ppo, gen, cfg.bf16)
+    params = [p.detach().clone() for p in model.parameters()]
+    return (time.perf_counter() - t0) / stats.minibatches, params
+
+
 def _compare_compiled(args, saved, policy, ppo, cfg) -> dict:
     """Eager and compiled updates alternated in this process (so that the machine's drift
     and the process's own speed hit both alike); their ratio per pair."""
-    compiled = _compiled(policy, args.compile)
+    state = copy.deepcopy(policy.state_dict())
+    eager_model, compiled = copy.deepcopy(policy), _compiled(policy, args.compile)
     t0 = time.perf_counter()
-    _replay(compiled, saved, ppo, cfg, args.seed)  # compiles (dynamic shapes: once)
+    _replay_in_place(compiled, state, saved, ppo, cfg, args.seed)  # compiles (dynamic: once)
     compile_s = time.perf_counter() - t0
-    _replay(policy, saved, ppo, cfg, args.seed)  # warms eager up
-    eager, comp, ratios, diff = [], [], [], 0.0
+    _replay_in_place(eager_model, state, saved, ppo, cfg, args.seed)  # warms eager up
+    eager, comp, ratios, diff, updated = [], [], [], 0.0, {}
+    start = [p.detach() for p in policy.parameters()]
     for k in range(args.repeats):
-        first, second = (policy, compiled) if k % 2 == 0 else (compiled, policy)
-        a, pa, _ = _replay(first, saved, ppo, cfg, args.seed)
-        b, pb, _ = _replay(second, saved, ppo, cfg, args.seed)
-        (te, pe), (tc, pc) = ((a, pa), (b, pb)) if first is policy else ((b, pb), (a, pa))
-        eager.append(te)
-        comp.append(tc)
-        ratios.append(tc / te)
-        pairs = zip(pe.parameters(), pc.parameters(), strict=True)
-        diff = max(float((x - y).detach().abs().max()) for x, y in pairs)
+        order = [(eager_model, eager), (compiled, comp)]
+        params = {}
+        for model, times in order if k % 2 == 0 else order[::-1]:
+            dt, params[id(model)] = _replay_in_place(model, state, saved, ppo, cfg, args.seed)
+            times.append(dt)
+        ratios.append(comp[-1] / eager[-1])
+        pe, pc = params[id(eager_model)], params[id(compiled)]
+        diff = max(float((x - y).abs().max()) for x, y in zip(pe, pc, strict=True))
+        # Both must update the same parameter tensors (a compiled copy that ran another
+        # module's parameters would leave its own unchanged).
+        for name, ps in (("eager", pe), ("compiled", pc)):
+            updated[name] = sum(not torch.equal(x, y) for x, y in zip(ps, start, strict=True))
     return {"part": f"update, compiled ({args.compile})", "method": saved["method"],
             "bf16": cfg.bf16, "pairs": args.repeats, "compile_s": compile_s,
             "ms_per_minibatch_eager": 1e3 * statistics.median(eager),
             "ms_per_minibatch_compiled": 1e3 * statistics.median(comp),
             "ratio_compiled_over_eager": statistics.median(ratios),
             "ratio_min": min(ratios), "ratio_max": max(ratios),
-            "max_parameter_difference": diff}  # fmt: skip
+            "max_parameter_difference": diff,
+            "parameters_updated": updated}  # fmt: skip
 
 
 def collect(args) -> list[dict]:
