@@ -435,14 +435,15 @@ def combine(dirs: list[str], out: Path) -> dict:
         if seed in seeds:
             raise SystemExit(f"bench_learning: seed {seed} appears twice ({d})")
         seeds[seed] = summary
+    seeds = dict(sorted(seeds.items()))  # one order for every column and list below
     names = list(dict.fromkeys(n for s in seeds.values() for n in s["runs"]))
     random = [s["random"]["mean"] for s in seeds.values()]
-    table: dict = {"seeds": sorted(seeds), "random": {"per_seed": random}, "runs": {}}
+    table: dict = {"seeds": list(seeds), "random": {"per_seed": random}, "runs": {}}
     table["random"]["mean"], table["random"]["std"] = mean_std(random, ddof=1)
     finals = {}
     for name in names:
         per_seed = {seed: s["runs"][name]["final_return"]
-                    for seed, s in sorted(seeds.items()) if name in s["runs"]}  # fmt: skip
+                    for seed, s in seeds.items() if name in s["runs"]}  # fmt: skip
         finals[name] = list(per_seed.values())
         ratios = [s["runs"][name]["ratio_to_random"] for s in seeds.values() if name in s["runs"]]
         mean, std = mean_std(finals[name], ddof=1)
@@ -451,14 +452,14 @@ def combine(dirs: list[str], out: Path) -> dict:
     for name in names[1:]:
         test = welch(finals[name], finals[names[0]])
         table["runs"][name][f"welch_vs_{names[0]}"] = {"t": test.t, "p": test.p}
-    print(f"{'run':<16}" + "".join(f"{'seed ' + str(k):>11}" for k in sorted(seeds))
+    print(f"{'run':<16}" + "".join(f"{'seed ' + str(k):>11}" for k in seeds)
           + f"{'mean':>9}{'std':>7}{'Welch p':>9}")  # fmt: skip
     print(f"{'random policy':<16}" + "".join(f"{v:>11.2f}" for v in random)
           + f"{table['random']['mean']:>9.2f}{table['random']['std']:>7.2f}")  # fmt: skip
     for name in names:
         r = table["runs"][name]
         p = r.get(f"welch_vs_{names[0]}", {}).get("p")
-        cells = "".join(f"{r['final_per_seed'].get(k, float('nan')):>11.2f}" for k in sorted(seeds))
+        cells = "".join(f"{r['final_per_seed'].get(k, float('nan')):>11.2f}" for k in seeds)
         print(f"{name:<16}{cells}{r['mean']:>9.2f}{r['std']:>7.2f}"
               f"{'' if p is None else f'{p:>9.3f}'}")  # fmt: skip
     out.mkdir(parents=True, exist_ok=True)

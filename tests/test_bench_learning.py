@@ -24,9 +24,12 @@ def test_combine_puts_seeds_side_by_side_with_welch(tmp_path, capsys):
     b = _summary(tmp_path / "b", 1410, 12.0, {"metamorph-star": 22.0, "modumorph": 30.0})
     c = _summary(tmp_path / "c", 1411, 11.0, {"metamorph-star": 20.5, "modumorph": 27.0})
     with benchmark_module("bench_learning") as bench:
-        assert bench.main(["--combine", a, b, c, "--out", str(tmp_path / "out")]) == 0
+        # Folders out of seed order: every column and list still follows the seeds.
+        assert bench.main(["--combine", c, a, b, "--out", str(tmp_path / "out")]) == 0
     table = json.loads((tmp_path / "out" / "seeds.json").read_text())
     assert table["seeds"] == [1409, 1410, 1411]
+    assert table["random"]["per_seed"] == [10.0, 12.0, 11.0]
+    assert table["runs"]["modumorph"]["x_random_per_seed"] == pytest.approx([2.8, 2.5, 27 / 11])
     mm = table["runs"]["modumorph"]
     assert mm["final_per_seed"] == {"1409": 28.0, "1410": 30.0, "1411": 27.0}
     assert mm["mean"] == pytest.approx(85.0 / 3)
