@@ -75,16 +75,20 @@ def record(args) -> None:
         print(f"recorded {path}: {batch['actions'].shape[0]} samples")
 
 
-def _replay(policy, saved, ppo, cfg, seed: int):
-    """One update on a copy of ``policy``: (seconds per minibatch, the updated copy)."""
+def _replay(model, state: dict, saved, ppo, cfg, seed: int):
+    """One update of ``model`` itself, its weights first reset to ``state``; returns
+    (seconds per minibatch, minibatches). Why in place rather than on a fresh copy each
+    time: ``deepcopy`` of a module whose ``forward`` was compiled keeps the compiled
+    function of the original, which then runs (and takes gradients for) the original's
+    parameters."""
     from modumorph.training.ppo import make_optimizer, ppo_update
 
-    pol = copy.deepcopy(policy)
-    opt = make_optimizer(pol, ppo, torch.device("cpu"))
+    model.load_state_dict(state)
+    opt = make_optimizer(model, ppo, torch.device("cpu"))
     gen = torch.Generator().manual_seed(seed)
     t0 = time.perf_counter()
-    stats = ppo_update(pol, opt, saved["batch"], ppo, gen, cfg.bf16)
-    return (time.perf_counter() - t0) / stats.minibatches, pol, stats.minibatches
+    stats = ppo_update(model, opt, saved["batch"], ppo, gen, cfg.bf16)
+    return (time.perf_counter() - t0) / stats.minibatches, stats.minibatches
 
 
 def _compiled(policy, what: str):
@@ -124,12 +128,13 @@ def update(args) -> list[dict]:
         if getattr(args, "compile", None):
             rows.append(_compare_compiled(args, saved, policy, ppo, cfg))
             continue
-        times, checksum = [], 0.0
+        state, model = copy.deepcopy(policy.state_dict()), copy.deepcopy(policy)
+        times = []
         for k in range(args.repeats + 1):  # the first one warms up
-            dt, pol, minibatches = _replay(policy, saved, ppo, cfg, args.seed)
+            dt, minibatches = _replay(model, state, saved, ppo, cfg, args.seed)
             if k:
                 times.append(dt)
-            checksum = float(sum(p.detach().double().sum() for p in pol.parameters()))
+        checksum = float(sum(p.detach().double().sum() for p in model.parameters()))
         rows.append({"part": "update", "method": saved["method"], "bf16": cfg.bf16,
                      "minibatches": minibatches, "repeats": args.repeats,
                      "ms_per_minibatch": 1e3 * statistics.median(times),
@@ -138,45 +143,29 @@ def update(args) -> list[dict]:
     return rows
 
 
-def _replay_in_place(model, state: dict, saved, ppo, cfg, seed: int):
-    """:func:`_replay` on ``model`` itself, its weights first reset to ``state``. Why not a
-    copy: ``deepcopy`` of a module whose ``forward`` was compiled keeps the compiled function
-    of the original, which then runs (and takes gradients for) the original's parameters."""
-    from modumorph.training.ppo import make_optimizer, ppo_update
-
-    model.load_state_dict(state)
-    opt = make_optimizer(model, ppo, torch.device("cpu"))
-    gen = torch.Generator().manual_seed(seed)
-    t0 = time.perf_counter()
-    stats = ppo_update(model, opt, saved["batch"], ppo, gen, cfg.bf16)
-    params = [p.detach().clone() for p in model.parameters()]
-    return (time.perf_counter() - t0) / stats.minibatches, params
-
-
 def _compare_compiled(args, saved, policy, ppo, cfg) -> dict:
     """Eager and compiled updates alternated in this process (so that the machine's drift
     and the process's own speed hit both alike); their ratio per pair."""
     state = copy.deepcopy(policy.state_dict())
     eager_model, compiled = copy.deepcopy(policy), _compiled(policy, args.compile)
     t0 = time.perf_counter()
-    _replay_in_place(compiled, state, saved, ppo, cfg, args.seed)  # compiles (dynamic: once)
+    _replay(compiled, state, saved, ppo, cfg, args.seed)  # compiles (dynamic shapes: once)
     compile_s = time.perf_counter() - t0
-    _replay_in_place(eager_model, state, saved, ppo, cfg, args.seed)  # warms eager up
-    eager, comp, ratios, diff, updated = [], [], [], 0.0, {}
-    start = [p.detach() for p in policy.parameters()]
+    _replay(eager_model, state, saved, ppo, cfg, args.seed)  # warms eager up
+    times: dict[int, list[float]] = {id(eager_model): [], id(compiled): []}
     for k in range(args.repeats):
-        order = [(eager_model, eager), (compiled, comp)]
-        params = {}
-        for model, times in order if k % 2 == 0 else order[::-1]:
-            dt, params[id(model)] = _replay_in_place(model, state, saved, ppo, cfg, args.seed)
-            times.append(dt)
-        ratios.append(comp[-1] / eager[-1])
-        pe, pc = params[id(eager_model)], params[id(compiled)]
-        diff = max(float((x - y).abs().max()) for x, y in zip(pe, pc, strict=True))
-        # Both must update the same parameter tensors (a compiled copy that ran another
-        # module's parameters would leave its own unchanged).
-        for name, ps in (("eager", pe), ("compiled", pc)):
-            updated[name] = sum(not torch.equal(x, y) for x, y in zip(ps, start, strict=True))
+        order = (eager_model, compiled) if k % 2 == 0 else (compiled, eager_model)
+        for model in order:
+            times[id(model)].append(_replay(model, state, saved, ppo, cfg, args.seed)[0])
+    eager, comp = times[id(eager_model)], times[id(compiled)]
+    ratios = [c / e for c, e in zip(comp, eager, strict=True)]
+    # Both after the same last update; both must update the same parameter tensors (a
+    # compiled copy that ran another module's parameters would leave its own unchanged).
+    start = list(policy.parameters())
+    pe, pc = list(eager_model.parameters()), list(compiled.parameters())
+    diff = max(float((x - y).detach().abs().max()) for x, y in zip(pe, pc, strict=True))
+    updated = {name: sum(not torch.equal(x, y) for x, y in zip(ps, start, strict=True))
+               for name, ps in (("eager", pe), ("compiled", pc))}  # fmt: skip
     return {"part": f"update, compiled ({args.compile})", "method": saved["method"],
             "bf16": cfg.bf16, "pairs": args.repeats, "compile_s": compile_s,
             "ms_per_minibatch_eager": 1e3 * statistics.median(eager),
