@@ -78,3 +78,80 @@ def test_the_encoder_on_real_tokens_alone_equals_the_padded_encoder(method, obs_
     assert len(g_a) == len(g_b) > 0
     for a, b in zip(g_a, g_b, strict=True):
         torch.testing.assert_close(a, b, rtol=1e-4, atol=1e-5)
+
+
+def _mask(batch: int, counts) -> torch.Tensor:
+    mask = torch.zeros(batch, 12, dtype=torch.bool)
+    for b, n in enumerate(counts):
+        mask[b, :n] = True
+    return mask
+
+
+@pytest.mark.parametrize("real", [10, 64, 63, 65, 2047, 9300, 46000])
+def test_padded_rows_round_the_row_count_up_and_unpack_drops_the_extra_rows(real):
+    """The bf16 update packs a coarse multiple of rows (oneDNN builds a kernel per shape):
+    the real rows first, then copies of the first one; unpack gives exactly the plain
+    packing's result, and the extra rows are few."""
+    from modumorph.policies.grouping import Tokens
+
+    batch = -(-real // 12) + 1
+    counts = [12] * (real // 12) + [real % 12]
+    tokens = Tokens.of(_mask(batch, counts + [0] * (batch - len(counts))))
+    assert tokens.index.numel() == real
+    padded = tokens.padded_rows()
+    x = torch.randn(batch, 12, 5, generator=torch.Generator().manual_seed(real))
+    plain, rows = tokens.pack(x), padded.pack(x)
+    assert rows.shape[0] % 64 == 0 and rows.shape[0] >= real
+    assert rows.shape[0] - real <= max(63, real // 32)  # at most ~3 % more rows
+    assert torch.equal(rows[:real], plain)  # the same gather
+    assert torch.equal(rows[real:], plain[:1].expand(rows.shape[0] - real, 5))
+    assert torch.equal(padded.unpack(rows), tokens.unpack(plain))
+    assert (padded is tokens) == (rows.shape[0] == real)
+
+
+@pytest.mark.parametrize("method", ["metamorph-star", "modumorph"])
+def test_the_bf16_update_pads_the_rows_and_computes_the_same(method, obs_of, perturb, monkeypatch):
+    """Under CPU autocast the encoder runs on the padded row count; outputs and gradients
+    are those of the unpadded rows to bf16 rounding (the extra rows get zero gradient).
+    In fp32 the rows are not padded."""
+    from modumorph.policies.grouping import Tokens
+
+    policy = perturb(make_policy(method, "ft", size="small")).eval()
+    ids = torch.tensor([0, 1, 2, 3, 4, 5, 6, 7, 1, 3])
+    obs = obs_of(ids)
+    actions = torch.randn(len(ids), 12, 2, generator=torch.Generator().manual_seed(3))
+    rows_seen: list[int] = []
+    plain_pack = Tokens.pack
+
+    def spy(self, t):
+        out = plain_pack(self, t)
+        rows_seen.append(out.shape[0])
+        return out
+
+    monkeypatch.setattr(Tokens, "pack", spy)
+
+    def run(bf16: bool):
+        policy.zero_grad()
+        rows_seen.clear()
+        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
+            log_prob, _, value = policy.evaluate_actions(obs, actions, ids)
+        (log_prob.float().sum() + value.float().sum()).backward()
+        grads = [p.grad.float().clone() for p in policy.parameters() if p.grad is not None]
+        return log_prob.detach().float(), value.detach().float(), grads, set(rows_seen)
+
+    real = int(obs["limb_mask"].sum())
+    assert real % 64
+    lp, v, g, rows = run(bf16=True)
+    assert rows == {-(-real // 64) * 64}  # every pack of the encoder: a multiple of 64 rows
+    _, _, g_fp32, rows_fp32 = run(bf16=False)
+    assert rows_fp32 == {real}
+    monkeypatch.setattr(Tokens, "padded_rows", lambda self: self)
+    lp_ref, v_ref, g_ref, rows_ref = run(bf16=True)
+    assert rows_ref == {real}
+    torch.testing.assert_close(lp, lp_ref, rtol=2e-2, atol=5e-2)
+    torch.testing.assert_close(v, v_ref, rtol=2e-2, atol=2e-2)
+    assert len(g) == len(g_ref) == len(g_fp32) > 0
+    flat, flat_ref, flat_fp32 = (torch.cat([t.flatten() for t in x]) for x in (g, g_ref, g_fp32))
+    # bf16 rounding only (seen: 1e-4 here), far inside bf16's own distance from fp32 (~1 %)
+    rel = float((flat - flat_ref).norm() / flat_ref.norm())
+    assert rel < 0.3 * float((flat_ref - flat_fp32).norm() / flat_fp32.norm()) and rel < 3e-2

@@ -138,6 +138,8 @@ class TokenController(nn.Module):
             # (projections, feed-forward, LayerNorm; most of the update's work) run on the
             # real tokens alone; padded positions come out 0 and are masked downstream.
             real = Tokens.of(limb_mask)
+            if x.device.type == "cpu" and torch.is_autocast_enabled("cpu"):
+                real = real.padded_rows()  # bf16 kernels cached per shape (Tokens.padded_rows)
             x = real.unpack(self.encoder(real.pack(x), limb_mask, attention, record, real))
         else:
             x = self.encoder(x, limb_mask, attention, record, tokens)

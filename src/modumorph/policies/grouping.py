@@ -216,6 +216,9 @@ class Tokens:
     slot: Tensor  # (R,) its token slot s
     batch: int
     slots: int
+    # (P,) the rows ``pack`` gathers when P > R: ``index``, then copies of its first entry
+    # (see :meth:`padded_rows`); None: ``index`` itself.
+    rows: Tensor | None = None
 
     @staticmethod
     def of(limb_mask: Tensor) -> Tokens:
@@ -228,9 +231,32 @@ class Tokens:
         sample = torch.div(index, slots, rounding_mode="floor")
         return Tokens(index, sample, index % slots, batch, slots)
 
+    def padded_rows(self) -> Tokens:
+        """These tokens with ``pack`` giving a row count rounded up to a coarse multiple:
+        the R real rows, then copies of the first one (at most ~3 % more rows).
+
+        Why: bf16 matrix products on CPU go through oneDNN, which builds (JIT-compiles) a
+        kernel for every new shape and caches it; a linear layer's forward and backward on a
+        row count it has not seen cost about 1.5 ms more than on one it has (1,600 against
+        3,100 us for the cpu preset's 9,000 x 64 -> 128 on two threads). The real-token
+        count of a PPO minibatch changes every time, so without this each minibatch paid for
+        new kernels in every layer. The extra rows are the first real token's values all
+        the way through (every layer is row-wise, and attention reads only the real rows),
+        :meth:`unpack` drops them, and they get zero gradient."""
+        r = int(self.index.numel())
+        if r == 0:
+            return self
+        multiple = max(64, 1 << max(0, r.bit_length() - 6))
+        p = -(-r // multiple) * multiple
+        if p == r:
+            return self
+        rows = torch.cat([self.index, self.index[:1].expand(p - r)])
+        return Tokens(self.index, self.sample, self.slot, self.batch, self.slots, rows)
+
     def pack(self, t: Tensor) -> Tensor:
-        """(B, S, ...) -> (R, ...)."""
-        return t.reshape(self.batch * self.slots, *t.shape[2:]).index_select(0, self.index)
+        """(B, S, ...) -> (R, ...) (or (P, ...), see :meth:`padded_rows`)."""
+        index = self.index if self.rows is None else self.rows
+        return t.reshape(self.batch * self.slots, *t.shape[2:]).index_select(0, index)
 
     def unpack(self, t: Tensor) -> Tensor:
         """(R, ...) -> (B, S, ...) with zeros on the padded tokens.
@@ -238,7 +264,10 @@ class Tokens:
         In place into the zeros (``index_copy_``): the out-of-place form first clones the
         zeros, one more pass over the padded tensor (9 MB for MetaMorph*'s query, key and
         value of a 1,024-sample minibatch). The zeros need no gradient, so autograd keeps
-        only the source's (``index_select`` of the gradient), as before."""
+        only the source's (``index_select`` of the gradient), as before. Rows past the R
+        real ones (:meth:`padded_rows`) are left out."""
+        if t.shape[0] != self.index.shape[0]:
+            t = t[: self.index.shape[0]]
         out = t.new_zeros(self.batch * self.slots, *t.shape[1:])
         return out.index_copy_(0, self.index, t).view(self.batch, self.slots, *t.shape[1:])
 
