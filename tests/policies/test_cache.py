@@ -51,6 +51,41 @@ def test_grouped_linear_computes_real_slots_and_zeros_the_padding():
         assert torch.allclose(a, e, atol=1e-5), name
 
 
+def test_coarse_plans_round_the_sizes_up_and_change_no_number():
+    """Under CPU bf16 autocast the chunk size goes up to a multiple of 8 and the entry count
+    to a multiple of 16 (oneDNN builds a kernel per shape); the extra entries read zeros and
+    nothing reads them: values and gradients are the exact plan's, padded slots still 0."""
+    from modumorph.policies.grouping import GroupPlan, SlotPlan, coarse_shapes
+
+    g = torch.Generator().manual_seed(2)
+    inverse = torch.tensor([0] * 97 + [1] * 40 + [2] * 3 + [3] * 51 + [4] * 19)
+    inverse = inverse[torch.randperm(inverse.numel(), generator=g)]
+    u, b, s = 5, inverse.numel(), 6
+    mask = torch.tensor([[1, 1, 0, 1, 0, 0], [1, 0, 0, 0, 0, 0], [1, 1, 1, 1, 1, 1],
+                         [0, 1, 1, 0, 0, 1], [1, 1, 1, 0, 0, 0]], dtype=torch.bool)  # fmt: skip
+    x = torch.randn(b, s, 7, generator=g, requires_grad=True)
+    w = torch.randn(u, s, 7, 5, generator=g, requires_grad=True)
+    bias = torch.randn(u, s, 5, generator=g, requires_grad=True)
+    up = torch.randn(b, s, 5, generator=g)
+    results = []
+    for coarse in (False, True):
+        groups = RobotGroups(inverse, None, mask, None, identity=False)
+        groups._plan = GroupPlan.build(inverse, u, None, coarse)
+        groups._slot_plan = SlotPlan.build(groups._plan, mask, coarse)
+        y = grouped_linear(x, w, bias, groups)
+        results.append((groups._slot_plan, y, torch.autograd.grad((y * up).sum(), (x, w, bias))))
+    (exact, y0, g0), (coarse_plan, y1, g1) = results
+    assert exact.chunk_size == 42 and coarse_plan.chunk_size == 48
+    assert exact.entries % 16 and coarse_plan.entries % 16 == 0
+    assert torch.allclose(y1, y0, atol=1e-6)
+    assert torch.equal(y1[~mask[inverse]], torch.zeros(int((~mask[inverse]).sum()), 5))
+    for a, e in zip(g1, g0, strict=True):
+        assert torch.allclose(a, e, atol=1e-5)
+    assert not coarse_shapes(x)
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        assert coarse_shapes(x)
+
+
 @pytest.mark.parametrize("method", ["fa", "hn", "modumorph"])
 @pytest.mark.parametrize("task", ["ft", "obstacles"])
 def test_cache_equals_plain_forward(method, task, robots, obs_of, perturb):

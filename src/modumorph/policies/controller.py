@@ -19,7 +19,14 @@ from torch import Tensor, nn
 from modumorph.errors import ModumorphError
 
 from .config import PolicyConfig
-from .grouping import RobotGroups, Tokens, gather_robots, grouped_linear, token_linear
+from .grouping import (
+    RobotGroups,
+    Tokens,
+    coarse_shapes,
+    gather_robots,
+    grouped_linear,
+    token_linear,
+)
 from .inputs import PolicyInput
 from .modulation import ContextEncoder, HyperNetwork, Modulation, NodeWiseParams
 from .seeded_dropout import seeded_keep_mask
@@ -138,7 +145,7 @@ class TokenController(nn.Module):
             # (projections, feed-forward, LayerNorm; most of the update's work) run on the
             # real tokens alone; padded positions come out 0 and are masked downstream.
             real = Tokens.of(limb_mask)
-            if x.device.type == "cpu" and torch.is_autocast_enabled("cpu"):
+            if coarse_shapes(x):
                 real = real.padded_rows()  # bf16 kernels cached per shape (Tokens.padded_rows)
             x = real.unpack(self.encoder(real.pack(x), limb_mask, attention, record, real))
         else:

@@ -23,6 +23,14 @@ import torch
 from torch import Tensor
 
 
+def coarse_shapes(t: Tensor) -> bool:
+    """Whether data-dependent sizes (rows, chunks, entries) should be rounded up here: under
+    bf16 autocast on CPU, where oneDNN builds and caches a kernel per matrix shape and a
+    shape it has not seen costs about a millisecond more per layer and pass
+    (:meth:`Tokens.padded_rows`). fp32 (MKL) and accelerators keep the exact sizes."""
+    return t.device.type == "cpu" and torch.is_autocast_enabled("cpu")
+
+
 @dataclass
 class GroupPlan:
     """Index arithmetic of the chunked ``bmm`` (shared by every per-robot layer of a batch)."""
@@ -33,11 +41,16 @@ class GroupPlan:
     position: Tensor  # (B,) chunk position of each sample
 
     @staticmethod
-    def build(inverse: Tensor, num_robots: int, num_present: int | None = None) -> GroupPlan:
-        """``num_robots`` indexable robots, of which ``num_present`` occur in ``inverse``."""
+    def build(
+        inverse: Tensor, num_robots: int, num_present: int | None = None, coarse: bool = False
+    ) -> GroupPlan:
+        """``num_robots`` indexable robots, of which ``num_present`` occur in ``inverse``.
+        ``coarse``: the chunk size rounded up to a multiple of 8 (see :func:`coarse_shapes`)."""
         b = inverse.numel()
         dev = inverse.device
         c = max(1, math.ceil(b / (num_present or num_robots)))
+        if coarse and c > 8:
+            c = -(-c // 8) * 8
         counts = torch.bincount(inverse, minlength=num_robots)
         chunks = (counts + c - 1) // c
         chunk_robot = torch.repeat_interleave(torch.arange(num_robots, device=dev), chunks)
@@ -71,8 +84,10 @@ class SlotPlan:
     outputs: Tensor  # (B * S,) row of the flat output per token slot; E * c: zeros (padding)
 
     @staticmethod
-    def build(plan: GroupPlan, limb_mask: Tensor) -> SlotPlan:
-        """``limb_mask`` (U, S): the real slots of each robot."""
+    def build(plan: GroupPlan, limb_mask: Tensor, coarse: bool = False) -> SlotPlan:
+        """``limb_mask`` (U, S): the real slots of each robot. ``coarse``: the entry count
+        rounded up to a multiple of 16 with entries that read the zero row and whose outputs
+        nothing reads (see :func:`coarse_shapes`)."""
         k, c = plan.chunk_robot.numel(), plan.chunk_size
         s = limb_mask.shape[1]
         b = plan.position.numel()
@@ -86,10 +101,14 @@ class SlotPlan:
         samples = plan.gather.view(k, c).index_select(0, entry_chunk)  # (E, c); b: padding
         rows = torch.where(samples == b, b * s, samples * s + entry_slot[:, None])
         weights = plan.chunk_robot.index_select(0, entry_chunk) * s + entry_slot
+        padded = -(-e // 16) * 16 if coarse and e > 0 else e
+        if padded > e:
+            rows = torch.cat([rows, rows.new_full((padded - e, c), b * s)])
+            weights = torch.cat([weights, weights[:1].expand(padded - e)])
         chunk, place = plan.position // c, plan.position % c  # of each sample
         entry = entry_of.index_select(0, chunk)  # (B, S): -1 on padded slots
-        outputs = torch.where(entry >= 0, entry * c + place[:, None], e * c)
-        return SlotPlan(e, c, rows.reshape(-1), weights, outputs.reshape(-1))
+        outputs = torch.where(entry >= 0, entry * c + place[:, None], padded * c)
+        return SlotPlan(padded, c, rows.reshape(-1), weights, outputs.reshape(-1))
 
 
 @dataclass
@@ -120,13 +139,15 @@ class RobotGroups:
     @property
     def plan(self) -> GroupPlan:
         if self._plan is None:
-            self._plan = GroupPlan.build(self.inverse, self.num_robots, self.num_present)
+            coarse = coarse_shapes(self.inverse)
+            self._plan = GroupPlan.build(self.inverse, self.num_robots, self.num_present, coarse)
         return self._plan
 
     @property
     def slot_plan(self) -> SlotPlan:
         if self._slot_plan is None:
-            self._slot_plan = SlotPlan.build(self.plan, self.limb_mask)
+            coarse = coarse_shapes(self.inverse)
+            self._slot_plan = SlotPlan.build(self.plan, self.limb_mask, coarse)
         return self._slot_plan
 
     @staticmethod
