@@ -12,7 +12,7 @@ workers: 2
 sampler: balanced
 checkpoint_every: 5
 deterministic: false
-bf16: false
+bf16: true
 torch_threads: 0
 keep_freed_memory: true
 device: auto
