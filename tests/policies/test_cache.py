@@ -84,6 +84,15 @@ def test_coarse_plans_round_the_sizes_up_and_change_no_number():
     assert not coarse_shapes(x)
     with torch.autocast("cpu", dtype=torch.bfloat16):
         assert coarse_shapes(x)
+    # RobotGroups picks the coarse plans under CPU bf16 autocast only.
+    plain = RobotGroups(inverse, None, mask, None, identity=False)
+    assert (plain.slot_plan.chunk_size, plain.slot_plan.entries) == (42, exact.entries)
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        under = RobotGroups(inverse, None, mask, None, identity=False)
+        assert (under.slot_plan.chunk_size, under.slot_plan.entries) == (48, coarse_plan.entries)
+    small = torch.tensor([0] * 20 + [1] * 9)  # chunks of 15 stay exact (at most 22 % more rows)
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        assert RobotGroups(small, None, mask[:2], None, identity=False).plan.chunk_size == 15
 
 
 @pytest.mark.parametrize("method", ["fa", "hn", "modumorph"])

@@ -152,6 +152,6 @@ def test_the_bf16_update_pads_the_rows_and_computes_the_same(method, obs_of, per
     torch.testing.assert_close(v, v_ref, rtol=2e-2, atol=2e-2)
     assert len(g) == len(g_ref) == len(g_fp32) > 0
     flat, flat_ref, flat_fp32 = (torch.cat([t.flatten() for t in x]) for x in (g, g_ref, g_fp32))
-    # bf16 rounding only (seen: 1e-4 here), far inside bf16's own distance from fp32 (~1 %)
+    # bf16 rounding only (seen: 0 to 1e-4), far inside bf16's own distance from fp32 (~1 %)
     rel = float((flat - flat_ref).norm() / flat_ref.norm())
     assert rel < 0.3 * float((flat_ref - flat_fp32).norm() / flat_fp32.norm()) and rel < 3e-2

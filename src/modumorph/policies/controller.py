@@ -143,10 +143,12 @@ class TokenController(nn.Module):
         if tokens is None and self.pack_encoder and not bool(limb_mask.all()):
             # The padded layout (PPO's update, evaluation): the encoder's row-wise layers
             # (projections, feed-forward, LayerNorm; most of the update's work) run on the
-            # real tokens alone; padded positions come out 0 and are masked downstream.
+            # real tokens alone (under CPU bf16 with a few copies of the first: oneDNN caches
+            # a kernel per shape, Tokens.padded_rows); padded positions come out 0 and are
+            # masked downstream.
             real = Tokens.of(limb_mask)
             if coarse_shapes(x):
-                real = real.padded_rows()  # bf16 kernels cached per shape (Tokens.padded_rows)
+                real = real.padded_rows()
             x = real.unpack(self.encoder(real.pack(x), limb_mask, attention, record, real))
         else:
             x = self.encoder(x, limb_mask, attention, record, tokens)

@@ -45,11 +45,12 @@ class GroupPlan:
         inverse: Tensor, num_robots: int, num_present: int | None = None, coarse: bool = False
     ) -> GroupPlan:
         """``num_robots`` indexable robots, of which ``num_present`` occur in ``inverse``.
-        ``coarse``: the chunk size rounded up to a multiple of 8 (see :func:`coarse_shapes`)."""
+        ``coarse``: a chunk size above 32 rounded up to a multiple of 8 (see
+        :func:`coarse_shapes`; at most 22 % more chunk rows, smaller sizes stay exact)."""
         b = inverse.numel()
         dev = inverse.device
         c = max(1, math.ceil(b / (num_present or num_robots)))
-        if coarse and c > 8:
+        if coarse and c > 32:
             c = -(-c // 8) * 8
         counts = torch.bincount(inverse, minlength=num_robots)
         chunks = (counts + c - 1) // c
@@ -254,7 +255,8 @@ class Tokens:
 
     def padded_rows(self) -> Tokens:
         """These tokens with ``pack`` giving a row count rounded up to a coarse multiple:
-        the R real rows, then copies of the first one (at most ~3 % more rows).
+        the R real rows, then copies of the first one (a multiple of 64 rows, or of 1/32 to
+        1/64 of R above 2,048 rows: at most ~3 % more there).
 
         Why: bf16 matrix products on CPU go through oneDNN, which builds (JIT-compiles) a
         kernel for every new shape and caches it; a linear layer's forward and backward on a
@@ -287,7 +289,7 @@ class Tokens:
         value of a 1,024-sample minibatch). The zeros need no gradient, so autograd keeps
         only the source's (``index_select`` of the gradient), as before. Rows past the R
         real ones (:meth:`padded_rows`) are left out."""
-        if t.shape[0] != self.index.shape[0]:
+        if self.rows is not None:
             t = t[: self.index.shape[0]]
         out = t.new_zeros(self.batch * self.slots, *t.shape[1:])
         return out.index_copy_(0, self.index, t).view(self.batch, self.slots, *t.shape[1:])
