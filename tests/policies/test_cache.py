@@ -52,9 +52,9 @@ def test_grouped_linear_computes_real_slots_and_zeros_the_padding():
 
 
 def test_coarse_plans_round_the_sizes_up_and_change_no_number():
-    """Under CPU bf16 autocast the chunk size goes up to a multiple of 8 and the entry count
-    to a multiple of 16 (oneDNN builds a kernel per shape); the extra entries read zeros and
-    nothing reads them: values and gradients are the exact plan's, padded slots still 0."""
+    """Under CPU bf16 autocast a chunk size above 32 goes up to a multiple of 8 and the entry
+    count to a multiple of 16 (oneDNN builds a kernel per shape); the extra entries read zeros
+    and nothing reads them: values and gradients are the exact plan's, padded slots still 0."""
     from modumorph.policies.grouping import GroupPlan, SlotPlan, coarse_shapes
 
     g = torch.Generator().manual_seed(2)

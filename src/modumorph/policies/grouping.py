@@ -23,6 +23,10 @@ import torch
 from torch import Tensor
 
 
+def _round_up(n: int, multiple: int) -> int:
+    return -(-n // multiple) * multiple
+
+
 def coarse_shapes(t: Tensor) -> bool:
     """Whether data-dependent sizes (rows, chunks, entries) should be rounded up here: under
     bf16 autocast on CPU, where oneDNN builds and caches a kernel per matrix shape and a
@@ -51,7 +55,7 @@ class GroupPlan:
         dev = inverse.device
         c = max(1, math.ceil(b / (num_present or num_robots)))
         if coarse and c > 32:
-            c = -(-c // 8) * 8
+            c = _round_up(c, 8)
         counts = torch.bincount(inverse, minlength=num_robots)
         chunks = (counts + c - 1) // c
         chunk_robot = torch.repeat_interleave(torch.arange(num_robots, device=dev), chunks)
@@ -102,7 +106,7 @@ class SlotPlan:
         samples = plan.gather.view(k, c).index_select(0, entry_chunk)  # (E, c); b: padding
         rows = torch.where(samples == b, b * s, samples * s + entry_slot[:, None])
         weights = plan.chunk_robot.index_select(0, entry_chunk) * s + entry_slot
-        padded = -(-e // 16) * 16 if coarse and e > 0 else e
+        padded = _round_up(e, 16) if coarse else e
         if padded > e:
             rows = torch.cat([rows, rows.new_full((padded - e, c), b * s)])
             weights = torch.cat([weights, weights[:1].expand(padded - e)])
@@ -267,10 +271,7 @@ class Tokens:
         the way through (every layer is row-wise, and attention reads only the real rows),
         :meth:`unpack` drops them, and they get zero gradient."""
         r = int(self.index.numel())
-        if r == 0:
-            return self
-        multiple = max(64, 1 << max(0, r.bit_length() - 6))
-        p = -(-r // multiple) * multiple
+        p = _round_up(r, max(64, 1 << max(0, r.bit_length() - 6)))
         if p == r:
             return self
         rows = torch.cat([self.index, self.index[:1].expand(p - r)])
