@@ -16,7 +16,9 @@ PACKAGE = Path(__file__).resolve().parents[1] / "src" / "modumorph"
 # (errors, fileio, config: the typed-config helpers) are below everything.
 # Training and evaluation are siblings above ``runs`` (the files a run writes and its readers
 # read): evaluation imports nothing from training.
-LAYERS = ("base", "robots", "envs", "policies", "runs", "training", "evaluation", "commands")
+LAYERS = (
+    "base", "robots", "envs", "policies", "runs", "training", "evaluation", "study", "commands",
+)  # fmt: skip
 BASE = {"modumorph", "modumorph.errors", "modumorph.fileio", "modumorph.config"}
 # Entry points above the commands: ``python -m modumorph`` and the re-export kept for the
 # ``modumorph`` scripts of older installs.

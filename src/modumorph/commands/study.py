@@ -1,0 +1,112 @@
+"""``modumorph study run|status|collect``: the paper's comparisons as one resumable grid.
+
+    modumorph study run --out runs/study --docs docs/reproduction [--parallel 2]
+    modumorph study status --out runs/study --docs docs/reproduction
+    modumorph study collect --out runs/study --docs docs/reproduction
+
+``--out`` holds the runs (checkpoints: keep them on the machine), ``--docs`` the small files
+that are committed. Without ``--plan`` a new study takes the built-in plan (the paper's Table
+1 at CPU scale, ``modumorph.study.plan.default_plan``); a study that exists continues with
+the plan saved in ``study.json``.
+"""
+
+from __future__ import annotations
+
+import signal
+from pathlib import Path
+
+from modumorph.errors import ConfigError
+
+EPILOG = """The built-in plan trains, in this order: ModuMorph and MetaMorph* on FT, the capacity
+control (MetaMorph* widened to ModuMorph's parameter count), MetaMorph, FA and HN on FT,
+then MetaMorph* and ModuMorph on vt, incline, obstacles and exploration, then FA and HN
+there, 3 seeds each at 5M steps; each FT run is also evaluated on kinematics and dynamics
+variants of 20 training robots. Stop it at any time; the same command resumes."""
+
+
+def register(sub) -> None:
+    st = sub.add_parser(
+        "study", help="run the paper's comparisons as one resumable grid",
+        description="Train, evaluate and tabulate the study's grid of runs.", epilog=EPILOG,
+    )  # fmt: skip
+    ssub = st.add_subparsers(dest="study_command", required=True, metavar="ACTION")
+    for name, text in (("run", "train and evaluate every run not yet recorded"),
+                       ("status", "which runs are done, in progress or to do"),
+                       ("collect", "rebuild the tables and figures from the records")):  # fmt: skip
+        p = ssub.add_parser(name, help=text, description=text)
+        p.add_argument("--out", type=Path, required=True,
+                       help="where the runs go (checkpoints; machine-local)")  # fmt: skip
+        p.add_argument("--docs", type=Path,
+                       help="where the small result files go (default OUT/results)")  # fmt: skip
+        if name == "run":
+            p.add_argument("--plan", type=Path,
+                           help="a study.json plan for a new study (default: the built-in one)")  # fmt: skip
+            p.add_argument("--parallel", type=int, default=1, metavar="K",
+                           help="runs trained at once, each with 1/K of the CPUs")  # fmt: skip
+        p.set_defaults(handler=run_study)
+
+
+def run_study(args) -> int:
+    from modumorph.study import driver, plan, results
+
+    docs = args.docs if args.docs is not None else args.out / "results"
+    places = driver.Places(args.out, docs)
+    asked = None
+    if args.study_command == "run":
+        if args.parallel < 1:
+            raise ConfigError(f"--parallel: expected a number of runs >= 1, got {args.parallel}")
+        exists = any((p / plan.PLAN_FILE).is_file() for p in (args.out, docs))
+        if args.plan is not None:
+            asked = plan.read_plan(args.plan)
+        elif not exists:
+            asked = plan.default_plan()
+    study = plan.load_or_save(args.out, docs, asked)
+    if args.study_command == "run":
+        from modumorph.envs.vector import usable_cpus
+
+        slots = driver.Slots(args.parallel, max(1, usable_cpus() // args.parallel))
+        previous = signal.signal(signal.SIGTERM, driver.CHILDREN.terminate)
+        try:
+            driver.run_grid(study, places, slots, lambda: results.collect(study, places))
+        finally:
+            signal.signal(signal.SIGTERM, previous)
+            driver.CHILDREN.stopping.clear()
+        results.collect(study, places)
+    elif args.study_command == "collect":
+        results.collect(study, places)
+    for r in study.runs():
+        print(f"{r.key}: {state(study, places, r)}")
+    return 0
+
+
+def state(study, places, r) -> str:
+    from modumorph.study import driver
+
+    if driver.is_recorded(places, r):
+        if driver.variants_pending(study, places, r):
+            return "done, variants to do"
+        if study.variants is not None and r.cell.variants and not driver.has_variants(places, r):
+            return "done (variants need the checkpoint, which is not on this machine)"
+        return "done"
+    run = places.run(r)
+    if (run / driver.TRAINED).is_file():
+        return "trained, not evaluated"
+    if (run / "checkpoint.pt").is_file():
+        return in_progress(run, r.cell.steps)
+    return "to do"
+
+
+def in_progress(run: Path, steps: int) -> str:
+    """How far a started run is, from its logged curve (the checkpoint may be up to one
+    checkpoint interval behind it)."""
+    from modumorph.errors import ModumorphError
+    from modumorph.evaluation import figures
+
+    try:
+        logged = figures.read_curve(run).env_steps
+    except ModumorphError:
+        logged = ()
+    if not len(logged):
+        return "in progress (resumes from its checkpoint)"
+    return (f"in progress: {int(logged[-1]) / 1e6:.2f}M of {steps / 1e6:.2f}M env steps "
+            "logged (resumes from its checkpoint)")  # fmt: skip

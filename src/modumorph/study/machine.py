@@ -1,0 +1,55 @@
+"""What a study run was trained on: the machine, the precision and the model's size, recorded
+beside its results so that every number in a table says where it came from."""
+
+from __future__ import annotations
+
+import platform
+from pathlib import Path
+from typing import Any
+
+FLAGS = ("avx2", "avx512f", "avx512_bf16", "amx_tile")
+
+
+def cpu() -> tuple[str, list[str]]:
+    """The CPU model and which of :data:`FLAGS` it has (Linux; elsewhere what platform says)."""
+    try:
+        text = Path("/proc/cpuinfo").read_text()
+    except OSError:
+        return platform.processor() or "unknown", []
+    model, flags = "unknown", set()
+    for line in text.splitlines():
+        key, _, value = line.partition(":")
+        if key.strip() == "model name" and model == "unknown":
+            model = value.strip()
+        elif key.strip() == "flags" and not flags:
+            flags = set(value.split())
+    return model, [f for f in FLAGS if f in flags]
+
+
+def parameter_count(config_yaml: Path) -> int:
+    """Trainable parameters of the policy a run's ``config.yaml`` describes."""
+    import yaml
+
+    from modumorph.policies.actor_critic import ActorCritic
+    from modumorph.runs.config import config_from_saved
+
+    cfg = config_from_saved(yaml.safe_load(config_yaml.read_text()))
+    return sum(p.numel() for p in ActorCritic(cfg.policy).parameters() if p.requires_grad)
+
+
+def machine_info(config_yaml: Path) -> dict[str, Any]:
+    import mujoco
+    import torch
+    import yaml
+
+    model, flags = cpu()
+    saved = yaml.safe_load(config_yaml.read_text())
+    return {
+        "parameters": parameter_count(config_yaml),
+        "precision": "bf16" if saved.get("bf16") else "fp32",
+        "cpu_model": model,
+        "cpu_flags": flags,
+        "torch": torch.__version__,
+        "mujoco": mujoco.__version__,
+        "python": platform.python_version(),
+    }

@@ -1,0 +1,252 @@
+"""The study's results folder, rebuilt from the run records alone (``collect``).
+
+- ``summary.json``: one record per recorded run (training level, zero-shot on the published
+  split and on the distinct unseen robots, the KL early stops, parameters, precision).
+- ``table.md``: the paper's Table 1 layout (environments x methods), mean ± std over seeds,
+  best in bold, methods not significantly different from the best (Welch's t-test, p >= 0.05)
+  underlined, the paper's numbers and budget beside it, every cell that has not run shown as
+  ``not run``; once for all the test files and once for the distinct robots no training robot
+  duplicates.
+- ``<group>/table.md`` and ``<group>/curves.png``: per group, each run and the training curves
+  (mean ± std over seeds per arm).
+- ``status.md``: which runs are done.
+"""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+import json
+import math
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from modumorph.evaluation import figures
+from modumorph.evaluation.stats import mark_best, mean_std, welch
+from modumorph.fileio import write_text_atomic
+
+from .driver import INFO, ZERO_SHOT, Places, has_variants, is_recorded
+from .plan import Plan, StudyRun
+
+TASK_ORDER = ("ft", "incline", "exploration", "vt", "obstacles")
+TASK_LABELS = {"ft": "FT", "incline": "Incline", "exploration": "Exploration", "vt": "VT",
+               "obstacles": "Obstacles"}  # fmt: skip
+ARM_ORDER = ("metamorph", "metamorph-star", "metamorph-star-wide", "fa", "hn", "modumorph")
+ARM_LABELS = {"metamorph": "MetaMorph", "metamorph-star": "MetaMorph*",
+              "metamorph-star-wide": "MetaMorph* wide", "fa": "FA", "hn": "HN",
+              "modumorph": "FA+HN (ModuMorph)"}  # fmt: skip
+# The paper's Table 1 (zero-shot on the test robots, 3 seeds; 100M steps, 200M for vt and
+# obstacles): task -> method -> (mean, std).
+PAPER = {
+    "ft": {"metamorph": (1384, 62), "metamorph-star": (1266, 105), "fa": (1439, 27),
+           "hn": (1259, 112), "modumorph": (1490, 59)},
+    "incline": {"metamorph": (27, 32), "metamorph-star": (312, 136), "fa": (468, 58),
+                "hn": (312, 97), "modumorph": (403, 66)},
+    "exploration": {"metamorph": (19, 1), "metamorph-star": (19, 1), "fa": (22, 2),
+                    "hn": (16, 3), "modumorph": (23, 3)},
+    "vt": {"metamorph": (752, 62), "metamorph-star": (767, 23), "fa": (860, 112),
+           "hn": (900, 24), "modumorph": (971, 122)},
+    "obstacles": {"metamorph": (866, 30), "metamorph-star": (829, 50), "fa": (937, 46),
+                  "hn": (969, 47), "modumorph": (1133, 12)},
+}  # fmt: skip
+PAPER_STEPS = {"ft": 100e6, "incline": 100e6, "exploration": 100e6, "vt": 200e6,
+               "obstacles": 200e6}  # fmt: skip
+PAPER_EPISODES = 64
+SCORES = (("zero_shot_mean", "all test files (the published split)"),
+          ("zero_shot_distinct_unseen", "distinct test robots that no training robot "
+           "duplicates"))  # fmt: skip
+
+
+def _metrics_column(path: Path, name: str) -> np.ndarray:
+    with open(path, newline="") as f:
+        rows = list(csv.DictReader(f))
+    out = []
+    for row in rows:
+        try:
+            out.append(float(row.get(name, "nan")))
+        except (TypeError, ValueError):
+            out.append(math.nan)
+    return np.asarray(out, dtype=np.float64)
+
+
+def run_summary(plan: Plan, places: Places, r: StudyRun) -> dict[str, Any]:
+    """One run's figures, from its record."""
+    import yaml
+
+    rec = places.record(r)
+    curve = figures.read_curve(rec)
+    ev = json.loads((rec / "evaluation" / ZERO_SHOT / "returns.json").read_text())
+    info = json.loads((rec / INFO).read_text()) if (rec / INFO).is_file() else {}
+    cfg = yaml.safe_load((rec / "config.yaml").read_text())
+    kl = _metrics_column(rec / "metrics.csv", "approx_kl")
+    stops = _metrics_column(rec / "metrics.csv", "early_stop_epoch")
+    return {
+        "run": r.key, "group": r.cell.folder, "arm": r.arm.name, "method": r.arm.method,
+        "task": r.cell.task, "seed": r.seed,
+        "env_steps": int(curve.env_steps[-1]) if curve.env_steps.size else 0,
+        "train_return_final": curve.final_level(),
+        "train_return_final_of": "robots" if curve.per_robot else "episodes",
+        "train_length_final": figures.last_fraction_mean(curve.training_length),
+        "train_fall_fraction_final": figures.last_fraction_mean(curve.training_falls),
+        "zero_shot_mean": ev["suite_mean"], "zero_shot_robots": ev["num_robots"],
+        "zero_shot_distinct_unseen": distinct_unseen_mean(ev, plan),
+        "episodes_per_robot": plan.episodes,
+        "kl_threshold": (cfg.get("ppo") or {}).get("kl_threshold"),
+        "kl_early_stops": int(np.sum(np.isfinite(stops) & (stops >= 0))),
+        "iterations": int(kl.size),
+        "approx_kl_max": float(np.nanmax(kl)) if np.isfinite(kl).any() else None,
+        "variants": has_variants(places, r),
+        **{k: info.get(k) for k in ("parameters", "precision", "cpu_model", "cpu_flags",
+                                    "commits")},
+    }  # fmt: skip
+
+
+def distinct_unseen_mean(ev: dict[str, Any], plan: Plan) -> float | None:
+    """Suite mean over the distinct test robots that no training robot duplicates (files of
+    one body averaged first), when the evaluation recorded which those are."""
+    robots = ev.get("robots") or {}
+    groups: dict[str, list[float]] = {}
+    for name, entry in robots.items():
+        if not isinstance(entry, dict) or "in_training" not in entry:
+            return None
+        if entry["in_training"]:
+            continue
+        body = entry.get("duplicate_of") or name
+        groups.setdefault(body, []).append(float(np.mean(entry["returns"])))
+    if not groups:
+        return None
+    return float(np.mean([np.mean(v) for v in groups.values()]))
+
+
+def _fmt(x: float | None, decimals: int = 0) -> str:
+    return "–" if x is None or not math.isfinite(x) else f"{x:,.{decimals}f}"
+
+
+def _arms_in(plan: Plan) -> list[str]:
+    seen = {a for c in plan.cells for a in c.arms}
+    return [a for a in ARM_ORDER if a in seen] + sorted(seen - set(ARM_ORDER))
+
+
+def paper_table(plan: Plan, summary: Sequence[dict], score: str) -> str:
+    """The paper's Table 1 layout for one score of the main (non-rerun) groups."""
+    arms = _arms_in(plan)
+    planned = {(c.task, a): c for c in plan.cells if c.folder == c.task for a in c.arms}
+    head = "| Environment (budget) | " + " | ".join(ARM_LABELS.get(a, a) for a in arms) + " |"
+    lines = [head, "|---" + "|---:" * len(arms) + "|"]
+    for task in [t for t in TASK_ORDER if any(c.task == t for c in plan.cells)]:
+        samples = {a: [r[score] for r in summary if r["task"] == task and r["arm"] == a
+                       and r["group"] == task and r[score] is not None]
+                   for a in arms}  # fmt: skip
+        full = {a: v for a, v in samples.items() if len(v) >= 2}
+        marks = mark_best(full) if full else None
+        cells = []
+        for a in arms:
+            v = samples[a]
+            if (task, a) not in planned:
+                cells.append("–")
+                continue
+            if not v:
+                cells.append("not run")
+                continue
+            m, s = mean_std(v)
+            text = f"{m:,.0f} ± {s:,.0f}"
+            if marks is not None and a == marks.best:
+                text = f"**{text}**"
+            elif marks is not None and marks.not_different(a):
+                text = f"<ins>{text}</ins>"
+            if len(v) < len(plan.seeds):
+                text += f" ({len(v)} of {len(plan.seeds)} seeds)"
+            cells.append(text)
+        steps = max((c.steps for c in plan.cells if c.task == task), default=0)
+        label = f"{TASK_LABELS.get(task, task)} ({steps / 1e6:g}M of the paper's " \
+            f"{PAPER_STEPS[task] / 1e6:g}M)"  # fmt: skip
+        lines.append(f"| {label} | " + " | ".join(cells) + " |")
+        paper = [("{} ± {}".format(*PAPER[task][a]) if a in PAPER.get(task, {}) else "–")
+                 for a in arms]  # fmt: skip
+        lines.append(f"| {TASK_LABELS.get(task, task)}, paper | " + " | ".join(paper) + " |")
+    params = []
+    for a in arms:
+        counts = sorted({r["parameters"] for r in summary if r["arm"] == a and r["task"] == "ft"
+                         and r.get("parameters")})  # fmt: skip
+        params.append(" / ".join(f"{c:,}" for c in counts) if counts else "–")
+    lines.append("| parameters (FT) | " + " | ".join(params) + " |")
+    return "\n".join(lines) + "\n"
+
+
+def comparisons(summary: Sequence[dict], score: str) -> list[str]:
+    """ModuMorph against each baseline per task, Welch's t-test."""
+    out = []
+    for task in TASK_ORDER:
+        rows = [r for r in summary if r["task"] == task and r["group"] == task
+                and r[score] is not None]  # fmt: skip
+        a = [r[score] for r in rows if r["arm"] == "modumorph"]
+        for other in ("metamorph-star", "metamorph-star-wide", "metamorph", "fa", "hn"):
+            b = [r[score] for r in rows if r["arm"] == other]
+            if len(a) < 2 or len(b) < 2:
+                continue
+            w = welch(a, b)
+            out.append(f"- {TASK_LABELS[task]}: ModuMorph {np.mean(a):,.1f} vs "
+                       f"{ARM_LABELS.get(other, other)} {np.mean(b):,.1f}, Welch's t-test "
+                       f"p = {w.p:.3g} ({len(a)} and {len(b)} seeds)")  # fmt: skip
+    return out
+
+
+def group_table(rows: Sequence[dict]) -> str:
+    head = ("| run | env steps | training return (per robot, last 10 %) | episode length | "
+            "falls | zero-shot, all files | zero-shot, distinct unseen | KL early stops | "
+            "max approx_kl (threshold) | parameters | precision |")  # fmt: skip
+    lines = [head, "|---" * 11 + "|"]
+    for r in rows:
+        lines.append(
+            f"| {r['arm']}-s{r['seed']} | {r['env_steps'] / 1e6:.2f}M | "
+            f"{_fmt(r['train_return_final'])} | {_fmt(r['train_length_final'])} | "
+            f"{_fmt(r['train_fall_fraction_final'], 2)} | {_fmt(r['zero_shot_mean'])} | "
+            f"{_fmt(r['zero_shot_distinct_unseen'])} | {r['kl_early_stops']} of "
+            f"{r['iterations']} | {_fmt(r['approx_kl_max'], 3)} ({r['kl_threshold']}) | "
+            f"{_fmt(r.get('parameters'))} | {r.get('precision') or '–'} |"
+        )  # fmt: skip
+    return "\n".join(lines) + "\n"
+
+
+def collect(plan: Plan, places: Places) -> list[dict]:
+    """Rebuild every results file of ``places.docs`` from the records."""
+    docs = places.docs
+    done = [r for r in plan.runs() if is_recorded(places, r)]
+    summary = [run_summary(plan, places, r) for r in done]
+    write_text_atomic(docs / "summary.json", json.dumps(summary, indent=1) + "\n")
+    status = ["# Study status", ""]
+    for r in plan.runs():
+        state = "done" if is_recorded(places, r) else "to do"
+        if state == "done" and plan.variants is not None and r.cell.variants:
+            state += ", variants " + ("done" if has_variants(places, r) else "not done")
+        status.append(f"- {r.key}: {state}")
+    write_text_atomic(docs / "status.md", "\n".join(status) + "\n")
+    parts = [f"# The study's table ({len(done)} of {len(plan.runs())} runs recorded)", "",
+             f"Zero-shot return on the test robots, mean ± std over seeds (ddof 0); "
+             f"{plan.episodes} episodes per robot (the paper: {PAPER_EPISODES}). Bold: best "
+             "in its row; underlined: not significantly different from the best (Welch's "
+             "t-test, p >= 0.05, at least 2 seeds each).", ""]  # fmt: skip
+    for score, what in SCORES:
+        parts += [f"## On the {what}", "", paper_table(plan, summary, score)]
+        parts += comparisons(summary, score) + [""]
+    reruns = [r for r in summary if r["group"] != r["task"]]
+    if reruns:
+        parts += ["## Reruns", "", group_table(reruns)]
+    write_text_atomic(docs / "table.md", "\n".join(parts) + "\n")
+    for folder in sorted({r.cell.folder for r in done}):
+        rows = [s for s in summary if s["group"] == folder]
+        write_text_atomic(docs / folder / "table.md", group_table(rows))
+        curves = []
+        for r in done:
+            if r.cell.folder == folder:
+                c = figures.read_curve(places.record(r))
+                curves.append(dataclasses.replace(c, method=r.arm.name))
+        figures.plot_training_curves(
+            curves, docs / folder / "curves",
+            title=f"{folder}: {max(r.cell.steps for r in done if r.cell.folder == folder):,} "
+            "steps per run",
+        )  # fmt: skip
+    return summary
