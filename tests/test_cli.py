@@ -59,7 +59,7 @@ def test_generate_inspect_vary_round_trip(tmp_path, capsys):
     "args, expected",
     [
         (["robots", "inspect", "/nonexistent/robot.xml"], "no such robot file"),
-        (["robots", "vary", "/nonexistent", "--out", "/tmp/x"], "not a robot suite"),
+        (["robots", "vary", "/nonexistent", "--out", "/tmp/x"], "robot directory does not exist"),
         (["rollout", "--task", "fx", "--robots", "/nonexistent"], "unknown task 'fx'"),
         (["rollout", "--robots", "/nonexistent"], "robot directory does not exist"),
     ],

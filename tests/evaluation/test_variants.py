@@ -12,7 +12,8 @@ from modumorph.errors import ModumorphError
 from modumorph.evaluation.stats import variant_scores
 from modumorph.evaluation.variants import VARIANTS_CSV, VARIANTS_JSON, open_variants
 from modumorph.robots.generate import generate_suite
-from modumorph.robots.variations import PARAMETERS, vary_suite
+from modumorph.robots.variant_suites import vary_suite
+from modumorph.robots.variations import PARAMETERS
 from tests.evaluation import fake_run
 
 
@@ -69,6 +70,7 @@ def test_evaluate_variants_end_to_end(tmp_path, capsys):
     folder = run / "evaluation" / "var_paper_e1_t20"
     report = json.loads((folder / VARIANTS_JSON).read_text())
     assert report["complete"] and list(report["parameters"]) == list(PARAMETERS)
+    assert report["skipped_variants"] == []  # from robots vary's vary.json
     originals = json.loads((folder / "originals" / "returns.json").read_text())
     assert list(originals["robots"]) == ["gen-2-0"]
     for parameter, entry in report["parameters"].items():

@@ -13,7 +13,7 @@ import pytest
 from modumorph.errors import ConfigError, ModumorphError, RobotFileError
 from modumorph.robots import geometry as G
 from modumorph.robots import variations as V
-from modumorph.robots.morphology import load_morphology, morphology_from_xml
+from modumorph.robots.morphology import morphology_from_xml
 from tests.conftest import F1, F3, shared_robot
 
 F2 = "floor-1409-9-9-01-14-34-07"
@@ -361,59 +361,6 @@ def test_files_written_by_mjspec_vary_the_same_way(tmp_path):
             assert np.allclose(getattr(ma, field), getattr(mb, field), atol=1e-5), field
 
 
-def test_vary_suite_layout_and_loading(tmp_path):
-    suite = _suite(tmp_path / "in", {"tiny_b": TINY_XML, "tiny_a": TINY_XML})
-    out = tmp_path / "out"
-    written = V.vary_suite(suite, out, seed=np.int64(1), variants=2)  # numpy ints are fine
-    assert set(written) == {"kinematics", "dynamics"}
-    expect = {
-        group: [
-            out / group / "xml" / f"{robot}_{p}_{k}.xml"
-            for robot in ("tiny_a", "tiny_b")
-            for p in V.PARAMETERS
-            if p in params
-            for k in range(2)
-        ]
-        for group, params in (("kinematics", V.KINEMATICS), ("dynamics", V.DYNAMICS))
-    }
-    assert written == expect
-    for group, paths in written.items():
-        assert sorted(p.name for p in (out / group / "xml").iterdir()) == sorted(
-            p.name for p in paths
-        )
-        metas = sorted(p.name for p in (out / group / "metadata").iterdir())
-        assert metas == sorted(p.stem + ".json" for p in paths)  # no temp files left behind
-        for path in paths:
-            morph = load_morphology(path)  # suite layout: metadata required and checked
-            assert path.stat().st_mode & 0o777 == 0o644
-            assert (morph.dof, morph.num_limbs) == (7, 6)
-            assert path.stem.startswith(morph.metadata["variant_of"] + "_")
-            assert morph.metadata["variant_of"] in ("tiny_a", "tiny_b")
-    # Same name and seed -> same variants; the two robots differ only by name.
-    again = V.vary_suite(suite, tmp_path / "again", seed=1, variants=2, parameters=["gear"])
-    assert set(again) == {"dynamics"} and not (tmp_path / "again" / "kinematics").exists()
-    assert [p.read_bytes() for p in again["dynamics"]] == [
-        p.read_bytes() for p in written["dynamics"] if "_gear_" in p.name
-    ]
-
-
-def test_real_robots_vary_into_loadable_suites(tmp_path):
-    suite = tmp_path / "in"
-    for name in (F1, TRICKY):
-        src = shared_robot(name)
-        meta = json.loads((src.parents[1] / "metadata" / f"{name}.json").read_text())
-        _suite_add(suite, name, src.read_text(), meta)
-    written = V.vary_suite(suite, tmp_path / "out", seed=0, variants=1)
-    assert sum(map(len, written.values())) == 2 * len(V.PARAMETERS)
-    for path in written["kinematics"] + written["dynamics"]:
-        morph = load_morphology(path)
-        original = json.loads(
-            (suite / "metadata" / f"{morph.metadata['variant_of']}.json").read_text()
-        )
-        for key in ("dof", "num_limbs", "symmetric_limbs"):
-            assert morph.metadata[key] == original[key]
-
-
 def _suite_add(root, name, xml, meta):
     (root / "xml").mkdir(parents=True, exist_ok=True)
     (root / "metadata").mkdir(exist_ok=True)
@@ -427,19 +374,12 @@ def test_bad_inputs(tmp_path, tiny):
     ):
         V.make_variant(tiny, "stiffness", 0, seed=0)
     with pytest.raises(ConfigError, match="unknown variation parameter 'mass'"):
-        V.vary_suite(tiny.parents[1], tmp_path / "out", parameters=("gear", "mass"))
+        V.vary_robot(tiny, ("gear", "mass"), 1, seed=0)
     for bad in (-1, 1.5, True):
         with pytest.raises(ConfigError, match="non-negative integer"):
             V.make_variant(tiny, "gear", bad, seed=0)
     with pytest.raises(ConfigError, match="seed"):
         V.make_variant(tiny, "gear", 0, seed=-3)
-    (tmp_path / "empty").mkdir()
-    with pytest.raises(RobotFileError, match="no xml/ folder") as info:
-        V.vary_suite(tmp_path / "empty", tmp_path / "out")
-    assert "\n" not in str(info.value)
-    (tmp_path / "empty" / "xml").mkdir()
-    with pytest.raises(RobotFileError, match="no robot files"):
-        V.vary_suite(tmp_path / "empty", tmp_path / "out")
     with pytest.raises(RobotFileError, match="no such robot file"):
         V.make_variant(tmp_path / "missing.xml", "gear", 0, seed=0)
     (tmp_path / "broken.xml").write_text("<mujoco><worldbody><body")

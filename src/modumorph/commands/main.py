@@ -53,12 +53,7 @@ def build_parser() -> argparse.ArgumentParser:
     gen.add_argument("--force", action="store_true", help="write into an existing suite")
     gen.set_defaults(handler=robots_cmd.generate)
 
-    vary = rsub.add_parser("vary", help="write kinematics and dynamics variants of a suite")
-    vary.add_argument("dir", help="suite directory to vary")
-    vary.add_argument("--out", required=True, help="writes OUT/kinematics and OUT/dynamics")
-    vary.add_argument("--seed", type=int, default=0)
-    vary.add_argument("--variants", type=int, default=4, help="variants per parameter")
-    vary.set_defaults(handler=robots_cmd.vary)
+    robots_cmd.register_vary(rsub)
 
     insp = rsub.add_parser("inspect", help="one record per robot: limbs, dof, tokens, checks")
     insp.add_argument(

@@ -27,12 +27,53 @@ def generate(args) -> int:
     return 0
 
 
-def vary(args) -> int:
-    from modumorph.robots.variations import vary_suite
+def register_vary(rsub) -> None:
+    parser = rsub.add_parser(
+        "vary",
+        help="write kinematics and dynamics variants of a suite",
+        description="Write OUT/kinematics and OUT/dynamics (robots <robot>_<parameter>_<k>) "
+        "and OUT/vary.json, whole or not at all: a previous OUT is replaced only once the new "
+        "one is complete. A robot without a valid variant of a parameter is skipped with a "
+        "warning and recorded in vary.json. Generated variants are a reconstruction of the "
+        "benchmark's; --official copies the installed benchmark's own files instead.",
+    )
+    parser.add_argument("dir", help="suite to vary: a folder or a named suite (unimal-100/train)")
+    parser.add_argument("--out", required=True, help="output folder (replaced whole)")
+    parser.add_argument("--seed", type=int, default=0, help="seeds the variants and the subset")
+    parser.add_argument("--variants", type=int, default=None, metavar="K",
+                      help="variants per robot and parameter (default 4; with --official, "
+                      "all the files there are)")  # fmt: skip
+    parser.add_argument("--robots-count", type=int, default=None, metavar="N",
+                      help="vary N robots of the suite chosen by --seed (default: all)")  # fmt: skip
+    parser.add_argument("--parameters", nargs="+", default=None, metavar="P",
+                      help="armature density damping gear limb_params joint_angle (default all)")  # fmt: skip
+    parser.add_argument("--official", action="store_true",
+                      help="take the installed unimal-100/kinematics and unimal-100/dynamics "
+                      "files of the chosen robots instead of generating variants")  # fmt: skip
+    parser.set_defaults(handler=vary)
 
-    written = vary_suite(Path(args.dir), Path(args.out), seed=args.seed, variants=args.variants)
-    for group, paths in written.items():
-        print(f"{group}: {len(paths)} robots in {Path(args.out) / group}")
+
+def vary(args) -> int:
+    from modumorph.robots.variant_suites import MANIFEST, vary_suite
+    from modumorph.robots.variations import PARAMETERS
+
+    def warn(skipped) -> None:
+        print(f"modumorph: warning: {skipped.line()}", file=sys.stderr, flush=True)
+
+    done = vary_suite(
+        args.dir, Path(args.out), seed=args.seed, variants=args.variants,
+        parameters=args.parameters or PARAMETERS, robots_count=args.robots_count,
+        official=args.official, on_skip=warn,
+    )  # fmt: skip
+    chosen = len(done.robots)
+    of = f" of {done.manifest['suite_robots']}" if args.robots_count is not None else ""
+    what = "official variants" if args.official else "variants"
+    print(f"{what} of {chosen}{of} robots of {args.dir} (seed {args.seed}):")
+    for group, paths in done.written.items():
+        print(f"{group}: {len(paths)} robots in {done.out_dir / group}")
+    if done.skipped:
+        print(f"{len(done.skipped)} (robot, parameter) pairs skipped, listed in "
+              f"{done.out_dir / MANIFEST}")  # fmt: skip
     return 0
 
 

@@ -15,7 +15,6 @@ import csv
 import io
 import json
 import math
-import re
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -30,16 +29,12 @@ from modumorph.evaluation.stats import ParameterScore, variant_scores
 from modumorph.evaluation.zero_shot import EvalProtocol, check_tokens
 from modumorph.fileio import write_text_atomic
 from modumorph.robots.suites import Suite, benchmark_variants_dir, open_suite, resolve_suite
-from modumorph.robots.variations import GROUPS, PARAMETERS
+from modumorph.robots.variant_suites import read_manifest
+from modumorph.robots.variations import GROUPS, NAME_ALIASES, PARAMETERS, parse_variant_name
 
 FORMAT = "modumorph-variants/1"
 VARIANTS_JSON = "variants.json"
 VARIANTS_CSV = "variants.csv"
-# The published Unimal-100 variant files name the density variants "perturb_density".
-_ALIASES = {"perturb_density": "density"}
-_NAME = re.compile(
-    r"^(?P<robot>.+?)_(?P<parameter>" + "|".join([*_ALIASES, *PARAMETERS]) + r")_(?P<k>\d+)$"
-)
 
 
 @dataclass(frozen=True)
@@ -78,15 +73,14 @@ def open_variants(path: str | Path) -> VariantSuites:
 
 def _variant_info(suite: Suite, name: str, meta: dict[str, str] | None) -> tuple[str, str]:
     if meta is not None:
-        return meta["variant_of"], _ALIASES.get(meta["parameter"], meta["parameter"])
-    match = _NAME.match(name)
-    if match is None:
+        return meta["variant_of"], NAME_ALIASES.get(meta["parameter"], meta["parameter"])
+    parsed = parse_variant_name(name)
+    if parsed is None:
         raise ModumorphError(
             f"{suite.xml_path(name)}: cannot tell the original robot and the parameter (no "
             "'variant_of'/'parameter' in its metadata, name not <robot>_<parameter>_<k>)"
         )
-    parameter = match["parameter"]
-    return match["robot"], _ALIASES.get(parameter, parameter)
+    return parsed[0], parsed[1]
 
 
 def originals_suite(variants: VariantSuites, robots: str | None, training: str | None) -> Suite:
@@ -185,6 +179,9 @@ def evaluate_variants(
         "variants": str(variants.root.resolve()),
         "originals": str(originals.root.resolve()),
     }
+    record = read_manifest(variants.root)  # robots vary's vary.json; none for official folders
+    if record is not None:
+        header["skipped_variants"] = record.get("skipped", [])
     report = VariantReport(out, scores, evaluations, header)
     write_report(report)
     return report

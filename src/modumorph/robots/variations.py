@@ -19,6 +19,9 @@ and the reasons for them are in ``docs/variants.md``.
   joint range), capsules as pos/quat and motors as ``<general>``, so "nothing else changes" would
   not hold. MuJoCo compiles every variant to place the torso, to check self-contacts and to
   validate it as a ``Morphology``.
+- A robot that has no valid variant of a parameter (every draw adds a self-contact, or no value
+  differs from the old one) raises ``NoVariantError``; suites skip and record it
+  (:mod:`modumorph.robots.variant_suites`).
 - Variant k of a robot is a pure function of (seed, robot name, parameter, k): its generator is
   seeded by ``SeedSequence([seed, sha256(name), sha256(parameter), k])``. Variants 0..k-1 are
   computed first so that variant k can avoid repeating one of them (robots with few mirror groups
@@ -28,7 +31,6 @@ and the reasons for them are in ``docs/variants.md``.
 from __future__ import annotations
 
 import hashlib
-import json
 import math
 import re
 import xml.etree.ElementTree as ET
@@ -40,7 +42,6 @@ import mujoco
 import numpy as np
 
 from modumorph.errors import ConfigError, ModumorphError, RobotFileError
-from modumorph.fileio import write_text_atomic
 from modumorph.robots import geometry as G
 from modumorph.robots.morphology import load_morphology, morphology_from_xml
 
@@ -66,6 +67,27 @@ JOINT_ANGLE_PAIRS = (
 MAX_ATTEMPTS = 100
 _H_TOL = 0.02  # a limb's h is "the grid value v" when within this (2-decimal rounding of 45° limbs)
 _SIG_DIGITS = 4  # significant digits written for scaled armature/damping
+
+
+class NoVariantError(ModumorphError):
+    """A robot has no valid variant for a parameter: a property of the robot, not bad input."""
+
+
+# The published Unimal-100 variant files name the density variants "perturb_density".
+NAME_ALIASES = {"perturb_density": "density"}
+_VARIANT_NAME = re.compile(
+    r"^(?P<robot>.+?)_(?P<parameter>" + "|".join([*NAME_ALIASES, *PARAMETERS]) + r")_(?P<k>\d+)$"
+)
+
+
+def parse_variant_name(name: str) -> tuple[str, str, int] | None:
+    """``<robot>_<parameter>_<k>`` -> (robot, parameter, k), the official ``perturb_density``
+    read as ``density``; None when the name does not follow the rule."""
+    match = _VARIANT_NAME.match(name)
+    if match is None:
+        return None
+    parameter = match["parameter"]
+    return match["robot"], NAME_ALIASES.get(parameter, parameter), int(match["k"])
 
 
 @dataclass(frozen=True)
@@ -104,60 +126,33 @@ def variant_rng(seed: int, robot: str, parameter: str, k: int) -> np.random.Gene
 
 def make_variant(robot_xml_path: Path, parameter: str, k: int, seed: int) -> Variant:
     """Variant ``k`` of the robot file for ``parameter`` (see the module docstring)."""
-    k = _check_index("k", k)
+    k = check_index("k", k)
     return make_variants(robot_xml_path, parameter, k + 1, seed)[k]
 
 
 def make_variants(robot_xml_path: Path, parameter: str, count: int, seed: int) -> list[Variant]:
     """Variants 0..count-1 of one robot for one parameter (cheaper than ``count`` single calls)."""
     group_of(parameter)
-    count = _check_index("count", count)
-    seed = _check_index("seed", seed)
+    count = check_index("count", count)
+    seed = check_index("seed", seed)
     return _variants(_load_robot(Path(robot_xml_path)), parameter, count, seed)
 
 
-def vary_suite(
-    suite_dir: Path,
-    out_dir: Path,
-    seed: int = 0,
-    variants: int = 4,
-    parameters: Iterable[str] = PARAMETERS,
-) -> dict[str, list[Path]]:
-    """Write the variant suites of a robot suite (``suite_dir/xml/*.xml`` + ``metadata/``).
-
-    Output: ``out_dir/kinematics/{xml,metadata}/`` and ``out_dir/dynamics/{xml,metadata}/``,
-    files ``<robot>_<parameter>_<k>.xml/.json``, robots in sorted name order, each file written
-    atomically. Returns the written xml paths per suite (only the suites of ``parameters``).
-    Existing files of the same names are replaced; other files in ``out_dir`` are left alone.
-    """
-    params = _check_parameters(parameters)
-    seed = _check_index("seed", seed)
-    variants = _check_index("variants", variants)
-    suite_dir, out_dir = Path(suite_dir), Path(out_dir)
-    xml_dir = suite_dir / "xml"
-    if not xml_dir.is_dir():
-        raise RobotFileError(suite_dir, "not a robot suite: no xml/ folder")
-    robots = sorted(xml_dir.glob("*.xml"), key=lambda p: p.stem)
-    if not robots:
-        raise RobotFileError(xml_dir, "no robot files (*.xml) in the suite")
-    written: dict[str, list[Path]] = {g: [] for g in GROUPS if set(GROUPS[g]) & set(params)}
-    for path in robots:
-        robot = _load_robot(path)
-        for parameter in params:
-            for variant in _variants(robot, parameter, variants, seed):
-                written[variant.group].append(write_variant(variant, out_dir))
-    return written
-
-
-def write_variant(variant: Variant, out_dir: Path) -> Path:
-    """Write a variant into ``out_dir/<group>/{xml,metadata}/`` (metadata first); returns the xml."""
-    suite = Path(out_dir) / variant.group
-    write_text_atomic(
-        suite / "metadata" / f"{variant.name}.json", json.dumps(variant.metadata, indent=2) + "\n"
-    )
-    xml_path = suite / "xml" / f"{variant.name}.xml"
-    write_text_atomic(xml_path, variant.xml)
-    return xml_path
+def vary_robot(
+    robot_xml_path: Path, parameters: Iterable[str], count: int, seed: int
+) -> dict[str, list[Variant] | NoVariantError]:
+    """Variants 0..count-1 of one robot for each parameter, the file loaded once; a parameter
+    the robot has no valid variant of maps to its ``NoVariantError`` instead of raising."""
+    params = check_parameters(parameters)
+    count, seed = check_index("count", count), check_index("seed", seed)
+    robot = _load_robot(Path(robot_xml_path))
+    out: dict[str, list[Variant] | NoVariantError] = {}
+    for parameter in params:
+        try:
+            out[parameter] = _variants(robot, parameter, count, seed)
+        except NoVariantError as exc:
+            out[parameter] = exc
+    return out
 
 
 # --- the source robot --------------------------------------------------------------------------
@@ -278,7 +273,7 @@ def _draw_changed(draw: Callable[[], float], old: float, what: str) -> float:
         value = draw()
         if value != old:
             return value
-    raise ModumorphError(f"{what}: could not draw a value different from {old}")
+    raise NoVariantError(f"{what}: could not draw a value different from {old}")
 
 
 def _scaled(attr: str):
@@ -323,7 +318,7 @@ def _draw_limb_params(robot: _Robot, rng: np.random.Generator) -> dict:
         olds = [limbs[n].h for n in group]
         choices = [v for v in LIMB_H_VALUES if all(abs(v - o) > _H_TOL for o in olds)]
         if not choices:
-            raise ModumorphError(f"robot {robot.name}: no new length for limbs {', '.join(group)}")
+            raise NoVariantError(f"robot {robot.name}: no new length for limbs {', '.join(group)}")
         value = choices[int(rng.integers(len(choices)))]
         out.update({n: value for n in group})
     return out
@@ -396,7 +391,7 @@ def _choose(robot: _Robot, parameter: str, k: int, seed: int, seen: set):
         repeat = (changes, xml, torso_z)
     if repeat is not None:
         return repeat
-    raise ModumorphError(
+    raise NoVariantError(
         f"robot {robot.name}: no {parameter} variant without new self-contacts in "
         f"{MAX_ATTEMPTS} draws"
     )
@@ -544,7 +539,7 @@ def _compile(xml: str, where) -> mujoco.MjModel:
         raise RobotFileError(where, f"malformed MJCF ({first})") from None
 
 
-def _check_parameters(parameters: Iterable[str]) -> tuple[str, ...]:
+def check_parameters(parameters: Iterable[str]) -> tuple[str, ...]:
     if isinstance(parameters, str):
         parameters = (parameters,)
     params = tuple(dict.fromkeys(parameters))
@@ -557,7 +552,7 @@ def _check_parameters(parameters: Iterable[str]) -> tuple[str, ...]:
     return params
 
 
-def _check_index(what: str, value) -> int:
+def check_index(what: str, value) -> int:
     if isinstance(value, bool) or not isinstance(value, int | np.integer) or value < 0:
         raise ConfigError(f"{what} must be a non-negative integer, got {value!r}")
     return int(value)  # a plain int, so that it can go into the json metadata
