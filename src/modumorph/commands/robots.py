@@ -43,8 +43,9 @@ def register_vary(rsub) -> None:
     parser.add_argument("--variants", type=int, default=None, metavar="K",
                       help="variants per robot and parameter (default 4; with --official, "
                       "all the files there are)")  # fmt: skip
-    parser.add_argument("--robots-count", type=int, default=None, metavar="N",
-                      help="vary N robots of the suite chosen by --seed (default: all)")  # fmt: skip
+    parser.add_argument("--robots-count", "--count", dest="robots_count", type=int,
+                        default=None, metavar="N",
+                        help="vary N robots of the suite chosen by --seed (default: all)")  # fmt: skip
     parser.add_argument("--parameters", nargs="+", default=None, metavar="P",
                       help="armature density damping gear limb_params joint_angle (default all)")  # fmt: skip
     parser.add_argument("--official", action="store_true",
