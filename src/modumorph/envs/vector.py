@@ -64,7 +64,7 @@ from modumorph.envs.vector_shared import RESERVED_INFO_KEYS as RESERVED_INFO_KEY
 from modumorph.envs.vector_worker import _EnvFailure, _EnvPool, _EnvSlots, _worker_main
 from modumorph.errors import ConfigError, ModumorphError
 
-__all__ = ["MultiRobotVectorEnv", "VectorEnvOptions", "EnvFactory"]
+__all__ = ["MultiRobotVectorEnv", "VectorEnvOptions", "EnvFactory", "first_episode_seed"]
 
 
 def usable_cpus() -> int:
@@ -416,10 +416,7 @@ class MultiRobotVectorEnv(VectorEnv):
     # -- seeding -----------------------------------------------------------------------------
 
     def _seed_streams(self, seed: int) -> None:
-        self._env_rngs = [
-            np.random.default_rng(np.random.SeedSequence(seed, spawn_key=(0, i)))
-            for i in range(self.num_envs)
-        ]
+        self._env_rngs = [_env_stream(seed, i) for i in range(self.num_envs)]
 
     def _draw(self, n: int) -> np.ndarray:
         robots = np.asarray(self.sampler.sample(n), dtype=np.int64)
@@ -431,15 +428,19 @@ class MultiRobotVectorEnv(VectorEnv):
         return robots
 
     def _episode_seed(self, env_index: int) -> int:
-        return int(self._env_rngs[env_index].integers(2**63 - 1))
+        return _next_episode_seed(self._env_rngs[env_index])
 
     # -- resets ------------------------------------------------------------------------------
 
-    def _reset_envs(self, env_indices: np.ndarray, robots: np.ndarray) -> None:
-        """Start new episodes of ``robots`` in ``env_indices`` (in the workers) and wait."""
+    def _reset_envs(
+        self, env_indices: np.ndarray, robots: np.ndarray, seeds: Sequence[int] | None = None
+    ) -> None:
+        """Start new episodes of ``robots`` in ``env_indices`` (in the workers) and wait;
+        their seeds are the next draws of the envs' streams unless ``seeds`` gives them."""
+        if seeds is None:
+            seeds = [self._episode_seed(int(i)) for i in env_indices]
         items = [
-            (int(i), int(r), self._episode_seed(int(i)))
-            for i, r in zip(env_indices, robots, strict=True)
+            (int(i), int(r), int(s)) for i, r, s in zip(env_indices, robots, seeds, strict=True)
         ]
         self._robot_ids[env_indices] = robots
         self._ep_return[env_indices] = 0.0
@@ -497,6 +498,42 @@ class MultiRobotVectorEnv(VectorEnv):
         self._has_reset = True
         self._reset_envs(np.arange(self.num_envs), robots)
         return self._obs_out(), {"robot_id": self._robot_ids.copy()}
+
+    def reset_envs(
+        self, env_indices: Sequence[int], robot_ids: Sequence[int], seeds: Sequence[int]
+    ) -> dict[str, np.ndarray]:
+        """Start new episodes in ``env_indices`` only: of ``robot_ids``, each env reset with
+        its seed of ``seeds``; the other envs carry on. Returns every env's observation
+        (``robot_ids`` then holds the new robots).
+
+        Why: an evaluation gives every episode a seed of its own, whichever env slot runs
+        it, and refills finished slots with new episodes between steps. Neither the
+        sampler nor the per-env seed streams are used or advanced.
+        """
+        self._check_open()
+        if self._pending is not None:
+            raise ModumorphError("vector env: reset_envs() called while a step_async() is pending")
+        if not self._has_reset:
+            raise ModumorphError("vector env: call reset() before reset_envs()")
+        idx = np.asarray(env_indices, dtype=np.int64).reshape(-1)
+        robots = np.asarray(robot_ids, dtype=np.int64).reshape(-1)
+        seeds = [int(s) for s in seeds]
+        if (
+            robots.shape != idx.shape
+            or len(seeds) != idx.size
+            or np.unique(idx).size != idx.size
+            or (idx.size and (idx.min() < 0 or idx.max() >= self.num_envs))
+            or (robots.size and (robots.min() < 0 or robots.max() >= self.num_robots))
+            or any(s < 0 for s in seeds)
+        ):
+            raise ConfigError(
+                f"reset_envs: expected distinct env indices in [0, {self.num_envs}) with one "
+                f"robot id in [0, {self.num_robots}) and one non-negative seed each, got envs "
+                f"{idx.tolist()}, robots {robots.tolist()}, seeds {seeds}"
+            )
+        if idx.size:
+            self._reset_envs(idx, robots, seeds)
+        return self._obs_out()
 
     # -- steps -------------------------------------------------------------------------------
 
@@ -631,6 +668,21 @@ class MultiRobotVectorEnv(VectorEnv):
         """Stop the workers and close every env; idempotent, also runs on GC and exit."""
         self._pending = None
         self._finalizer()
+
+
+def _env_stream(seed: int, env_index: int) -> np.random.Generator:
+    """Env ``env_index``'s stream of episode seeds under the root ``seed``."""
+    return np.random.default_rng(np.random.SeedSequence(seed, spawn_key=(0, env_index)))
+
+
+def _next_episode_seed(stream: np.random.Generator) -> int:
+    return int(stream.integers(2**63 - 1))
+
+
+def first_episode_seed(seed: int, env_index: int) -> int:
+    """The seed env ``env_index`` starts its episode with at ``reset(seed=seed)``: what an
+    evaluation gives :meth:`MultiRobotVectorEnv.reset_envs` to run that episode in any slot."""
+    return _next_episode_seed(_env_stream(seed, env_index))
 
 
 def _exit_text(proc: Any) -> str:

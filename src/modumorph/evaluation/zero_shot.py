@@ -1,34 +1,41 @@
 """Zero-shot rollouts: the raw return of fresh episodes of a frozen policy on every robot.
 
-The unit of work is one robot. Its ``episodes`` slots are run in blocks of
-``envs_per_robot`` parallel envs of that robot (the published script ran 32 envs per robot);
-every env contributes the return of its *first* episode, which starts from its own random
-initial state. All randomness of a block (the envs' reset seeds and the action noise) is
-derived from ``(protocol.seed, robot name, block index)`` alone, so a robot's returns do not
-depend on which other robots are evaluated, in which order, or with how many workers. That
-is what makes an evaluation both reproducible and resumable robot by robot.
+The unit of work is one robot. Its ``episodes`` slots are grouped in blocks of
+``envs_per_robot`` envs of that robot (the published script ran 32 envs per robot); every
+env contributes the return of its *first* episode, which starts from its own random initial
+state. All randomness of a block (the envs' reset seeds and the action noise) is derived
+from ``(protocol.seed, robot name, block index)`` alone, so a robot's returns do not depend
+on which other robots are evaluated, in which order, with how many workers or how many
+robots step together. That is what makes an evaluation both reproducible and resumable
+robot by robot.
 
-Robots are never mixed inside a block, and finished envs are reset onto the same robot (a
-fixed-robot sampler), so a worker compiles each robot once per env slot and never builds
-envs of robots it is not evaluating.
+How the episodes are stepped is :mod:`.rollouts`: by default the blocks of several robots
+side by side in one vector env (``batch``), one policy call per step for all of them, each
+finished env slot refilled with the next episode; ``batch=1`` runs one robot's block at a
+time. This module holds the protocol, the entry point and the suite helpers.
 """
 
 from __future__ import annotations
 
-import hashlib
 from collections.abc import Callable, Sequence
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass
 from typing import Any, Protocol
 
-import numpy as np
 import torch
 
 from modumorph.envs.factory import suite_env_factory
 from modumorph.envs.unimal_env import EnvConfig
 from modumorph.envs.vector import MultiRobotVectorEnv
 from modumorph.errors import ConfigError, ModumorphError
+from modumorph.evaluation.rollouts import (
+    EpisodeQueue,
+    EvalSampler,
+    RobotResult,
+    run_batched,
+    run_per_robot,
+)
+from modumorph.evaluation.rollouts import block_seeds as block_seeds
 from modumorph.policies.actor_critic import ActorCritic
-from modumorph.policies.inputs import torch_observation
 from modumorph.policies.normalize import ObsNormalizer
 from modumorph.policies.rollout import RolloutStepper
 from modumorph.robots.suites import Suite
@@ -166,7 +173,11 @@ def make_protocol(
 
 
 class Actor(Protocol):
-    """What the evaluator needs of a policy (``ActorCritic`` has it; tests script it)."""
+    """What the evaluator needs of a policy (``ActorCritic`` has it; tests script it).
+
+    The batched rollout takes the masked mean and the mean from
+    ``sample_action(inp, True)`` and adds ``exp(log_std) * noise`` to the mean itself,
+    the way ``sample_action`` does, with each episode's own noise rows."""
 
     log_std: torch.Tensor
 
@@ -179,58 +190,10 @@ class Actor(Protocol):
     def eval(self): ...
 
 
-@dataclass
-class RobotResult:
-    """Every episode of one robot, in slot order."""
-
-    name: str
-    returns: list[float] = field(default_factory=list)
-    lengths: list[int] = field(default_factory=list)
-    unstable: int = 0  # episodes that ended because the physics blew up
-
-    @property
-    def mean(self) -> float:
-        return float(np.mean(self.returns))
-
-
-class _FixedRobotSampler:
-    """Always the robot being evaluated: autoresets of finished envs build nothing new."""
-
-    def __init__(self, num_robots: int):
-        self.num_robots = num_robots
-        self.robot = 0
-
-    def sample(self, n: int) -> np.ndarray:
-        return np.full(int(n), self.robot, dtype=np.int64)
-
-    def update(self, robot_ids, lengths) -> None:
-        pass
-
-    def end_iteration(self) -> None:
-        pass
-
-    def probabilities(self) -> np.ndarray:
-        p = np.zeros(self.num_robots)
-        p[self.robot] = 1.0
-        return p
-
-    def reseed(self, seed) -> None:
-        pass
-
-    def state_dict(self) -> dict:
-        return {"robot": self.robot}
-
-    def load_state_dict(self, state: dict) -> None:
-        self.robot = int(state["robot"])
-
-
-def block_seeds(seed: int, robot: str, block: int) -> tuple[int, int]:
-    """(vector-env reset seed, action-noise seed) of one block of one robot."""
-    digest = int.from_bytes(hashlib.sha256(robot.encode("utf-8")).digest()[:8], "little")
-    env_seed, noise_seed = np.random.SeedSequence([seed, digest, block]).generate_state(
-        2, dtype=np.uint64
-    )
-    return int(env_seed) & (2**63 - 1), int(noise_seed) & (2**63 - 1)
+def default_batch(protocol: EvalProtocol) -> int:
+    """Robots stepped together by default: ``envs_per_robot`` env slots in all, in whole
+    blocks (1 with 32 or more episodes per robot: then one robot's block fills them)."""
+    return max(1, protocol.envs_per_robot // protocol.block)
 
 
 def rollout_robots(
@@ -242,20 +205,33 @@ def rollout_robots(
     workers: int = 0,
     todo: Sequence[int] | None = None,
     on_result: Callable[[RobotResult], None] | None = None,
+    batch: int | None = None,
 ) -> list[RobotResult]:
     """Evaluate robots ``todo`` (indices into ``names``, default all) of an env factory.
 
-    ``make_env(robot_id)`` must be picklable when ``workers > 0``. ``on_result`` is called
-    after each robot (the evaluator writes it to disk there). Returns the results in order.
+    ``make_env(robot_id) -> env`` must be picklable when ``workers > 0``. ``batch``: the
+    robots whose blocks step side by side (default :func:`default_batch`); 1 runs the
+    robots one after the other (:mod:`.rollouts`). The returns are the same either way.
+    ``on_result`` is called after each robot, in ``todo`` order (the evaluator writes it to
+    disk there). Returns the results in order.
     """
     todo = list(range(len(names)) if todo is None else todo)
+    batch = default_batch(protocol) if batch is None else batch
+    if isinstance(batch, bool) or not isinstance(batch, int) or batch < 1:
+        raise ConfigError(f"evaluation batch: expected a positive integer, got {batch!r}")
     if not todo:
         return []
-    block = protocol.block
-    sampler = _FixedRobotSampler(len(names))
-    per_worker = -(-block // max(1, workers))
+    queue = None
+    if batch == 1:
+        sampler = EvalSampler(len(names))
+        slots = protocol.block
+    else:
+        queue = EpisodeQueue(names, protocol, todo)
+        sampler = EvalSampler(len(names), queue.upcoming)
+        slots = min(batch * protocol.block, len(queue))
+    per_worker = -(-slots // max(1, workers))
     envs = MultiRobotVectorEnv(
-        make_env, len(names), block, sampler, num_workers=workers, seed=protocol.seed,
+        make_env, len(names), slots, sampler, num_workers=workers, seed=protocol.seed,
         max_cached_envs=2 * per_worker, auto_update_sampler=False,
     )  # fmt: skip
     policy.eval()
@@ -263,68 +239,16 @@ def rollout_robots(
     # not change during an evaluation, so one stepper serves every robot.
     prepare = RolloutStepper(policy).prepare if isinstance(policy, ActorCritic) else policy.prepare
     threads = torch.get_num_threads()
-    # Batches are at most envs_per_robot x tokens rows: one thread is fastest (several threads
+    # Batches are at most a few hundred token rows: one thread is fastest (several threads
     # on small matrices mostly wait for each other) and leaves the cores to the simulators.
     torch.set_num_threads(1)
-    out = []
     try:
-        for robot in todo:
-            sampler.robot = robot
-            result = RobotResult(names[robot])
-            for j in range(-(-protocol.episodes // block)):
-                count = min(block, protocol.episodes - j * block)
-                _run_block(policy, prepare, obs_norm, envs, robot, j, count, protocol, result)
-            out.append(result)
-            if on_result is not None:
-                on_result(result)
+        if queue is None:
+            return run_per_robot(policy, prepare, obs_norm, envs, names, protocol, todo, on_result)
+        return run_batched(policy, prepare, obs_norm, envs, queue, on_result)
     finally:
         torch.set_num_threads(threads)
         envs.close()
-    return out
-
-
-def _run_block(
-    policy, prepare, obs_norm, envs, robot: int, j: int, count: int, protocol, result
-) -> None:
-    """First episode of ``count`` of the block's envs (the rest run but are not recorded)."""
-    env_seed, noise_seed = block_seeds(protocol.seed, result.name, j)
-    gen = torch.Generator().manual_seed(noise_seed)
-    n = envs.num_envs
-    obs, info = envs.reset(seed=env_seed, options={"robot_ids": [robot] * n})
-    returns = np.zeros(n)
-    lengths = np.zeros(n, np.int64)
-    unstable = np.zeros(n, bool)
-    done = np.zeros(n, bool)
-    done[count:] = True
-    for _ in range(protocol.episode_steps + 1):
-        if done.all():
-            break
-        action = _act(policy, prepare, obs_norm, obs, info["robot_id"], protocol.deterministic, gen)
-        obs, _, _, _, info = envs.step(action)
-        if "_episode" in info:
-            for i in np.flatnonzero(info["_episode"] & ~done):
-                returns[i] = info["episode"]["r"][i]
-                lengths[i] = info["episode"]["l"][i]
-                unstable[i] = "_unstable" in info and bool(
-                    info["_unstable"][i] and info["unstable"][i]
-                )
-                done[i] = True
-    if not done.all():
-        raise ModumorphError(
-            f"robot {result.name}: an episode did not end within {protocol.episode_steps} "
-            "steps (the env ignores its time limit)"
-        )
-    result.returns.extend(float(r) for r in returns[:count])
-    result.lengths.extend(int(x) for x in lengths[:count])
-    result.unstable += int(unstable[:count].sum())
-
-
-def _act(policy, prepare, obs_norm, obs, robot_ids, deterministic: bool, gen) -> np.ndarray:
-    tobs = torch_observation(obs, obs_norm)
-    with torch.inference_mode():
-        inp = prepare(tobs, torch.as_tensor(robot_ids))
-        # The noise is drawn from ``gen`` in both modes (see ActorCritic.sample_action).
-        return policy.sample_action(inp, deterministic, gen)[0].numpy()
 
 
 # -- suites -------------------------------------------------------------------------------------

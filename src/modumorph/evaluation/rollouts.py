@@ -1,0 +1,319 @@
+"""The two rollout engines of a zero-shot evaluation: robot by robot, or many robots at once.
+
+Both run the same episodes (:mod:`.zero_shot` says which): env ``k`` of block ``j`` of a
+robot starts from the seed that env ``k`` of a ``protocol.block``-env vector env gets at
+``reset(seed=block_seeds(...)[0])``, and at its ``t``-th step acts with row ``k`` of the
+``t``-th noise draw of the block's generator (one ``(block, S, 2)`` draw per step, the shape
+the robot-by-robot engine's batch has).
+
+* :func:`run_per_robot`: a vector env of ``protocol.block`` envs, one block after the other.
+  With 1 or 2 episodes per robot only 1 or 2 envs step at a time, each step paying a whole
+  policy call.
+* :func:`run_batched`: the envs of several robots' blocks side by side in one vector env of
+  any size, one policy call for all of them per step, each finished slot refilled at once
+  with the next episode to run (:meth:`MultiRobotVectorEnv.reset_envs` with that episode's
+  own seed). Why the returns stay the same bit for bit: a row's action mean does not depend
+  on the other rows of the batch (the policy computes each sample's tokens on their own;
+  the tests check it against :func:`run_per_robot`), each env's trajectory depends only on
+  its reset seed and its actions, and each episode keeps its own noise rows.
+"""
+
+from __future__ import annotations
+
+import hashlib
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+
+import numpy as np
+import torch
+
+from modumorph.envs.vector import first_episode_seed
+from modumorph.errors import ModumorphError
+from modumorph.policies.inputs import torch_observation
+
+
+@dataclass
+class RobotResult:
+    """Every episode of one robot, in slot order."""
+
+    name: str
+    returns: list[float] = field(default_factory=list)
+    lengths: list[int] = field(default_factory=list)
+    unstable: int = 0  # episodes that ended because the physics blew up
+
+    @property
+    def mean(self) -> float:
+        return float(np.mean(self.returns))
+
+
+def block_seeds(seed: int, robot: str, block: int) -> tuple[int, int]:
+    """(vector-env reset seed, action-noise seed) of one block of one robot."""
+    digest = int.from_bytes(hashlib.sha256(robot.encode("utf-8")).digest()[:8], "little")
+    env_seed, noise_seed = np.random.SeedSequence([seed, digest, block]).generate_state(
+        2, dtype=np.uint64
+    )
+    return int(env_seed) & (2**63 - 1), int(noise_seed) & (2**63 - 1)
+
+
+def block_counts(protocol) -> list[int]:
+    """Recorded envs of each block of a robot: full blocks, then the rest."""
+    block, episodes = protocol.block, protocol.episodes
+    return [min(block, episodes - j * block) for j in range(-(-episodes // block))]
+
+
+def _not_ended(name: str, protocol) -> ModumorphError:
+    return ModumorphError(
+        f"robot {name}: an episode did not end within {protocol.episode_steps} "
+        "steps (the env ignores its time limit)"
+    )
+
+
+def _unstable(info: dict, i: int) -> bool:
+    return "_unstable" in info and bool(info["_unstable"][i] and info["unstable"][i])
+
+
+# -- robot by robot -----------------------------------------------------------------------------
+
+
+def run_per_robot(policy, prepare, obs_norm, envs, names, protocol, todo, on_result) -> list:
+    """Each robot's blocks in turn in ``envs`` (``protocol.block`` envs; its sampler
+    ``.robot`` is set to the robot evaluated, so that autoresets stay on it)."""
+    out = []
+    for robot in todo:
+        envs.sampler.robot = robot
+        result = RobotResult(names[robot])
+        for j, count in enumerate(block_counts(protocol)):
+            _run_block(policy, prepare, obs_norm, envs, robot, j, count, protocol, result)
+        out.append(result)
+        if on_result is not None:
+            on_result(result)
+    return out
+
+
+def _run_block(
+    policy, prepare, obs_norm, envs, robot: int, j: int, count: int, protocol, result
+) -> None:
+    """First episode of ``count`` of the block's envs (the rest run but are not recorded)."""
+    env_seed, noise_seed = block_seeds(protocol.seed, result.name, j)
+    gen = torch.Generator().manual_seed(noise_seed)
+    n = envs.num_envs
+    obs, info = envs.reset(seed=env_seed, options={"robot_ids": [robot] * n})
+    returns = np.zeros(n)
+    lengths = np.zeros(n, np.int64)
+    unstable = np.zeros(n, bool)
+    done = np.zeros(n, bool)
+    done[count:] = True
+    for _ in range(protocol.episode_steps + 1):
+        if done.all():
+            break
+        action = _act(policy, prepare, obs_norm, obs, info["robot_id"], protocol.deterministic, gen)
+        obs, _, _, _, info = envs.step(action)
+        if "_episode" in info:
+            for i in np.flatnonzero(info["_episode"] & ~done):
+                returns[i] = info["episode"]["r"][i]
+                lengths[i] = info["episode"]["l"][i]
+                unstable[i] = _unstable(info, i)
+                done[i] = True
+    if not done.all():
+        raise _not_ended(result.name, protocol)
+    result.returns.extend(float(r) for r in returns[:count])
+    result.lengths.extend(int(x) for x in lengths[:count])
+    result.unstable += int(unstable[:count].sum())
+
+
+def _act(policy, prepare, obs_norm, obs, robot_ids, deterministic: bool, gen) -> np.ndarray:
+    tobs = torch_observation(obs, obs_norm)
+    with torch.inference_mode():
+        inp = prepare(tobs, torch.as_tensor(robot_ids))
+        # The noise is drawn from ``gen`` in both modes (see ActorCritic.sample_action).
+        return policy.sample_action(inp, deterministic, gen)[0].numpy()
+
+
+# -- many robots at once ------------------------------------------------------------------------
+
+
+class _Block:
+    """One block of one robot in a batched rollout: its seeds, noise draws and episodes."""
+
+    def __init__(self, robot: int, name: str, index: int, count: int, protocol):
+        self.robot, self.count = robot, count
+        env_seed, noise_seed = block_seeds(protocol.seed, name, index)
+        self.seeds = [first_episode_seed(env_seed, k) for k in range(count)]
+        self.gen = torch.Generator().manual_seed(noise_seed)
+        self.draws: list[torch.Tensor] = []
+        self.returns = np.zeros(count)
+        self.lengths = np.zeros(count, np.int64)
+        self.unstable = np.zeros(count, bool)
+        self.left = count  # episodes not ended yet
+
+    def noise(self, t: int, shape: tuple[int, ...]) -> torch.Tensor:
+        """The block's ``t``-th draw, ``(block, S, 2)``: drawn in order and kept while the
+        block runs (its envs may start at different steps)."""
+        while len(self.draws) <= t:
+            self.draws.append(torch.randn(shape, generator=self.gen))
+        return self.draws[t]
+
+
+class EpisodeQueue:
+    """The episodes of robots ``todo`` still to start, in order (robot, block, env), and
+    each robot's blocks as they run."""
+
+    def __init__(self, names: Sequence[str], protocol, todo: Sequence[int]):
+        self.names, self.protocol, self.todo = names, protocol, list(todo)
+        self.counts = block_counts(protocol)
+        self.items = [
+            (pos, j, k)
+            for pos in range(len(self.todo))
+            for j, count in enumerate(self.counts)
+            for k in range(count)
+        ]
+        self.next = 0  # the first item not started
+        self.blocks: dict[int, list[_Block]] = {}  # position in todo -> blocks started
+        self.emitted = 0  # robots handed on so far
+
+    def __len__(self) -> int:
+        return len(self.items)
+
+    def upcoming(self, n: int) -> list[int]:
+        """Robots of the next ``n`` episodes (beyond the last: the last robot again)."""
+        ahead = self.items[self.next : self.next + n] or self.items[-1:]
+        robots = [self.todo[pos] for pos, _, _ in ahead]
+        return robots + robots[-1:] * (n - len(robots))
+
+    def pop(self, n: int) -> list[tuple[_Block, int]]:
+        """The next ``n`` episodes (fewer at the end) as (block, env index in the block)."""
+        out = []
+        for pos, j, k in self.items[self.next : self.next + n]:
+            started = self.blocks.setdefault(pos, [])
+            if j == len(started):
+                robot = self.todo[pos]
+                started.append(_Block(robot, self.names[robot], j, self.counts[j], self.protocol))
+            out.append((started[j], k))
+        self.next += len(out)
+        return out
+
+    def ended(self) -> list[RobotResult]:
+        """The robots whose episodes all ended, and every robot's before them, in order
+        (each handed on once)."""
+        out = []
+        while self.emitted < len(self.todo):
+            started = self.blocks.get(self.emitted, [])
+            if len(started) < len(self.counts) or any(b.left for b in started):
+                break
+            result = RobotResult(self.names[self.todo[self.emitted]])
+            for b in started:
+                result.returns.extend(float(r) for r in b.returns)
+                result.lengths.extend(int(x) for x in b.lengths)
+                result.unstable += int(b.unstable.sum())
+            del self.blocks[self.emitted]
+            out.append(result)
+            self.emitted += 1
+        return out
+
+
+def run_batched(policy, prepare, obs_norm, envs, queue: EpisodeQueue, on_result) -> list:
+    """The episodes of ``queue`` in the slots of ``envs`` (whose sampler autoresets onto
+    ``queue.upcoming``, see :class:`EvalSampler`), each finished slot refilled at once;
+    results and ``on_result`` in ``todo`` order, each robot once it and every robot
+    before it have ended."""
+    protocol, n = queue.protocol, envs.num_envs
+    slot: list[tuple[_Block, int] | None] = [None] * n  # (block, env k) of each slot
+    steps = np.zeros(n, np.int64)  # steps of each slot's episode so far
+    out: list[RobotResult] = []
+
+    def start(free: list[int], obs):
+        items = queue.pop(len(free))
+        if not items:
+            return obs
+        for i, item in zip(free, items, strict=False):
+            slot[i], steps[i] = item, 0
+        robots, seeds = [b.robot for b, _ in items], [b.seeds[k] for b, k in items]
+        return envs.reset_envs(free[: len(items)], robots, seeds)
+
+    obs, _ = envs.reset(options={"robot_ids": queue.upcoming(n)})
+    obs = start(list(range(n)), obs)
+    while any(item is not None for item in slot):
+        action = _act_slots(policy, prepare, obs_norm, obs, envs.robot_ids, protocol, slot, steps)
+        obs, _, _, _, info = envs.step(action)
+        steps += 1
+        ended = info["_episode"]
+        for i, item in enumerate(slot):
+            if item is None:
+                continue
+            block, k = item
+            if ended[i]:
+                block.returns[k] = info["episode"]["r"][i]
+                block.lengths[k] = info["episode"]["l"][i]
+                block.unstable[k] = _unstable(info, i)
+                block.left -= 1
+                slot[i] = None
+            elif steps[i] > protocol.episode_steps:
+                raise _not_ended(queue.names[block.robot], protocol)
+        for result in queue.ended():
+            out.append(result)
+            if on_result is not None:
+                on_result(result)
+        obs = start([int(i) for i in np.flatnonzero(ended)], obs)
+    return out
+
+
+def _act_slots(policy, prepare, obs_norm, obs, robot_ids, protocol, slot, steps) -> np.ndarray:
+    """Actions of every slot in one policy call; each running episode's noise is the row of
+    its block's draw for its step, added as ``ActorCritic.sample_action`` adds it. Idle
+    slots act with the mean (their episodes are not recorded)."""
+    tobs = torch_observation(obs, obs_norm)
+    with torch.inference_mode():
+        inp = prepare(tobs, torch.as_tensor(robot_ids))
+        action, mean = policy.sample_action(inp, True)
+        if protocol.deterministic:
+            return action.numpy()
+        noise = torch.zeros_like(mean)
+        shape = (protocol.block, *mean.shape[1:])
+        running = torch.zeros(len(slot), 1, 1, dtype=torch.bool)
+        for i, item in enumerate(slot):
+            if item is not None:
+                noise[i] = item[0].noise(int(steps[i]), shape)[item[1]]
+                running[i] = True
+        sampled = mean + torch.exp(policy.log_std.float()) * noise
+        return torch.where((tobs["action_mask"] != 0) & running, sampled, action).numpy()
+
+
+# -- the sampler of both ------------------------------------------------------------------------
+
+
+class EvalSampler:
+    """Autoresets of an evaluation's vector env: onto the robot evaluated (robot by robot),
+    or onto the robots of the next episodes to start, in slot order (batched: the vector
+    env draws for its finished envs in ascending order, the order the rollout refills
+    them in, so the reset with the episode's own seed that follows reuses that env object
+    instead of building another robot's)."""
+
+    def __init__(self, num_robots: int, upcoming: Callable[[int], list[int]] | None = None):
+        self.num_robots = num_robots
+        self.robot = 0
+        self.upcoming = upcoming
+
+    def sample(self, n: int) -> np.ndarray:
+        if self.upcoming is not None:
+            return np.asarray(self.upcoming(int(n)), dtype=np.int64)
+        return np.full(int(n), self.robot, dtype=np.int64)
+
+    def update(self, robot_ids, lengths) -> None:
+        pass
+
+    def end_iteration(self) -> None:
+        pass
+
+    def probabilities(self) -> np.ndarray:
+        p = np.zeros(self.num_robots)
+        p[self.robot] = 1.0
+        return p
+
+    def reseed(self, seed) -> None:
+        pass
+
+    def state_dict(self) -> dict:
+        return {"robot": self.robot}
+
+    def load_state_dict(self, state: dict) -> None:
+        self.robot = int(state["robot"])
