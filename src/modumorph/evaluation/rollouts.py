@@ -175,10 +175,8 @@ class EpisodeQueue:
         return len(self.items)
 
     def upcoming(self, n: int) -> list[int]:
-        """Robots of the next ``n`` episodes (beyond the last: the last robot again)."""
-        ahead = self.items[self.next : self.next + n] or self.items[-1:]
-        robots = [self.todo[pos] for pos, _, _ in ahead]
-        return robots + robots[-1:] * (n - len(robots))
+        """Robots of the next ``n`` episodes to start (fewer at the end)."""
+        return [self.todo[pos] for pos, _, _ in self.items[self.next : self.next + n]]
 
     def pop(self, n: int) -> list[tuple[_Block, int]]:
         """The next ``n`` episodes (fewer at the end) as (block, env index in the block)."""
@@ -283,23 +281,27 @@ def _act_slots(policy, prepare, obs_norm, obs, robot_ids, protocol, slot, steps)
 
 class EvalSampler:
     """Autoresets of an evaluation's vector env: onto the robot evaluated (robot by robot),
-    or onto the robots of the next episodes to start, in slot order (batched: the vector
-    env draws for its finished envs in ascending order, the order the rollout refills
-    them in, so the reset with the episode's own seed that follows reuses that env object
-    instead of building another robot's)."""
+    or (batched, ``upcoming`` given) onto the robots of the next episodes to start, and an
+    env left without one onto the robot it ran. The vector env draws for its finished envs
+    in ascending order right after passing their robots to :meth:`update` (with
+    ``auto_update_sampler``), and the rollout refills them in that order, so the reset with
+    each episode's own seed that follows reuses the env object the autoreset took."""
 
     def __init__(self, num_robots: int, upcoming: Callable[[int], list[int]] | None = None):
         self.num_robots = num_robots
         self.robot = 0
         self.upcoming = upcoming
+        self.ended: list[int] = []  # robots of the envs that just finished, in env order
 
     def sample(self, n: int) -> np.ndarray:
-        if self.upcoming is not None:
-            return np.asarray(self.upcoming(int(n)), dtype=np.int64)
-        return np.full(int(n), self.robot, dtype=np.int64)
+        if self.upcoming is None:
+            return np.full(int(n), self.robot, dtype=np.int64)
+        robots = self.upcoming(int(n))
+        robots += self.ended[len(robots) : n] or [self.robot] * (n - len(robots))
+        return np.asarray(robots, dtype=np.int64)
 
     def update(self, robot_ids, lengths) -> None:
-        pass
+        self.ended = [int(r) for r in robot_ids]
 
     def end_iteration(self) -> None:
         pass

@@ -221,18 +221,13 @@ def rollout_robots(
         raise ConfigError(f"evaluation batch: expected a positive integer, got {batch!r}")
     if not todo:
         return []
-    queue = None
-    if batch == 1:
-        sampler = EvalSampler(len(names))
-        slots = protocol.block
-    else:
-        queue = EpisodeQueue(names, protocol, todo)
-        sampler = EvalSampler(len(names), queue.upcoming)
-        slots = min(batch * protocol.block, len(queue))
+    queue = None if batch == 1 else EpisodeQueue(names, protocol, todo)
+    sampler = EvalSampler(len(names), None if queue is None else queue.upcoming)
+    slots = protocol.block if queue is None else min(batch * protocol.block, len(queue))
     per_worker = -(-slots // max(1, workers))
     envs = MultiRobotVectorEnv(
         make_env, len(names), slots, sampler, num_workers=workers, seed=protocol.seed,
-        max_cached_envs=2 * per_worker, auto_update_sampler=False,
+        max_cached_envs=2 * per_worker, auto_update_sampler=queue is not None,
     )  # fmt: skip
     policy.eval()
     # The rollout fast path (per-env-slot per-robot work) for a real policy; the policy does
