@@ -265,14 +265,13 @@ def _act_slots(policy, prepare, obs_norm, obs, robot_ids, protocol, slot, steps)
         action, mean = policy.sample_action(inp, True)
         if protocol.deterministic:
             return action.numpy()
-        noise = torch.zeros_like(mean)
-        shape = (protocol.block, *mean.shape[1:])
-        running = torch.zeros(len(slot), 1, 1, dtype=torch.bool)
-        for i, item in enumerate(slot):
-            if item is not None:
-                noise[i] = item[0].noise(int(steps[i]), shape)[item[1]]
-                running[i] = True
-        sampled = mean + torch.exp(policy.log_std.float()) * noise
+        shape, idle = (protocol.block, *mean.shape[1:]), torch.zeros(mean.shape[1:])
+        rows = [
+            idle if item is None else item[0].noise(int(t), shape)[item[1]]
+            for item, t in zip(slot, steps, strict=True)
+        ]
+        sampled = mean + torch.exp(policy.log_std.float()) * torch.stack(rows)
+        running = torch.tensor([item is not None for item in slot]).view(-1, 1, 1)
         return torch.where((tobs["action_mask"] != 0) & running, sampled, action).numpy()
 
 
