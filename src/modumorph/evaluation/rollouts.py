@@ -244,6 +244,8 @@ def run_batched(policy, prepare, obs_norm, envs, queue: EpisodeQueue, on_result)
                 block.lengths[k] = info["episode"]["l"][i]
                 block.unstable[k] = _unstable(info, i)
                 block.left -= 1
+                if not block.left:
+                    block.draws = []  # every episode of the block has ended
                 slot[i] = None
             elif steps[i] > protocol.episode_steps:
                 raise _not_ended(queue.names[block.robot], protocol)
