@@ -108,5 +108,9 @@ def in_progress(run: Path, steps: int) -> str:
         logged = ()
     if not len(logged):
         return "in progress (resumes from its checkpoint)"
-    return (f"in progress: {int(logged[-1]) / 1e6:.2f}M of {steps / 1e6:.2f}M env steps "
-            "logged (resumes from its checkpoint)")  # fmt: skip
+
+    def amount(n: int) -> str:
+        return f"{n / 1e6:.2f}M" if n >= 1e6 else f"{n:,}"
+
+    return (f"in progress: {amount(int(logged[-1]))} of {amount(steps)} env steps logged "
+            "(resumes from its checkpoint)")  # fmt: skip

@@ -168,9 +168,11 @@ def train(plan: Plan, places: Places, r: StudyRun, slots: Slots, log: Path | Non
     if (run / TRAINED).is_file():
         return
     run.mkdir(parents=True, exist_ok=True)
-    with open(run / COMMITS, "a") as f:  # the code each stretch of training ran on
-        f.write(_commit() + "\n")
     share = slots.train_overrides(plan)
+    # each stretch of training: the code it ran on and its share of the machine (a resume's
+    # workers and threads are not written into config.yaml)
+    with open(run / COMMITS, "a") as f:
+        f.write(" ".join([_commit(), *share]) + "\n")
     if (run / "checkpoint.pt").is_file():
         code = modumorph("train", "--resume", str(run), "--no-progress", *share, log=log)
     else:
@@ -208,7 +210,26 @@ def make_variants(plan: Plan, places: Places) -> Path:
         )  # fmt: skip
         if code != 0:
             raise RunStopped(f"making the variant robots stopped (exit {code})")
+    describe_variants(places)
     return places.variants
+
+
+def describe_variants(places: Places) -> None:
+    """``variants.json`` in the results: which robots were varied and how (the folder's own
+    ``vary.json`` less its machine path), and a digest of every variant file, so that another
+    machine can tell whether its variants are the same robots."""
+    import hashlib
+
+    vary = places.variants / "vary.json"
+    data = json.loads(vary.read_text()) if vary.is_file() else {}
+    data.pop("source_dir", None)
+    digest = hashlib.sha256()
+    for path in sorted(places.variants.glob("*/xml/*.xml")):
+        digest.update(path.relative_to(places.variants).as_posix().encode())
+        digest.update(path.read_bytes())
+    data["xml_sha256"] = digest.hexdigest()
+    places.docs.mkdir(parents=True, exist_ok=True)
+    write_text_atomic(places.docs / "variants.json", json.dumps(data, indent=1) + "\n")
 
 
 def evaluate_variants(plan: Plan, places: Places, r: StudyRun, slots: Slots,
@@ -238,9 +259,11 @@ def record(places: Places, r: StudyRun) -> None:
             if (src / f).is_file():
                 (tmp / "evaluation" / name).mkdir(parents=True, exist_ok=True)
                 shutil.copy2(src / f, tmp / "evaluation" / name / f)
-    commits = (run / COMMITS).read_text().split() if (run / COMMITS).is_file() else []
+    stretches = (run / COMMITS).read_text().splitlines() if (run / COMMITS).is_file() else []
     info = {"run": r.key, "arm": r.arm.name, "method": r.arm.method, "task": r.cell.task,
-            "seed": r.seed, "overrides": [*r.arm.overrides], "commits": commits,
+            "seed": r.seed, "overrides": [*r.arm.overrides],
+            "commits": [line.split()[0] for line in stretches if line.strip()],
+            "stretches": stretches,
             **machine_info(run / "config.yaml")}  # fmt: skip
     write_text_atomic(tmp / INFO, json.dumps(info, indent=1) + "\n")
     old = dest.with_name(dest.name + ".old")

@@ -55,7 +55,7 @@ PAPER = {
 PAPER_STEPS = {"ft": 100e6, "incline": 100e6, "exploration": 100e6, "vt": 200e6,
                "obstacles": 200e6}  # fmt: skip
 PAPER_EPISODES = 64
-SCORES = (("zero_shot_mean", "all test files (the published split)"),
+SCORES = (("zero_shot_mean", "all test files (the published split, comparable with the paper)"),
           ("zero_shot_distinct_unseen", "distinct test robots that no training robot "
            "duplicates"))  # fmt: skip
 
@@ -161,7 +161,8 @@ def paper_table(plan: Plan, summary: Sequence[dict], score: str) -> str:
                 text += f" ({len(v)} of {len(plan.seeds)} seeds)"
             cells.append(text)
         steps = max((c.steps for c in plan.cells if c.task == task), default=0)
-        label = f"{TASK_LABELS.get(task, task)} ({steps / 1e6:g}M of the paper's " \
+        budget = f"{steps / 1e6:g}M" if steps >= 1e6 else f"{steps:,} steps"
+        label = f"{TASK_LABELS.get(task, task)} ({budget} of the paper's " \
             f"{PAPER_STEPS[task] / 1e6:g}M)"  # fmt: skip
         lines.append(f"| {label} | " + " | ".join(cells) + " |")
         paper = [("{} ± {}".format(*PAPER[task][a]) if a in PAPER.get(task, {}) else "–")
@@ -230,7 +231,7 @@ def collect(plan: Plan, places: Places) -> list[dict]:
              "in its row; underlined: not significantly different from the best (Welch's "
              "t-test, p >= 0.05, at least 2 seeds each).", ""]  # fmt: skip
     for score, what in SCORES:
-        parts += [f"## On the {what}", "", paper_table(plan, summary, score)]
+        parts += [f"## Zero-shot on {what}", "", paper_table(plan, summary, score)]
         parts += comparisons(summary, score) + [""]
     reruns = [r for r in summary if r["group"] != r["task"]]
     if reruns:
