@@ -173,7 +173,10 @@ def test_end_to_end_on_a_trained_run(trained, capsys):
         assert len(data["robots"][robot]["returns"]) == 2
         assert data["robots"][robot]["lengths"] == [100, 100]  # no fall termination
         assert robot in out
-    assert "protocol: paper: 2 episodes per robot, sampled actions, no fall termination" in out
+    assert (
+        "protocol: paper: 2 episodes per robot (the paper's is 64), sampled actions, no fall "
+        "termination" in out
+    )
     assert f"suite mean: {data['suite_mean']:.2f}" in out
     # rerun: nothing left to do, same table
     assert main(args) == 0
@@ -323,8 +326,9 @@ def test_falls_are_waived_on_ft_and_vt_only_as_the_published_script(name, tmp_pa
         recorded = read_evaluation(ev.path)["protocol"]
         assert recorded["ends_on_fall"] is expected and recorded["falls_waived_on"] == ["ft", "vt"]
         words = "episodes end on falls" if expected else "no fall termination"
-        assert recorded["description"].startswith(f"{name}: 1 episode per robot, sampled "
-                                                  f"actions, {words} (published rule")  # fmt: skip
+        own = {"paper": "the paper's is 64", "published": "the published script's is 32"}[name]
+        assert recorded["description"].startswith(f"{name}: 1 episode per robot ({own}), "
+                                                  f"sampled actions, {words} (published rule")  # fmt: skip
     assert (
         forced.to_dict("ft")["ends_on_fall"] is True and forced.to_dict()["falls_waived_on"] == []
     )

@@ -104,8 +104,13 @@ class EvalProtocol:
         return f"no fall termination ({rule})"
 
     def describe(self, task: str | None = None) -> str:
+        """The protocol in words; a count of episodes other than the protocol's own says so
+        (the paper's is 64 per robot, the published script's 32)."""
+        own = PROTOCOL_EPISODES.get(self.name)
+        whose = {"paper": "the paper's", "published": "the published script's"}.get(self.name)
+        departs = f" ({whose} is {own})" if own and own != self.episodes else ""
         return (
-            f"{self.name}: {_plural(self.episodes, 'episode')} per robot, "
+            f"{self.name}: {_plural(self.episodes, 'episode')} per robot{departs}, "
             f"{'deterministic (mean) actions' if self.deterministic else 'sampled actions'}, "
             f"{self.falls(task)}, "
             f"seed {self.seed}, {_plural(self.block, 'env')} per robot, "
