@@ -12,7 +12,8 @@ both ways and their ratio, and checks that every robot's returns and lengths are
 both ways (the largest absolute difference must be 0). Appends one JSON line to
 ``benchmarks/results/evaluate.jsonl`` (``--out``): what was run, the command, the commit,
 the CPU model and flags, the precision (fp32: evaluation uses no autocast), the torch and
-MuJoCo versions, the date, and the figures.
+MuJoCo versions, the date, the figures, and the 1-minute load average before and after (on
+a shared machine, what else was running).
 """
 
 from __future__ import annotations
@@ -20,6 +21,7 @@ from __future__ import annotations
 import argparse
 import datetime
 import json
+import os
 import platform
 import sys
 import time
@@ -98,6 +100,7 @@ def main(argv: list[str] | None = None) -> int:
     names = tuple(suite.names[: args.count])
     suite = Suite(suite.root, names)
     model, flags = cpu_info()
+    load_before = os.getloadavg()[0]
     print(f"{args.policy} on {len(names)} robots of {suite.root}, {args.workers} workers, "
           f"{args.episode_steps}-step episodes, fp32; CPU {model}")  # fmt: skip
     numbers, flip = [], False
@@ -147,6 +150,8 @@ def main(argv: list[str] | None = None) -> int:
         "numbers": numbers,
         "baseline": "rollout_robots(batch=1), robot by robot",
         "ratio": {str(n["episodes_per_robot"]): n["ratio"] for n in numbers},
+        "load_average_1min": [round(load_before, 2), round(os.getloadavg()[0], 2)],
+        "cpus": os.cpu_count(),
     }
     if not args.no_record:
         args.out.parent.mkdir(parents=True, exist_ok=True)
