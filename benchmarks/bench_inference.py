@@ -14,7 +14,7 @@ medians and their ratio are printed, so a noisy or shared machine still gives a 
   plain forward, batch grouping by robot); ``new``: ``RolloutStepper(policy).act``; ``plain``
   (``per_robot_cache=False``, the reference per-sample path) is timed too and is the
   yardstick of the max |difference|.
-* ``trainer``: ``Trainer._collect`` of the cpu preset (default suite, its 2 env workers, every
+* ``trainer``: ``Trainer.collect`` of the cpu preset (default suite, its 2 env workers, every
   robot compiled first), once with the stepper and once with the trainer's ``RolloutStepper``
   replaced by the plain ``policy.act`` path; the trainer's own ``time_inference`` and
   ``time_sim`` timers.
@@ -120,7 +120,7 @@ def bench_policy(args) -> dict:
 
 
 def bench_trainer(args) -> dict:
-    import modumorph.training.trainer as trainer_module
+    import modumorph.training.ppo as ppo_module
     from modumorph.robots.suites import resolve_suite
     from modumorph.training.trainer import Trainer
 
@@ -128,16 +128,16 @@ def bench_trainer(args) -> dict:
     trainer = Trainer(cfg, resolve_suite(cfg.robots), None, progress=False)
     try:
         trainer.envs.preload()
-        fast = trainer_module.RolloutStepper
-        obs, robot_ids = trainer._reset_envs()
-        warm = trainer._collect(obs, robot_ids)  # warm-up
+        fast = ppo_module.RolloutStepper
+        obs, robot_ids = trainer.reset_envs()
+        warm = trainer.collect(obs, robot_ids)  # warm-up
         obs, robot_ids = warm.obs, warm.robot_ids
         samples: dict[str, dict[str, list[float]]] = {}
         for _ in range(args.rounds):
             for name in ("old", "new"):
-                trainer_module.RolloutStepper = fast if name == "new" else OldPath
+                ppo_module.RolloutStepper = fast if name == "new" else OldPath
                 t0 = time.perf_counter()
-                got = trainer._collect(obs, robot_ids)
+                got = trainer.collect(obs, robot_ids)
                 obs, robot_ids, t_sim, t_inf = (
                     got.obs,
                     got.robot_ids,
@@ -149,7 +149,7 @@ def bench_trainer(args) -> dict:
                 row["inference"].append(t_inf)
                 row["sim"].append(t_sim)
                 row["wall"].append(wall)
-        trainer_module.RolloutStepper = fast
+        ppo_module.RolloutStepper = fast
     finally:
         trainer.envs.close()
     steps = cfg.ppo.rollout_steps
@@ -183,7 +183,7 @@ def _print(row: dict) -> None:
     else:
         med, inf = row["seconds_per_collect"], row["inference_ms_per_step"]
         print(
-            f"trainer {row['method']}: cpu preset _collect ({row['envs']} envs x "
+            f"trainer {row['method']}: cpu preset collect ({row['envs']} envs x "
             f"{row['steps']} steps), median of {row['rounds']} rounds"
         )
         for name in ("old", "new"):

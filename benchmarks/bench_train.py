@@ -115,7 +115,7 @@ class _Capture:
 
 def time_update(policy, batch, ppo_cfg, epochs: int, bf16: bool, seed: int) -> dict:
     """Seconds per minibatch step of a PPO update on ``batch`` with a copy of ``policy``."""
-    from modumorph.training.ppo import make_optimizer, ppo_update
+    from modumorph.training.update import make_optimizer, ppo_update
 
     pol = copy.deepcopy(policy)
     opt = make_optimizer(pol, ppo_cfg, next(pol.parameters()).device)  # the trainer's Adam
@@ -130,6 +130,7 @@ def time_update(policy, batch, ppo_cfg, epochs: int, bf16: bool, seed: int) -> d
 
 
 def bench_one(args, preset: str, method: str) -> dict:
+    import modumorph.training.ppo as ppo_mod
     import modumorph.training.trainer as trainer_mod
     from modumorph.commands.train import training_suite
     from modumorph.runs.run_dir import RunDir
@@ -137,18 +138,18 @@ def bench_one(args, preset: str, method: str) -> dict:
     cfg = make_config(args, preset, method)
     suite = training_suite(cfg.robots, cfg.num_tokens)
     run = RunDir.create(Path(args.runs_dir) / f"{preset}-{method}", cfg, force=True)
-    capture = _Capture(trainer_mod.ppo_update)
+    capture = _Capture(ppo_mod.ppo_update)
     t0 = time.perf_counter()
     trainer = trainer_mod.Trainer(cfg, suite, run, progress=False)
     trainer.envs.preload()
     setup = time.perf_counter() - t0
-    trainer_mod.ppo_update = capture
+    ppo_mod.ppo_update = capture
     try:
         t0 = time.perf_counter()
         result = trainer.train()
         train_wall = time.perf_counter() - t0
     finally:
-        trainer_mod.ppo_update = capture.fn
+        ppo_mod.ppo_update = capture.fn
     if result.interrupted:
         raise SystemExit(f"{preset}/{method}: interrupted")
     rows = [json.loads(line) for line in (run.path / "metrics.jsonl").read_text().splitlines()]

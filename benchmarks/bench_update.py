@@ -10,7 +10,7 @@ Usage (from the repository root)::
     python benchmarks/bench_update.py update --batches /tmp/batches --json
     # torch.compile (inductor) against eager, alternating in one process
     python benchmarks/bench_update.py update --batches /tmp/batches --compile layers --repeats 4
-    # time the rollout (``Trainer._collect``): inference and simulation per collect
+    # time the rollout (``Trainer.collect``): inference and simulation per collect
     python benchmarks/bench_update.py collect --robots ../shared/unimals_100/train --json
 
 Why: a whole training iteration on a noisy 2-core VM swings by +-30 % from one run to the
@@ -21,7 +21,7 @@ resolves it, the trainer's threads; the median and the fastest of ``--repeats`` 
 (the fastest is the least disturbed by other tenants of a shared machine); it also prints a
 checksum of the updated parameters,
 so two checkouts can be seen to compute the same numbers. ``collect`` times
-``Trainer._collect`` after a warm-up collect (every robot compiled first).
+``Trainer.collect`` after a warm-up collect (every robot compiled first).
 
 Against another commit, run this checkout's script in both (an absolute path: bench_commits
 then imports each checkout's library with this script)::
@@ -62,11 +62,11 @@ def record(args) -> None:
     for method in args.methods:
         trainer = _trainer(method, args.robots)
         try:
-            got = trainer._collect(*trainer._reset_envs())
+            got = trainer.collect(*trainer.reset_envs())
             for _ in range(args.collects - 1):
-                got = trainer._collect(got.obs, got.robot_ids)
-            batch = trainer._returns(got)
-            trainer._normalise_advantages(batch)
+                got = trainer.collect(got.obs, got.robot_ids)
+            batch = trainer.returns(got)
+            trainer.alg.normalise_advantages(batch)
         finally:
             trainer.envs.close()
         path = out / f"{method}.pt"
@@ -81,7 +81,7 @@ def _replay(model, state: dict, saved, ppo, cfg, seed: int):
     time: ``deepcopy`` of a module whose ``forward`` was compiled keeps the compiled
     function of the original, which then runs (and takes gradients for) the original's
     parameters."""
-    from modumorph.training.ppo import make_optimizer, ppo_update
+    from modumorph.training.update import make_optimizer, ppo_update
 
     model.load_state_dict(state)
     opt = make_optimizer(model, ppo, torch.device("cpu"))
@@ -181,11 +181,11 @@ def collect(args) -> list[dict]:
     for method in args.methods:
         trainer = _trainer(method, args.robots)
         try:
-            got = trainer._collect(*trainer._reset_envs())  # warm-up
+            got = trainer.collect(*trainer.reset_envs())  # warm-up
             inf, sim, wall = [], [], []
             for _ in range(args.repeats):
                 t0 = time.perf_counter()
-                got = trainer._collect(got.obs, got.robot_ids)
+                got = trainer.collect(got.obs, got.robot_ids)
                 wall.append(time.perf_counter() - t0)
                 inf.append(got.time_inference)
                 sim.append(got.time_sim)
@@ -209,7 +209,7 @@ def main(argv=None) -> int:
     u.add_argument("--compile", choices=["layers", "whole"],
                    help="torch.compile the encoder layers or the whole evaluate_actions and "
                         "time it against eager, alternating in this process (--repeats pairs)")  # fmt: skip
-    c = sub.add_parser("collect", help="time Trainer._collect")
+    c = sub.add_parser("collect", help="time Trainer.collect")
     for s in (r, c):
         s.add_argument("--robots", default="default")
         s.add_argument("--methods", nargs="+", default=["modumorph", "metamorph-star"])

@@ -165,3 +165,100 @@ def test_the_checker_flags_an_import_from_evaluation_into_training():
         ("modumorph.evaluation.x", "modumorph.training.trainer"),
         ("modumorph.envs.tasks", "modumorph.training.trainer"),
     }
+
+
+# -- private names --------------------------------------------------------------------------
+ROOT = PACKAGE.parents[1]
+CHECKED = ("src", "tests", "benchmarks")
+# Private by name only: the public API of namedtuples, and os._exit.
+CONVENTIONS = {"_exit", "_replace", "_asdict", "_make", "_fields"}
+# Known exceptions (file, name), each with its reason; like KNOWN_UPWARD it only shrinks.
+KNOWN_PRIVATE: set[tuple[str, str]] = {
+    # the reference env step re-implements UnimalEnv.step line by line to compare with it
+    ("tests/envs/_reference.py", "_info"),
+    # the published-model test drives the benchmark's setup without its command line
+    ("tests/test_bench_reference_model.py", "_setup"),
+}
+
+
+def _defined_here(tree: ast.AST) -> set[str]:
+    """The private attributes a file's own objects have: its classes' members and the
+    attributes it assigns (a module-level ``_helper`` is no attribute of an object)."""
+    out = set()
+    for node in ast.walk(tree):
+        if isinstance(node, ast.ClassDef):
+            for item in node.body:
+                if isinstance(item, (ast.FunctionDef, ast.AsyncFunctionDef, ast.ClassDef)):
+                    out.add(item.name)
+                elif isinstance(item, (ast.Assign, ast.AnnAssign)):
+                    targets = item.targets if isinstance(item, ast.Assign) else [item.target]
+                    out.update(t.id for t in targets if isinstance(t, ast.Name))
+        elif isinstance(node, ast.Attribute) and isinstance(node.ctx, ast.Store):
+            out.add(node.attr)
+    return {n for n in out if n.startswith("_")}
+
+
+def _foreign_private(source: str) -> set[str]:
+    """Private names that ``source`` calls (or patches with ``setattr``) on another module's
+    object: ``obj._name(...)`` where ``obj`` is not ``self``, ``cls`` or ``super()`` and the
+    file defines no ``_name`` itself."""
+    tree = ast.parse(source)
+    here = _defined_here(tree)
+    used = set()
+    for node in ast.walk(tree):
+        if not isinstance(node, ast.Call):
+            continue
+        func = node.func
+        if isinstance(func, ast.Attribute) and func.attr.startswith("_"):
+            owner = func.value
+            if isinstance(owner, ast.Name) and owner.id in ("self", "cls"):
+                continue
+            if isinstance(owner, ast.Call) and getattr(owner.func, "id", "") == "super":
+                continue
+            used.add(func.attr)
+        elif isinstance(func, ast.Attribute) and func.attr == "setattr" and len(node.args) > 1:
+            name = node.args[1]
+            if isinstance(name, ast.Constant) and isinstance(name.value, str):
+                used.add(name.value)
+    return {
+        n for n in used
+        if n.startswith("_") and not n.startswith("__") and n not in here | CONVENTIONS
+    }  # fmt: skip
+
+
+def _private_calls() -> set[tuple[str, str]]:
+    out = set()
+    for folder in CHECKED:
+        for path in sorted((ROOT / folder).rglob("*.py")):
+            for name in _foreign_private(path.read_text()):
+                out.add((path.relative_to(ROOT).as_posix(), name))
+    return out
+
+
+def test_no_module_calls_another_modules_private_names():
+    """What a benchmark or a test needs of a module is its public API: a private name is
+    free to change with its module."""
+    found = _private_calls()
+    assert sorted(found - KNOWN_PRIVATE) == [], "private names called across modules"
+    assert sorted(KNOWN_PRIVATE - found) == [], "fixed: remove from KNOWN_PRIVATE"
+
+
+def test_the_private_name_checker_flags_calls_and_patches_from_outside():
+    source = """
+class Mine:
+    def _own(self):
+        return self._own()
+
+def _collect():
+    pass
+
+def use(trainer, monkeypatch, t):
+    trainer._collect()
+    Trainer._gather(t)
+    t._own()
+    super()._load()
+    os._exit(1)
+    monkeypatch.setattr(Trainer, "_update", None)
+    trainer.collect()
+"""
+    assert _foreign_private(source) == {"_collect", "_gather", "_update"}

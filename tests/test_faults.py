@@ -30,7 +30,6 @@ from modumorph.robots.generate import generate_suite
 from modumorph.runs.checkpoint import load_checkpoint, save_checkpoint
 from modumorph.runs.logger import MetricsLogger
 from modumorph.training import ppo as ppo_mod
-from modumorph.training import trainer as trainer_mod
 
 SMOKE = ["--preset", "smoke", "--no-progress"]
 
@@ -80,7 +79,7 @@ def iterations(run: Path) -> tuple[list[int], list[int]]:
 
 def interrupted_run(monkeypatch, capsys, suite: Path, out: Path, steps: int, at: int, *extra):
     """A run stopped by Ctrl-C during iteration ``at`` (checkpoint after ``at - 1``)."""
-    real, calls = trainer_mod.ppo_update, {"n": 0}
+    real, calls = ppo_mod.ppo_update, {"n": 0}
 
     def update(*args, **kwargs):
         calls["n"] += 1
@@ -88,10 +87,10 @@ def interrupted_run(monkeypatch, capsys, suite: Path, out: Path, steps: int, at:
             raise KeyboardInterrupt
         return real(*args, **kwargs)
 
-    monkeypatch.setattr(trainer_mod, "ppo_update", update)
+    monkeypatch.setattr(ppo_mod, "ppo_update", update)
     code, _, _ = cli(capsys, "train", *SMOKE, "--robots", suite, "--out", out, "--steps", steps,
                      *extra)  # fmt: skip
-    monkeypatch.setattr(trainer_mod, "ppo_update", real)
+    monkeypatch.setattr(ppo_mod, "ppo_update", real)
     assert code == 130 and load_checkpoint(out / "checkpoint.pt")["iteration"] == at - 1
 
 

@@ -7,7 +7,7 @@ from pathlib import Path
 import pytest
 import torch
 
-import modumorph.training.trainer as trainer_module
+import modumorph.training.ppo as ppo_module
 from modumorph.robots.generate import generate_suite
 from modumorph.robots.suites import open_suite
 from modumorph.runs.config import resolve_train_config
@@ -47,9 +47,9 @@ def _collect(suite: Path, method: str, plain: bool, monkeypatch) -> dict:
     trainer = Trainer(resolve_train_config("smoke", layer), open_suite(suite), None, False)
     try:
         if plain:
-            monkeypatch.setattr(trainer_module, "RolloutStepper", _PlainStepper)
-        obs, robot_ids = trainer._reset_envs()
-        return trainer._returns(trainer._collect(obs, robot_ids))
+            monkeypatch.setattr(ppo_module, "RolloutStepper", _PlainStepper)
+        obs, robot_ids = trainer.reset_envs()
+        return trainer.returns(trainer.collect(obs, robot_ids))
     finally:
         trainer.envs.close()
 
@@ -67,7 +67,7 @@ def test_collect_equals_the_plain_path(suite, method, monkeypatch):
         assert torch.allclose(value.float(), plain["obs"][key].float(), atol=1e-5), key
 
 
-class _RecordingStepper(trainer_module.RolloutStepper):
+class _RecordingStepper(ppo_module.RolloutStepper):
     """The trainer's stepper that also records, at every step, the critic's value of what
     the actor saw (the per-step values the trainer computed before it batched them)."""
 
@@ -84,14 +84,14 @@ def test_batched_rollout_values_equal_the_per_step_critic(suite, method, monkeyp
     critic's values at each step (metamorph: with its seeded embedding dropout, in train
     mode, as the actions were sampled)."""
     _RecordingStepper.seen = []
-    monkeypatch.setattr(trainer_module, "RolloutStepper", _RecordingStepper)
+    monkeypatch.setattr(ppo_module, "RolloutStepper", _RecordingStepper)
     layer = {"robots": str(suite), "method": method, "eval_robots": None, "deterministic": True,
              "ppo": {"num_envs": 4, "rollout_steps": 40, "minibatch_size": 48}}  # fmt: skip
     trainer = Trainer(resolve_train_config("smoke", layer), open_suite(suite), None, False)
     try:
         assert trainer.policy.cfg.embed_dropout == (0.1 if method == "metamorph" else 0.0)
-        obs, robot_ids = trainer._reset_envs()
-        batch = trainer._returns(trainer._collect(obs, robot_ids))
+        obs, robot_ids = trainer.reset_envs()
+        batch = trainer.returns(trainer.collect(obs, robot_ids))
     finally:
         trainer.envs.close()
     per_step = torch.cat(_RecordingStepper.seen)

@@ -21,6 +21,7 @@ import time
 import torch
 
 from modumorph.commands import main as cli_main
+from modumorph.training import ppo as ppo_mod
 from modumorph.training import trainer as trainer_mod
 
 
@@ -44,13 +45,14 @@ def _install(mode: str, out: str, rank: int) -> None:
                 {
                     "params": _params(self.policy),
                     "obs_norm": {
-                        k: torch.from_numpy(v) for k, v in self.obs_norm.rms.state_dict().items()
+                        k: torch.from_numpy(v)
+                        for k, v in self.policy.obs_norm.rms.state_dict().items()
                     },
                     "reward": {
                         k: torch.as_tensor(v)
-                        for k, v in self.reward_scaler.rms.state_dict().items()
+                        for k, v in self.alg.reward_scaler.rms.state_dict().items()
                     },
-                    "shard": [self.suite.names[i] for i in self.shard],
+                    "shard": [self.suite.names[i] for i in self.collector.shard],
                     "probabilities": torch.from_numpy(self.envs.sampler.probabilities()),
                     "iteration": self.iteration,
                     "layout": [
@@ -67,7 +69,7 @@ def _install(mode: str, out: str, rank: int) -> None:
 
         Trainer.train = train_and_dump
     elif mode == "first":
-        real_norm = Trainer._normalise_advantages
+        real_norm = ppo_mod.PPO.normalise_advantages
 
         def capture(self, batch):
             flat = {k: v for k, v in batch.items() if k != "obs"}
@@ -84,7 +86,7 @@ def _install(mode: str, out: str, rank: int) -> None:
             )
             real_norm(self, batch)
 
-        real_log = Trainer._log
+        real_log = Trainer.log
 
         def first_only(self, *args):
             logged = real_log(self, *args)  # after the update of the iteration just counted
@@ -92,11 +94,11 @@ def _install(mode: str, out: str, rank: int) -> None:
                 torch.save({"after": _params(self.policy)}, f"{out}/after{rank}.pt")
             return logged
 
-        Trainer._normalise_advantages = capture
-        Trainer._log = first_only
+        ppo_mod.PPO.normalise_advantages = capture
+        Trainer.log = first_only
     elif mode.startswith(("die:", "stall:")):
         kind, at = mode.split(":")
-        real_collect = Trainer._collect
+        real_collect = Trainer.collect
 
         def faulty(self, obs, robot_ids):  # at the start of iteration ``at`` + 1
             if rank == 1 and self.iteration == int(at):
@@ -105,7 +107,7 @@ def _install(mode: str, out: str, rank: int) -> None:
                 time.sleep(3600)
             return real_collect(self, obs, robot_ids)
 
-        Trainer._collect = faulty
+        Trainer.collect = faulty
     else:
         raise SystemExit(f"unknown mode {mode!r}")
 

@@ -20,12 +20,14 @@ import torch
 import torch.distributed as dist
 
 from modumorph.commands import main
+from modumorph.policies.actor_critic import ActorCritic
 from modumorph.robots.generate import generate_suite
 from modumorph.runs.config import resolve_train_config
 from modumorph.training.distributed import DistContext, rank_seed
-from modumorph.training.ppo import ppo_update
+from modumorph.training.ppo import PPO
 from modumorph.training.shards import ShardSampler, shard_robots
-from modumorph.training.trainer import ActorCritic, Trainer
+from modumorph.training.trainer import Trainer
+from modumorph.training.update import ppo_update
 
 pytestmark = pytest.mark.skipif(not dist.is_gloo_available(), reason="torch built without gloo")
 
@@ -166,27 +168,27 @@ def test_backend_errors_become_one_line_errors_that_name_the_cause():
         )
 
     with pytest.raises(ModumorphError, match="one GPU per rank") as info:
-        ctx._run("the parameter broadcast", refuse)
+        ctx.run_collective("the parameter broadcast", refuse)
     assert not isinstance(info.value, RankLostError) and "invalid usage" in str(info.value)
     assert "Last error: Duplicate GPU detected : rank 1 and rank 0" in str(info.value)
     assert ctx.broken  # close() will not wait on the failed collective
     # Once collectives have worked, the same words mean a fault or a lost peer mid-run.
     running = DistContext(rank=1, world_size=2, backend="nccl", ready=True)
     with pytest.raises(RankLostError, match="lost the group"):
-        running._run("the gradient all-reduce", refuse)
+        running.run_collective("the gradient all-reduce", refuse)
 
     def drop():
         raise RuntimeError("[../gloo/transport/tcp/pair.cc:534] Connection closed by peer")
 
     with pytest.raises(RankLostError, match="lost the group during the KL.*closed by peer"):
-        ctx._run("the KL early-stopping decision", drop)
+        ctx.run_collective("the KL early-stopping decision", drop)
     assert ctx.broken  # close() will not wait for the lost peer
 
     def bug():
         raise RuntimeError("mat1 and mat2 shapes cannot be multiplied")
 
     with pytest.raises(RuntimeError, match="shapes cannot be multiplied"):
-        DistContext(world_size=2)._run("x", bug)  # not a lost rank: the real error
+        DistContext(world_size=2).run_collective("x", bug)  # not a lost rank: the real error
 
 
 def test_a_collective_that_never_completes_times_out_or_yields_to_a_signal():
@@ -199,7 +201,7 @@ def test_a_collective_that_never_completes_times_out_or_yields_to_a_signal():
     ctx = DistContext(rank=0, world_size=2, timeout_s=0.3)
     start = time.monotonic()
     with pytest.raises(RankLostError, match="no answer within dist_timeout_s=0.3 s"):
-        ctx._wait("the advantage statistics", Never())
+        ctx.wait_for("the advantage statistics", Never())
     assert 0.3 <= time.monotonic() - start < 2
     stop = {"now": False}
     ctx = DistContext(rank=0, world_size=2, timeout_s=60, signal_grace_s=0.2,
@@ -207,7 +209,7 @@ def test_a_collective_that_never_completes_times_out_or_yields_to_a_signal():
     stop["now"] = True
     start = time.monotonic()
     with pytest.raises(RankLostError, match="asked to stop and still waiting after 0.2 s"):
-        ctx._wait("the episode statistics gather", Never())
+        ctx.wait_for("the episode statistics gather", Never())
     assert time.monotonic() - start < 2 and ctx.broken
 
     class Interrupting(Never):  # a second Ctrl-C lands while waiting
@@ -216,7 +218,7 @@ def test_a_collective_that_never_completes_times_out_or_yields_to_a_signal():
 
     ctx = DistContext(rank=0, world_size=2)
     with pytest.raises(KeyboardInterrupt):
-        ctx._wait("x", Interrupting())
+        ctx.wait_for("x", Interrupting())
     assert ctx.broken  # the work is still pending: no polite teardown
 
     class Done:
@@ -227,7 +229,7 @@ def test_a_collective_that_never_completes_times_out_or_yields_to_a_signal():
             return True
 
     ctx = DistContext(rank=0, world_size=2)
-    ctx._wait("x", Done())
+    ctx.wait_for("x", Done())
     assert ctx.ready and not ctx.broken
 
 
@@ -314,7 +316,7 @@ def test_two_ranks_match_one_rank_with_twice_the_batch_on_the_first_update(suite
     batch["obs"] = {k[4:]: v for k, v in full.items() if k.startswith("obs.")}
     double = {"num_envs": 4, "minibatch_size": 256, "epochs": 2}  # one rank, twice the batch
     cfg = resolve_train_config("smoke", {"method": "modumorph", "ppo": double})
-    Trainer._normalise_advantages(type("One", (), {"dist": DistContext()})(), batch)
+    PPO.normalise_advantages(type("One", (), {"dist": DistContext()})(), batch)
     policy = ActorCritic(cfg.policy)
     missing, _ = policy.load_state_dict(parts[0]["before"], strict=False)
     assert all(k.startswith("obs_norm.") for k in missing)  # the statistics are not weights
@@ -400,11 +402,11 @@ def test_a_signal_while_waiting_on_a_stalled_rank_saves_within_the_grace_period(
 def test_a_one_rank_checkpoint_resumes_on_two_ranks(suite, tmp_path, monkeypatch):
     from modumorph.robots.suites import open_suite
     from modumorph.runs.run_dir import RunDir
-    from modumorph.training import trainer as trainer_mod
+    from modumorph.training import ppo as ppo_mod
 
     cfg = resolve_train_config("smoke", {"robots": str(suite), "total_steps": 1024,
                                          "eval_robots": None, "checkpoint_every": 100})  # fmt: skip
-    real_update, calls = trainer_mod.ppo_update, {"n": 0}
+    real_update, calls = ppo_mod.ppo_update, {"n": 0}
 
     def interrupting_update(*args, **kwargs):
         calls["n"] += 1
@@ -412,7 +414,7 @@ def test_a_one_rank_checkpoint_resumes_on_two_ranks(suite, tmp_path, monkeypatch
             raise KeyboardInterrupt
         return real_update(*args, **kwargs)
 
-    monkeypatch.setattr(trainer_mod, "ppo_update", interrupting_update)
+    monkeypatch.setattr(ppo_mod, "ppo_update", interrupting_update)
     run = tmp_path / "run"
     result = Trainer(cfg, open_suite(suite), RunDir.create(run, cfg), False).train()
     assert result.interrupted and result.iterations == 2  # 2 x 128 steps done, 768 left

@@ -8,7 +8,7 @@ import torch
 
 from modumorph.policies import make_policy, random_robots
 from modumorph.runs.config import PPOConfig
-from modumorph.training.ppo import keep_fused, learning_rate, make_optimizer, ppo_update
+from modumorph.training.update import keep_fused, learning_rate, make_optimizer, ppo_update
 
 
 def _batch(policy, n=256, seed=0):

@@ -6,9 +6,9 @@ import numpy as np
 import torch
 
 from modumorph.training.gae import compute_gae
-from modumorph.training.ppo import UpdateStats
+from modumorph.training.metrics import UpdateSums
 from modumorph.training.storage import RolloutStorage, minibatches
-from modumorph.training.trainer import UpdateSums
+from modumorph.training.update import UpdateStats
 
 
 def _filled(t: int = 5, n: int = 3) -> RolloutStorage:

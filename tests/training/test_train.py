@@ -16,7 +16,8 @@ from modumorph.robots.generate import generate_suite
 from modumorph.robots.suites import open_suite
 from modumorph.runs.config import resolve_train_config
 from modumorph.runs.run_dir import RunDir
-from modumorph.training import trainer as trainer_mod
+from modumorph.training import ppo as ppo_mod
+from modumorph.training.metrics import EpisodeLog
 from modumorph.training.trainer import Trainer
 
 
@@ -63,7 +64,7 @@ def test_interrupted_and_resumed_run_equals_uninterrupted(tiny_suite, tmp_path, 
     expected = _params(full.policy)
 
     calls = {"n": 0}
-    real_update = trainer_mod.ppo_update
+    real_update = ppo_mod.ppo_update
 
     def interrupting_update(*args, **kwargs):
         calls["n"] += 1
@@ -71,12 +72,12 @@ def test_interrupted_and_resumed_run_equals_uninterrupted(tiny_suite, tmp_path, 
             raise KeyboardInterrupt
         return real_update(*args, **kwargs)
 
-    monkeypatch.setattr(trainer_mod, "ppo_update", interrupting_update)
+    monkeypatch.setattr(ppo_mod, "ppo_update", interrupting_update)
     run_b = RunDir.create(tmp_path / "b", cfg)
     first = Trainer(cfg, open_suite(tiny_suite), run_b, False)
     result = first.train()
     assert result.interrupted and result.iterations == 2
-    monkeypatch.setattr(trainer_mod, "ppo_update", real_update)
+    monkeypatch.setattr(ppo_mod, "ppo_update", real_update)
 
     run_b, cfg_b = RunDir.open(tmp_path / "b")
     resumed = Trainer(cfg_b, open_suite(tiny_suite), run_b, False)
@@ -84,8 +85,8 @@ def test_interrupted_and_resumed_run_equals_uninterrupted(tiny_suite, tmp_path, 
     assert resumed.iteration == 2
     resumed.train()
     assert resumed.iteration == 4
-    assert resumed._robot_window == full._robot_window  # the per-robot curve goes on
-    assert resumed.optimizer.param_groups[0]["fused"]
+    assert resumed.episodes.windows == full.episodes.windows  # the per-robot curve goes on
+    assert resumed.alg.optimizer.param_groups[0]["fused"]
     for key, value in _params(resumed.policy).items():
         torch.testing.assert_close(value, expected[key], rtol=0, atol=0, msg=key)
 
@@ -131,7 +132,7 @@ def test_bad_input(tiny_suite, tmp_path, capsys):
 def test_metamorph_dropout_is_replayed_in_the_update(tiny_suite, tmp_path, monkeypatch):
     """The first minibatch of an update sees ratio 1 exactly when masks are replayed."""
     seen = {}
-    real_update = trainer_mod.ppo_update
+    real_update = ppo_mod.ppo_update
 
     def spy(policy, optimizer, batch, cfg, generator, bf16=False, dist=None):
         obs = {k: v[:64] for k, v in batch["obs"].items()}
@@ -145,7 +146,7 @@ def test_metamorph_dropout_is_replayed_in_the_update(tiny_suite, tmp_path, monke
         seen[cfg.consistent_dropout] = float((lp - batch["log_probs"][:64]).abs().max())
         return real_update(policy, optimizer, batch, cfg, generator, bf16, dist)
 
-    monkeypatch.setattr(trainer_mod, "ppo_update", spy)
+    monkeypatch.setattr(ppo_mod, "ppo_update", spy)
     for consistent in (True, False):
         cfg = _cfg(tiny_suite, method="metamorph", total_steps=128,
                    ppo={"consistent_dropout": consistent})  # fmt: skip
@@ -170,18 +171,18 @@ def test_resume_after_a_kill_logs_each_iteration_once(tiny_suite, tmp_path, monk
     """Rows logged after the last checkpoint are redone on resume, not duplicated."""
     cfg = _cfg(tiny_suite, checkpoint_every=2)  # 4 iterations, checkpoints at 2 and 4
     out = tmp_path / "run"
-    real_collect = Trainer._collect
+    real_collect = Trainer.collect
 
     def killed_in_fourth(self, obs, robot_ids):  # the start of iteration 4
         if self.iteration == 3:  # iteration 3 is logged, its checkpoint never written
             raise SystemExit("killed")  # like SIGKILL: no handler saves anything
         return real_collect(self, obs, robot_ids)
 
-    monkeypatch.setattr(Trainer, "_collect", killed_in_fourth)
+    monkeypatch.setattr(Trainer, "collect", killed_in_fourth)
     with pytest.raises(SystemExit):
         Trainer(cfg, open_suite(tiny_suite), RunDir.create(out, cfg), False).train()
     assert len((out / "metrics.csv").read_text().splitlines()) == 1 + 3
-    monkeypatch.setattr(Trainer, "_collect", real_collect)
+    monkeypatch.setattr(Trainer, "collect", real_collect)
     assert main(["train", "--resume", str(out), "--no-progress", "--no-eval"]) == 0
     rows = (out / "metrics.csv").read_text().splitlines()[1:]
     assert [int(r.split(",")[0]) for r in rows] == [1, 2, 3, 4]
@@ -198,17 +199,17 @@ def test_resume_takes_only_the_overrides_that_do_not_change_the_run(
     machine, more workers); what it trains may not."""
     cfg = _cfg(tiny_suite, checkpoint_every=1)
     out = tmp_path / "run"
-    real_collect = Trainer._collect
+    real_collect = Trainer.collect
 
     def killed_in_second(self, obs, robot_ids):
         if self.iteration == 1:
             raise SystemExit("killed")
         return real_collect(self, obs, robot_ids)
 
-    monkeypatch.setattr(Trainer, "_collect", killed_in_second)
+    monkeypatch.setattr(Trainer, "collect", killed_in_second)
     with pytest.raises(SystemExit):
         Trainer(cfg, open_suite(tiny_suite), RunDir.create(out, cfg), False).train()
-    monkeypatch.setattr(Trainer, "_collect", real_collect)
+    monkeypatch.setattr(Trainer, "collect", real_collect)
     resume = ["train", "--resume", str(out), "--no-progress", "--no-eval"]
     for extra, named in ((["ppo.lr=1.0"], "ppo"), (["--task", "incline"], "task")):
         assert main([*resume, *extra]) == 2
@@ -253,7 +254,7 @@ def test_training_sees_the_start_pose_context_and_the_chosen_statistics(tiny_sui
         expected = -143.78 if pose else 0.0
         np.testing.assert_allclose(obs["context"][:, 0, 0], expected, atol=0.01)
         trainer.train()
-        count = trainer.obs_norm.rms.count[slot]  # from its initial 1e-4
+        count = trainer.policy.obs_norm.rms.count[slot]  # from its initial 1e-4
         # padded zeros counted: 2 envs x (the reset observation + 63 steps); the 64th step's
         # observation enters the statistics when a next iteration starts
         assert count == pytest.approx(128 if padded else 0, abs=1e-3), count
@@ -339,7 +340,7 @@ def test_a_checkpoint_with_the_normaliser_beside_the_model_resumes(tiny_suite):
     first = Trainer(cfg, open_suite(tiny_suite), None, False)
     try:
         rng = np.random.default_rng(0)
-        first.obs_norm.update(rng.normal(1.0, 2.0, (2, 12, 52)), np.ones((2, 12), np.int8))
+        first.policy.obs_norm.update(rng.normal(1.0, 2.0, (2, 12, 52)), np.ones((2, 12), np.int8))
         state = first.state_dict()
     finally:
         first.envs.close()
@@ -350,9 +351,9 @@ def test_a_checkpoint_with_the_normaliser_beside_the_model_resumes(tiny_suite):
         second.load_state_dict(state)
         for key in ("mean", "var", "count"):
             np.testing.assert_array_equal(
-                getattr(second.obs_norm.rms, key), getattr(first.obs_norm.rms, key)
+                getattr(second.policy.obs_norm.rms, key), getattr(first.policy.obs_norm.rms, key)
             )
-        assert second.policy.obs_norm is second.obs_norm
+        assert second.collector.obs_norm is second.policy.obs_norm
     finally:
         second.envs.close()
 
@@ -361,11 +362,8 @@ def test_episodes_are_logged_with_how_they_ended():
     """A fall is an episode the task ended; the time limit and a physics blow-up are not."""
     from types import SimpleNamespace
 
-    fake = SimpleNamespace(
-        shard=np.array([5, 7]), _robot_iter={}, unstable={}, _robot_window={},
-        suite=SimpleNamespace(names=[f"r{i}" for i in range(8)]),
-        dist=SimpleNamespace(gather=lambda mine, what: [mine]),
-    )  # fmt: skip
+    log = EpisodeLog(np.array([5, 7]), tuple(f"r{i}" for i in range(8)))
+    dist = SimpleNamespace(gather=lambda mine, what: [mine])
     infos = {
         "_episode": np.array([True, True, False]),
         "episode": {
@@ -375,18 +373,18 @@ def test_episodes_are_logged_with_how_they_ended():
         },  # fmt: skip
     }
     terminated = np.array([True, False, False])  # env 0 fell, env 1 reached the time limit
-    assert Trainer._record_episodes(fake, infos, terminated) is None
+    assert log.record(infos, terminated) is None
     blowup = {**infos, "_episode": np.array([True, False, False]),
               "_unstable": np.array([True, False, False]), "unstable": np.array([1, 0, 0])}  # fmt: skip
-    assert Trainer._record_episodes(fake, blowup, terminated).tolist() == [True, False, False]
-    episodes, robots, unstable = Trainer._gather_episodes(fake)
+    assert log.record(blowup, terminated).tolist() == [True, False, False]
+    episodes, robots, unstable = log.gather(dist)
     assert [(e.ret, e.length, e.unstable, e.fell) for e in episodes] == [
         (3.0, 40, False, True), (3.0, 40, True, False), (9.0, 1000, False, False)
     ]  # fmt: skip
     assert robots == {"r5": [3.0, 40.0], "r7": [9.0, 1000.0]}
-    assert unstable == {"r5": 1} and fake.unstable == {"r5": [1, 2], "r7": [0, 1]}
-    assert fake._robot_iter == {}
-    assert {rid: len(w) for rid, w in fake._robot_window.items()} == {5: 2, 7: 1}
+    assert unstable == {"r5": 1} and log.unstable == {"r5": [1, 2], "r7": [0, 1]}
+    assert log.iteration == {} and log.returns == [3.0, 3.0, 9.0]
+    assert {rid: len(w) for rid, w in log.windows.items()} == {5: 2, 7: 1}
 
 
 def test_the_per_robot_curve_weights_every_robot_alike():
@@ -395,7 +393,7 @@ def test_the_per_robot_curve_weights_every_robot_alike():
     keeps its last ROBOT_WINDOW episodes."""
     from collections import deque
 
-    from modumorph.training.trainer import ROBOT_WINDOW, Episode, robot_curve
+    from modumorph.training.metrics import ROBOT_WINDOW, Episode, robot_curve
 
     faller = deque((Episode(1.0, 50, False, True) for _ in range(12)), maxlen=ROBOT_WINDOW)
     walker = deque([Episode(500.0, 1000, False, False)], maxlen=ROBOT_WINDOW)

@@ -87,7 +87,7 @@ class DistContext:
         return self.world_size > 1
 
     # -- running and waiting ----------------------------------------------------------------
-    def _run(self, what: str, fn, *args, **kwargs):
+    def run_collective(self, what: str, fn, *args, **kwargs):
         try:
             return fn(*args, **kwargs)
         except RuntimeError as exc:
@@ -110,14 +110,14 @@ class DistContext:
 
     def _collective(self, what: str, fn, *args, **kwargs) -> None:
         """Start ``fn`` asynchronously and wait for it (see the module docstring)."""
-        self._wait(what, self._run(what, fn, *args, async_op=True, **kwargs))
+        self.wait_for(what, self.run_collective(what, fn, *args, async_op=True, **kwargs))
 
-    def _wait(self, what: str, work) -> None:
+    def wait_for(self, what: str, work) -> None:
         start = time.monotonic()
         noticed: float | None = None  # when a stop signal was first seen in this wait
         pause = 0.0
         try:
-            while not self._run(what, work.is_completed):
+            while not self.run_collective(what, work.is_completed):
                 now = time.monotonic()
                 if now - start > self.timeout_s:
                     raise self._lost(what, f"no answer within dist_timeout_s={self.timeout_s:g} s")
@@ -135,7 +135,7 @@ class DistContext:
             # in the backend: the group cannot be torn down without it.
             self.broken = True
             raise
-        self._run(what, work.wait)
+        self.run_collective(what, work.wait)
         self.ready = True
 
     # -- collectives ----------------------------------------------------------------------------
@@ -209,10 +209,10 @@ class DistContext:
         what = "the parameter broadcast"
         with torch.no_grad():
             tensors = list(module.parameters()) + list(module.buffers())
-            works = [self._run(what, dist.broadcast, t.data, src=0, async_op=True)
+            works = [self.run_collective(what, dist.broadcast, t.data, src=0, async_op=True)
                      for t in tensors]  # fmt: skip
             for work in works:
-                self._wait(what, work)
+                self.wait_for(what, work)
 
     def _bytes(self, payload: bytes) -> torch.Tensor:
         """A pickle (never empty) as a uint8 tensor on the collectives' device."""
@@ -300,12 +300,12 @@ def init_distributed(device: str = "auto", timeout_s: float = 1800.0) -> DistCon
         )
     backend = "nccl" if dev.type == "cuda" else "gloo"
     if backend == "nccl":
-        # Errors are handled in Python (``_wait``): NCCL's watchdog should abort the
-        # communicator (so the pending work fails and ``_wait`` raises), not end the process
+        # Errors are handled in Python (``wait_for``): NCCL's watchdog should abort the
+        # communicator (so the pending work fails and ``wait_for`` raises), not end the process
         # before the state is saved (its default, 3).
         os.environ.setdefault("TORCH_NCCL_ASYNC_ERROR_HANDLING", "2")
     ctx = DistContext(rank, world, local_rank, local_world, dev, backend, timeout_s)
-    ctx._run(
+    ctx.run_collective(
         "the rendezvous",
         dist.init_process_group,
         backend=backend,

@@ -1,202 +1,199 @@
-"""The PPO update with KL early stopping (paper Appendix B; the published code's update order).
+"""The PPO algorithm: the rollout storage, the returns and the update of one policy.
 
-Read top to bottom: for each epoch a fresh permutation, for each minibatch a forward pass, the
-KL check *before* any backward pass (a minibatch over the threshold is not applied and the rest
-of the update is abandoned), then the clipped policy loss, the clipped value loss and one Adam
-step after gradient-norm clipping. Statistics of every epoch are kept, including the
-distribution of the probability ratio, for the paper's dropout analysis (``fig:dropout``).
-A non-finite gradient norm stops the update before its step (:class:`NonFiniteError`).
+The runner (:mod:`.trainer`) steps the envs; this class does the rest of an iteration, in the
+order of rsl_rl's ``PPO``: :meth:`PPO.act` samples the actions of one step,
+:meth:`PPO.process_env_step` stores the step with its scaled reward, :meth:`PPO.end_rollout`
+fills the values, :meth:`PPO.compute_returns` runs GAE and :meth:`PPO.update` takes the
+update (:func:`~.update.ppo_update`) with the advantages normalised over every rank's buffer.
+It owns what the update changes: the optimizer, the minibatch generator and the reward
+scaler; the observation normaliser is the policy's own.
 """
 
 from __future__ import annotations
 
-import contextlib
-import math
-from dataclasses import dataclass, field
-
 import numpy as np
 import torch
 
-from modumorph.errors import ModumorphError
+from modumorph.policies.actor_critic import ActorCritic
+from modumorph.policies.rollout import RolloutStepper
 from modumorph.runs.config import PPOConfig
-from modumorph.runs.logger import RATIO_BINS
-from modumorph.training.storage import minibatches
+from modumorph.training.distributed import DistContext
+from modumorph.training.normalize import RewardScaler, sync_statistics
+from modumorph.training.storage import Batch, RolloutStorage
+from modumorph.training.update import (
+    NonFiniteError,
+    UpdateStats,
+    keep_fused,
+    learning_rate,
+    make_optimizer,
+    ppo_update,
+)
 
 
-class NonFiniteError(ModumorphError):
-    """A loss, gradient or parameter became NaN or infinite: the update diverged.
+class PPO:
+    """Multi-robot PPO on ``policy`` with this rank's sizes ``cfg`` (see
+    :func:`~.placement.check_layout`); ``seed`` starts the minibatch and dropout-seed
+    generator, ``bf16`` autocasts the update."""
 
-    Raised before the optimizer steps on a non-finite gradient (a NaN loss gives NaN
-    gradients), so the parameters stay those of the last finite step; the trainer then stops
-    with the iteration named and keeps the checkpoint of the last finite iteration."""
+    def __init__(
+        self,
+        policy: ActorCritic,
+        cfg: PPOConfig,
+        dist: DistContext,
+        seed: int,
+        bf16: bool = False,
+    ):
+        self.policy, self.cfg, self.dist, self.bf16 = policy, cfg, dist, bf16
+        self.device = dist.device
+        self.generator = torch.Generator().manual_seed(seed)
+        self.optimizer = make_optimizer(policy, cfg, self.device)
+        self.reward_scaler = RewardScaler(cfg.num_envs, cfg.gamma, clip=cfg.reward_clip)
+        for rms in (policy.obs_norm.rms, self.reward_scaler.rms):
+            rms.track_delta = dist.enabled  # merged across ranks every iteration
+        # Act in the same mode as the update: with dropout, sample the rollout through it
+        # (and, by default, replay each sample's mask in the update via its seed).
+        self.dropout = policy.cfg.embed_dropout > 0
+        self.seeded = self.dropout and cfg.consistent_dropout
+        self.storage: RolloutStorage | None = None
+        self._stepper: RolloutStepper | None = None
+        self._step = 0
+        self._transition: tuple | None = None  # what act() did, stored with the env's answer
 
+    # -- the rollout ----------------------------------------------------------------------------
+    def start_rollout(self, obs: dict[str, torch.Tensor]) -> None:
+        """A fresh storage shaped after ``obs``, and the policy in its rollout mode."""
+        cfg = self.cfg
+        self.storage = RolloutStorage(
+            cfg.rollout_steps, cfg.num_envs, self.policy.cfg.num_tokens, obs, self.device,
+            dropout_seeds=self.seeded,
+        )  # fmt: skip
+        self.policy.train(self.dropout)
+        # Keeps each env slot's per-robot work (FA attention, HN weights) between steps.
+        self._stepper = RolloutStepper(self.policy)
+        self._step = 0
 
-@dataclass
-class UpdateStats:
-    """What one update did, for the logs."""
+    def act(self, obs: dict[str, torch.Tensor], robot_ids: torch.Tensor) -> torch.Tensor:
+        """Sampled actions of one step (the values come after the rollout, in one batch)."""
+        seeds = None
+        if self.seeded:
+            n = self.cfg.num_envs
+            seeds = torch.randint(0, 2**31 - 1, (n,), generator=self.generator).to(self.device)
+        with torch.inference_mode():
+            action, log_prob = self._stepper.sample(obs, robot_ids, dropout_seeds=seeds)
+        self._transition = (obs, action, log_prob, robot_ids, seeds)
+        return action
 
-    policy_loss: float = 0.0
-    value_loss: float = 0.0
-    entropy: float = 0.0
-    approx_kl: float = 0.0
-    clip_fraction: float = 0.0
-    minibatches: int = 0
-    early_stop_epoch: int | None = None  # epoch (0-based) whose minibatch crossed the KL limit
-    early_stop_minibatch: int | None = None
-    ratio_hist: list[np.ndarray] = field(default_factory=list)  # one histogram per epoch
-    grad_norm: float = 0.0
+    def process_env_step(
+        self, reward: np.ndarray, terminated: np.ndarray, truncated: np.ndarray
+    ) -> np.ndarray:
+        """Store the step with its scaled reward; returns the envs whose episode the time
+        limit alone ended (their final values are set by :meth:`set_final_values`)."""
+        t = self._step
+        self.storage.add(t, *self._transition)
+        self._transition = None
+        scaled = self.reward_scaler(reward.astype(np.float64), terminated | truncated)
+        self.storage.add_outcome(t, scaled, terminated, truncated)
+        self._step += 1
+        if not self.cfg.bootstrap_truncated:
+            return np.zeros_like(truncated)
+        return self.storage.truncated[t]
 
-    def as_row(self) -> dict:
-        return {
-            "policy_loss": self.policy_loss,
-            "value_loss": self.value_loss,
-            "entropy": self.entropy,
-            "approx_kl": self.approx_kl,
-            "clip_fraction": self.clip_fraction,
-            "minibatches": self.minibatches,
-            "early_stop_epoch": -1 if self.early_stop_epoch is None else self.early_stop_epoch,
-            "grad_norm": self.grad_norm,
-        }
+    def set_final_values(
+        self, rows: np.ndarray, final_obs: dict[str, torch.Tensor], robot_ids: torch.Tensor
+    ) -> None:
+        """V(true final observation) of the truncated ``rows`` of the last stored step."""
+        idx = np.flatnonzero(rows)
+        out = np.zeros(len(rows), np.float32)
+        training = self.policy.training
+        self.policy.eval()  # bootstrap values without dropout noise
+        with torch.inference_mode():
+            out[idx] = self.policy.value(final_obs, robot_ids).cpu().numpy()
+        self.policy.train(training)
+        self.storage.final_values[self._step - 1] = out
 
+    def end_rollout(
+        self, obs: dict[str, torch.Tensor], robot_ids: torch.Tensor, update_threads: int
+    ) -> np.ndarray:
+        """V(obs) of the observation after the last step (returned, it bootstraps the
+        returns) and of every stored step; ``update_threads`` is the thread count to put back
+        for the batched values."""
+        self.policy.eval()  # bootstrap values without dropout noise
+        with torch.inference_mode():
+            last_values = self._stepper.value(obs, robot_ids).cpu().numpy()
+        torch.set_num_threads(update_threads)
+        self.policy.train(self.dropout)  # the values as the actions were taken
+        with torch.inference_mode():
+            self._rollout_values()
+        self.policy.eval()
+        self._stepper = None
+        return last_values
 
-def _fused(device: torch.device) -> bool:
-    """Adam's fused kernel (one pass over all parameters, 3x faster than the per-tensor loop
-    on CPU for the small model: about 4 % of an update step) where PyTorch has it."""
-    return device.type in ("cpu", "cuda")
+    def _rollout_values(self) -> None:
+        """V(obs) of every step of the rollout, in chunks of a minibatch, into the storage.
 
+        Why after the loop and not at each step: nothing needs a value before the returns,
+        and one critic pass over the whole rollout on the update's threads costs about a
+        third of 256 passes over 16 envs on one thread (whose time is mostly per-call
+        overhead). The numbers are the per-step ones to float rounding: same inputs, same
+        weights, same precision (fp32, like the actor's rollout), the stored dropout seeds."""
+        storage = self.storage
+        obs, ids, seeds = storage.inputs()
+        out = storage.values.view(-1)
+        size = max(1, self.cfg.minibatch_size)
+        for lo in range(0, out.numel(), size):
+            part = slice(lo, lo + size)
+            chunk = {k: v[part] for k, v in obs.items()}
+            out[part] = self.policy.value(chunk, ids[part], None if seeds is None else seeds[part])
 
-def make_optimizer(policy: torch.nn.Module, ppo: PPOConfig, device: torch.device):
-    """PPO's Adam over the trainable parameters (the same update rule fused or not; the
-    results agree to float rounding, not bitwise)."""
-    return torch.optim.Adam(
-        [p for p in policy.parameters() if p.requires_grad],
-        lr=ppo.lr,
-        eps=ppo.adam_eps,
-        weight_decay=ppo.weight_decay,
-        fused=_fused(device) or None,
-    )
+    # -- returns and update ---------------------------------------------------------------------
+    def compute_returns(self, storage: RolloutStorage, last_values: np.ndarray) -> Batch:
+        """GAE returns of ``storage`` (truncated episodes bootstrapped), as one batch."""
+        cfg = self.cfg
+        storage.compute_returns(last_values, cfg.gamma, cfg.gae_lambda, cfg.bootstrap_truncated)
+        return storage.batch()
 
+    def normalise_advantages(self, batch: Batch) -> None:
+        """Buffer-wide, as the reference; over all ranks' buffers in a distributed run."""
+        adv = batch["advantages"].double()
+        sums = self.dist.sum_array(
+            np.array([adv.numel(), float(adv.sum()), float((adv**2).sum())]),
+            "the advantage statistics",
+        )
+        mean = sums[1] / sums[0]
+        std = float(np.sqrt(max(sums[2] / sums[0] - mean**2, 0.0)))
+        batch["advantages"] = ((adv - mean) / (std + 1e-5)).float()
 
-def keep_fused(optimizer: torch.optim.Optimizer, device: torch.device) -> None:
-    """``load_state_dict`` copies each saved group's ``fused``/``foreach`` flags: keep this
-    machine's choice (a checkpoint from another device or version resumes fused here)."""
-    for group in optimizer.param_groups:
-        group["fused"] = _fused(device) or None
-        group["foreach"] = None if group["fused"] else group.get("foreach")
+    def set_learning_rate(self, done: float, total: int) -> float:
+        """Set the learning rate of iteration ``done`` of ``total`` (fractions allowed)."""
+        lr = learning_rate(self.cfg, done, total)
+        for group in self.optimizer.param_groups:
+            group["lr"] = lr
+        return lr
 
+    def update(self, batch: Batch) -> UpdateStats:
+        """PPO's update on this rank's batch (gradients averaged over the ranks), then the
+        normalisers' statistics merged over the ranks: all of them are the model's state."""
+        dist = self.dist
+        self.normalise_advantages(batch)
+        stats = ppo_update(
+            self.policy, self.optimizer, batch, self.cfg, self.generator, self.bf16, dist=dist
+        )
+        self.check_finite_parameters()
+        sync_statistics(self.policy.obs_norm.rms, dist, "the observation statistics merge")
+        sync_statistics(self.reward_scaler.rms, dist, "the return statistics merge")
+        return stats
 
-def approx_kl(log_ratio: torch.Tensor, estimator: str) -> torch.Tensor:
-    """``mean(logp_old - logp)`` as the reference, or the unbiased ``(r - 1) - log r``."""
-    if estimator == "k3":
-        return (torch.expm1(log_ratio) - log_ratio).mean()
-    return (-log_ratio).mean()
+    def check_finite_parameters(self) -> None:
+        """Every parameter still finite after the update (one device sync for all); a huge
+        step can overflow a weight even where every gradient was finite."""
+        params = [p for p in self.policy.parameters() if p.requires_grad]
+        if bool(torch.stack([torch.isfinite(p).all() for p in params]).all()):
+            return
+        for name, p in self.policy.named_parameters():
+            if not bool(torch.isfinite(p).all()):
+                raise NonFiniteError(f"parameter {name} is not finite after the PPO update")
 
-
-def ppo_update(
-    policy,
-    optimizer: torch.optim.Optimizer,
-    batch: dict[str, torch.Tensor],
-    cfg: PPOConfig,
-    generator: torch.Generator,
-    bf16: bool = False,
-    dist=None,
-) -> UpdateStats:
-    """One PPO update over ``batch`` (flattened T*N samples).
-
-    ``batch`` holds ``obs`` (dict), ``actions``, ``log_probs``, ``values``, ``advantages``
-    (already normalised), ``returns``, ``robot_ids`` and, with consistent dropout, the
-    rollout's ``dropout_seeds``. ``dist`` (a
-    :class:`~modumorph.training.distributed.DistContext`, optional) makes the update
-    data-parallel: the KL of each minibatch is averaged over ranks before the early-stopping
-    decision, so every rank stops at the same minibatch, and gradients are averaged over
-    ranks before clipping, so every rank takes the same step. Each rank's minibatch is
-    ``cfg.minibatch_size`` of its own samples; the global minibatch is ranks times that.
-    """
-    stats = UpdateStats()
-    params = [p for p in policy.parameters() if p.requires_grad]
-    sums = {"policy_loss": 0.0, "value_loss": 0.0, "entropy": 0.0, "kl": 0.0, "clip": 0.0}
-    device = batch["actions"].device
-    autocast = (
-        torch.autocast(device.type, dtype=torch.bfloat16) if bf16 else contextlib.nullcontext()
-    )
-    policy.train()
-    for epoch in range(cfg.epochs):
-        hist = np.zeros(len(RATIO_BINS) - 1, dtype=np.int64)
-        for k, mb in minibatches(batch, cfg.minibatch_size, generator):
-            with autocast:
-                log_prob, entropy, value = policy.evaluate_actions(
-                    mb["obs"], mb["actions"], mb["robot_ids"], dropout_seeds=mb.get("dropout_seeds")
-                )
-            log_ratio = log_prob.float() - mb["log_probs"]
-            kl = approx_kl(log_ratio.detach(), cfg.kl_estimator)
-            if dist is not None:  # identity for a single process
-                kl = dist.mean(kl, "the KL early-stopping decision")
-            if cfg.kl_early_stop and cfg.kl_threshold is not None and kl > cfg.kl_threshold:
-                stats.early_stop_epoch, stats.early_stop_minibatch = epoch, k
-                stats.approx_kl = float(kl)
-                break
-            ratio = torch.exp(log_ratio)
-            adv = mb["advantages"]
-            surrogate = torch.min(
-                ratio * adv, torch.clamp(ratio, 1 - cfg.clip_eps, 1 + cfg.clip_eps) * adv
-            )
-            policy_loss = -surrogate.mean()
-            value = value.float()
-            ret = mb["returns"]
-            if cfg.value_clip is not None:
-                old = mb["values"]
-                clipped = old + torch.clamp(value - old, -cfg.value_clip, cfg.value_clip)
-                value_loss = 0.5 * torch.max((value - ret) ** 2, (clipped - ret) ** 2).mean()
-            else:
-                value_loss = 0.5 * ((value - ret) ** 2).mean()
-            ent = entropy.float().mean()
-            loss = cfg.value_coef * value_loss + policy_loss - cfg.entropy_coef * ent
-            optimizer.zero_grad(set_to_none=True)
-            loss.backward()
-            if dist is not None:
-                dist.average_gradients(params)
-            grad_norm = float(torch.nn.utils.clip_grad_norm_(params, cfg.max_grad_norm))
-            if not math.isfinite(grad_norm):  # the same on every rank: gradients are averaged
-                raise NonFiniteError(
-                    f"non-finite gradient (norm {grad_norm}) in the PPO update at epoch {epoch}, "
-                    f"minibatch {k} (policy loss {policy_loss.item():.4g}, value loss "
-                    f"{value_loss.item():.4g}, entropy {ent.item():.4g}); no step was taken"
-                )
-            optimizer.step()
-            with torch.no_grad():
-                r = ratio.detach().float()
-                hist += np.histogram(r.clamp(0, 2).cpu().numpy(), bins=RATIO_BINS)[0]
-                sums["clip"] += float(((r - 1).abs() > cfg.clip_eps).float().mean())
-            sums["policy_loss"] += policy_loss.item()
-            sums["value_loss"] += value_loss.item()
-            sums["entropy"] += ent.item()
-            sums["kl"] += float(kl)
-            stats.grad_norm = grad_norm
-            stats.minibatches += 1
-        stats.ratio_hist.append(hist)
-        if stats.early_stop_epoch is not None:
-            break
-    m = max(stats.minibatches, 1)
-    stats.policy_loss = sums["policy_loss"] / m
-    stats.value_loss = sums["value_loss"] / m
-    stats.entropy = sums["entropy"] / m
-    stats.clip_fraction = sums["clip"] / m
-    if stats.early_stop_epoch is None:
-        stats.approx_kl = sums["kl"] / m
-    return stats
-
-
-def learning_rate(cfg: PPOConfig, iteration: float, total_iterations: int) -> float:
-    """Cosine (or linear) decay with a linear warm-up, set once per iteration (as the published
-    code schedules it: by iteration, not by minibatch)."""
-    frac = iteration / max(total_iterations, 1)
-    if cfg.lr_schedule == "cos":
-        scale = cfg.min_lr + (1 - cfg.min_lr) * 0.5 * (1 + np.cos(np.pi * frac))
-    elif cfg.lr_schedule == "lin":
-        scale = cfg.min_lr + (1 - cfg.min_lr) * (1 - frac)
-    else:
-        scale = 1.0
-    if iteration < cfg.warmup_iters:
-        alpha = iteration / cfg.warmup_iters
-        scale *= cfg.warmup_factor * (1 - alpha) + alpha
-    return float(cfg.lr * scale)
+    # -- state ----------------------------------------------------------------------------------
+    def load_optimizer_state(self, state: dict) -> None:
+        self.optimizer.load_state_dict(state)
+        keep_fused(self.optimizer, self.device)  # a saved group's flags would replace ours

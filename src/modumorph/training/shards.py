@@ -23,10 +23,13 @@ from typing import Any
 
 import numpy as np
 
+from modumorph.envs.sampling import make_sampler
 from modumorph.errors import ConfigError
+from modumorph.robots.morphology import load_morphology
+from modumorph.robots.suites import Suite
 from modumorph.training.distributed import DistContext
 
-__all__ = ["ShardSampler", "robot_cost", "shard_robots"]
+__all__ = ["ShardSampler", "local_shard", "robot_cost", "shard_robots"]
 
 
 def robot_cost(dof: int) -> float:
@@ -118,3 +121,17 @@ class ShardSampler:
     def load_state_dict(self, state: dict[str, Any]) -> None:
         self.base.load_state_dict(state)
         self._refresh()
+
+
+def local_shard(suite: Suite, sampler: str, dist: DistContext, seed: int):
+    """This rank's robots (suite-wide ids), their suite, and the sampler over them (the
+    sampler's name alone on a single process)."""
+    if not dist.enabled:
+        return np.arange(len(suite)), suite, sampler
+    costs = [robot_cost(load_morphology(p, require_metadata=False).dof) for p in suite.paths]
+    shards = shard_robots(costs, dist.world_size)
+    shard = shards[dist.rank]
+    local = Suite(root=suite.root, names=tuple(suite.names[i] for i in shard))
+    base = make_sampler(sampler, len(suite))
+    rng = np.random.SeedSequence(seed, spawn_key=(1,))
+    return np.asarray(shard), local, ShardSampler(base, shards, dist, rng)
