@@ -409,3 +409,31 @@ def test_task_config_holds_only_what_the_tasks_read():
     for field in ("terminate_on_fall", "rng_seed", "decoder_dims", "ext_mix", "keys_to_keep"):
         with pytest.raises(ConfigError, match=f"unknown task config field '{field}'"):
             task_config("ft", **{field: 1})
+
+
+def test_every_reader_of_a_task_takes_it_from_its_spec():
+    """The env, the presets, the training config, the evaluation and the comparison tables
+    read one TaskSpec per task: its terms, observation extras, decoder fields, KL thresholds,
+    budget, fall rule and label."""
+    from modumorph.envs.tasks import TASKS, observation_space
+    from modumorph.evaluation.compare import TASK_LABELS
+    from modumorph.evaluation.zero_shot import EvalProtocol
+    from modumorph.policies.presets import METHODS, make_config
+    from modumorph.runs.config import kl_threshold, resolve_train_config
+
+    assert TASK_NAMES == tuple(TASKS) and len(TASKS) == 5
+    for name, spec in TASKS.items():
+        assert spec.description and "\n" not in spec.description
+        cfg = task_config(name)
+        assert all(getattr(cfg, k) == v for k, v in spec.terms.items())
+        task = make_task(name)
+        assert type(task) is spec.rules and task.uses_height_map == spec.height_map
+        assert ("height_map" in observation_space(4, spec.height_map).spaces) == spec.height_map
+        policy = make_config("modumorph", name)
+        assert (policy.height_map is not None) == spec.height_map
+        assert policy.decoder_dims == (spec.decoder_dims or make_config("modumorph").decoder_dims)
+        assert {m: kl_threshold(m, name) for m in METHODS} == spec.kl_threshold
+        assert resolve_train_config("paper", {"task": name}).total_steps == spec.paper_steps
+        assert EvalProtocol().ends_on_fall(name) == (not spec.eval_falls_waived)
+        assert TASK_LABELS[name] == spec.label
+    assert [n for n, s in TASKS.items() if s.height_map] == ["vt", "obstacles"]

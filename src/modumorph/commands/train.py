@@ -14,12 +14,11 @@ from pathlib import Path
 import numpy as np
 
 from modumorph.config import load_yaml, parse_overrides, to_dict
+from modumorph.envs.tasks import task_spec
 from modumorph.errors import ModumorphError
-from modumorph.policies.presets import resolve_task
 from modumorph.robots.morphology import load_morphology
 from modumorph.robots.suites import Suite, held_out_split, resolve_suite
 from modumorph.runs.config import (
-    PAPER_STEPS,
     RESUME_OVERRIDES,
     TrainConfig,
     config_from_saved,
@@ -29,7 +28,7 @@ from modumorph.runs.config import (
 from modumorph.runs.run_dir import RunDir
 
 # Single-robot budgets of the paper. SR-fair is the per-robot share of the task's multi-robot
-# budget: PAPER_STEPS[task] over the paper's 100 training robots, so 1M steps for ft, incline
+# budget: the task's paper_steps (its spec) over the paper's 100 training robots, so 1M steps for ft, incline
 # and exploration and 2M for vt and obstacles (trained for 200M). SR-10M is 10M steps in every
 # task, trained until convergence.
 PAPER_TRAIN_ROBOTS = 100
@@ -39,7 +38,7 @@ SR_10M_STEPS = 10_000_000
 def single_robot_steps(budget: str, task: str) -> int:
     """Step budget of ``--single-robot sr-fair`` or ``sr-10m`` on ``task``."""
     if budget == "sr-fair":
-        return PAPER_STEPS[resolve_task(task)] // PAPER_TRAIN_ROBOTS
+        return task_spec(task).paper_steps // PAPER_TRAIN_ROBOTS
     if budget == "sr-10m":
         return SR_10M_STEPS
     raise ModumorphError(f"--single-robot: expected sr-fair or sr-10m, got {budget!r}")

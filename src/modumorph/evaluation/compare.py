@@ -22,10 +22,11 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from modumorph.config import to_dict
+from modumorph.envs.tasks import TASK_NAMES, TASKS
 from modumorph.errors import ModumorphError
 from modumorph.evaluation.evaluate import list_evaluations, read_evaluation
 from modumorph.evaluation.stats import Marks, mark_best, mean_std
-from modumorph.policies.presets import METHODS, TASKS
+from modumorph.policies.presets import METHODS
 from modumorph.runs.run_dir import RunDir
 
 METHOD_LABELS = {
@@ -36,13 +37,7 @@ METHOD_LABELS = {
     "modumorph": "FA+HN",
     "mlp": "MLP",
 }
-TASK_LABELS = {
-    "ft": "FT",
-    "incline": "Incline",
-    "exploration": "Exploration",
-    "vt": "VT",
-    "obstacles": "Obstacles",
-}
+TASK_LABELS = {name: spec.label for name, spec in TASKS.items()}
 LEGACY = "zero_shot"  # evaluation/zero_shot.json written by `modumorph train`
 
 
@@ -235,7 +230,7 @@ def build_table(scores: Sequence[RunScore], by: str = "method", alpha: float = 0
         cell.scores.sort(key=lambda s: s.seed)
         cell.mean, cell.std = mean_std(cell.values, ddof=ddof)
     groups = _order({s.group for s in scores}, METHODS if by == "method" else ())
-    tasks = _order({s.task for s in scores}, TASKS)
+    tasks = _order({s.task for s in scores}, TASK_NAMES)
     table = Table(by, groups, tasks, cells, alpha, ddof, signatures)
     untested: list[str] = []
     for task in tasks:

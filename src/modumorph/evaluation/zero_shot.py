@@ -24,6 +24,7 @@ from typing import Any, Protocol
 import torch
 
 from modumorph.envs.factory import suite_env_factory
+from modumorph.envs.tasks import TASKS
 from modumorph.envs.unimal_env import EnvConfig
 from modumorph.envs.vector import MultiRobotVectorEnv
 from modumorph.errors import ConfigError, ModumorphError
@@ -43,7 +44,7 @@ from modumorph.robots.suites import Suite
 PROTOCOL_EPISODES = {"paper": 64, "published": 32}
 """Default episodes per robot: the paper's 64 rollouts, the published script's 32 envs."""
 
-FALL_WAIVED_TASKS = ("ft", "vt")
+FALL_WAIVED_TASKS = tuple(name for name, spec in TASKS.items() if spec.eval_falls_waived)
 """Tasks whose evaluation episodes do not end on falls unless ``terminate_on_fall`` is set.
 
 The published evaluation script's no-fall-termination flag reached only the locomotion tasks

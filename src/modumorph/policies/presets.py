@@ -11,7 +11,7 @@ from __future__ import annotations
 import difflib
 from typing import Any
 
-from modumorph.envs.tasks import TASK_NAMES, resolve_task
+from modumorph.envs.tasks import TASK_NAMES, resolve_task, task_spec
 from modumorph.errors import ConfigError
 
 from .config import HeightMapConfig, PolicyConfig, config_field_names
@@ -39,15 +39,19 @@ _METHOD_FLAGS: dict[str, dict[str, Any]] = {
     "mlp": {"architecture": "mlp"},
 }
 
-# Task-dependent sizes, as the published code sets them per task: the height-map MLP
-# (HEIGHT_MAP_DIM-64-64) and the decoder hidden dims.
-_TASK_FIELDS: dict[str, dict[str, Any]] = {
-    "ft": {},
-    "incline": {},
-    "exploration": {},
-    "vt": {"height_map": HeightMapConfig(), "decoder_dims": (64,)},
-    "obstacles": {"height_map": HeightMapConfig(), "decoder_dims": (64, 64)},
-}
+
+def _task_fields(task: str) -> dict[str, Any]:
+    """The fields a task sets, from its spec: the height-map branch (HEIGHT_MAP_DIM-64-64)
+    where the observation has a height map, and the decoder's hidden dims, as the published
+    code sets them per task."""
+    spec = task_spec(task)
+    out: dict[str, Any] = {}
+    if spec.height_map:
+        out["height_map"] = HeightMapConfig()
+    if spec.decoder_dims is not None:
+        out["decoder_dims"] = spec.decoder_dims
+    return out
+
 
 _SIZE_FIELDS: dict[str, dict[str, Any]] = {
     "paper": {},
@@ -101,7 +105,7 @@ def make_config(
         if key not in valid:
             raise _closest(key, valid, "policy config field")
     values: dict[str, Any] = {"method": name, "num_tokens": num_tokens}
-    for part in (_SIZE_FIELDS[size], _TASK_FIELDS[task_name], _METHOD_FLAGS[name], overrides):
+    for part in (_SIZE_FIELDS[size], _task_fields(task_name), _METHOD_FLAGS[name], overrides):
         values.update(part)
     hm = values.get("height_map")
     if hm is True:

@@ -16,7 +16,7 @@ from pathlib import Path
 from typing import Any
 
 from modumorph.config import from_dict, unknown_key_error
-from modumorph.envs.tasks import TASK_NAMES, resolve_task
+from modumorph.envs.tasks import TASK_NAMES, resolve_task, task_spec
 from modumorph.errors import ConfigError
 from modumorph.policies.config import PolicyConfig
 from modumorph.policies.presets import make_config, resolve_method
@@ -38,29 +38,9 @@ def _check_ranges(cfg, prefix: str, rules: tuple) -> None:
             raise ConfigError(f"{prefix}{name}: expected {want}, got {value!r}")
 
 
-# Paper table "ES" (Appendix B): the best KL early-stopping threshold per method and task, the
-# default of ``PPOConfig.kl_threshold``. MetaMorph keeps the published code's default (its KL
-# target coefficient 20 gives 0.2) everywhere; the MLP baseline is not in the table and gets
-# the same default.
-_KL_TABLE: dict[str, dict[str, float]] = {
-    "metamorph-star": {
-        "ft": 0.05,
-        "incline": 0.03,
-        "exploration": 0.03,
-        "vt": 0.03,
-        "obstacles": 0.03,
-    },
-    "fa": {"ft": 0.05, "incline": 0.05, "exploration": 0.03, "vt": 0.03, "obstacles": 0.03},
-    "hn": {"ft": 0.05, "incline": 0.05, "exploration": 0.03, "vt": 0.03, "obstacles": 0.03},
-    "modumorph": {"ft": 0.05, "incline": 0.05, "exploration": 0.03, "vt": 0.03, "obstacles": 0.03},
-    "metamorph": dict.fromkeys(TASK_NAMES, 0.2),
-    "mlp": dict.fromkeys(TASK_NAMES, 0.2),
-}
-
-
 def kl_threshold(method: str, task: str | None = None) -> float:
     """The paper's KL early-stopping threshold for ``method`` on ``task`` (table "ES")."""
-    return _KL_TABLE[resolve_method(method)][resolve_task(task)]
+    return task_spec(task).kl_threshold[resolve_method(method)]
 
 
 @dataclass(frozen=True)
@@ -250,14 +230,6 @@ PRESETS: dict[str, dict[str, Any]] = {
 }
 # Presets whose step budget is the paper's per task.
 PAPER_BUDGET_PRESETS = ("paper", "reference")
-# The paper trains vt and obstacles for 200M steps.
-PAPER_STEPS = {
-    "ft": 100_000_000,
-    "incline": 100_000_000,
-    "exploration": 100_000_000,
-    "vt": 200_000_000,
-    "obstacles": 200_000_000,
-}
 # What may change when a run is resumed: where and how fast it runs, never what it trains.
 RESUME_OVERRIDES = ("device", "workers", "torch_threads", "keep_freed_memory", "dist_timeout_s")
 
@@ -339,7 +311,7 @@ def resolve_train_config(preset: str = "paper", *layers: dict) -> TrainConfig:
     if task not in TASK_NAMES:
         raise ConfigError(f"unknown task '{top.task}'")
     if preset in PAPER_BUDGET_PRESETS and "total_steps" not in given:
-        top = dataclasses.replace(top, total_steps=PAPER_STEPS[task])
+        top = dataclasses.replace(top, total_steps=task_spec(task).paper_steps)
     policy = make_config(
         method, task, size=top.policy_size, num_tokens=top.num_tokens, **policy_overrides
     )
