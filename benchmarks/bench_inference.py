@@ -38,11 +38,8 @@ class OldPath:
     def __init__(self, policy):
         self.policy = policy
 
-    def act(self, obs, robot_ids=None, deterministic=False, dropout_seeds=None):
-        return self.policy.act(obs, robot_ids, deterministic, dropout_seeds=dropout_seeds)
-
-    def sample(self, obs, robot_ids=None, dropout_seeds=None):
-        return self.act(obs, robot_ids, dropout_seeds=dropout_seeds)[:2]
+    def act(self, obs, robot_ids=None, deterministic=False, dropout_seeds=None, **kw):
+        return self.policy.act(obs, robot_ids, deterministic, dropout_seeds=dropout_seeds, **kw)
 
     def value(self, obs, robot_ids=None, dropout_seeds=None):
         return self.policy.value(obs, robot_ids, dropout_seeds=dropout_seeds)

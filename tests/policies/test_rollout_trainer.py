@@ -22,12 +22,9 @@ class _PlainStepper:
     def __init__(self, policy):
         self.policy, self.twin = policy, per_sample(policy)
 
-    def act(self, obs, robot_ids=None, deterministic=False, dropout_seeds=None):
+    def act(self, obs, robot_ids=None, deterministic=False, dropout_seeds=None, **kw):
         self.twin.train(self.policy.training)
-        return self.twin.act(obs, robot_ids, deterministic, dropout_seeds)
-
-    def sample(self, obs, robot_ids=None, dropout_seeds=None):
-        return self.act(obs, robot_ids, dropout_seeds=dropout_seeds)[:2]
+        return self.twin.act(obs, robot_ids, deterministic, dropout_seeds, **kw)
 
     def value(self, obs, robot_ids=None, dropout_seeds=None):
         self.twin.train(self.policy.training)
@@ -73,9 +70,9 @@ class _RecordingStepper(ppo_module.RolloutStepper):
 
     seen: list[torch.Tensor] = []
 
-    def sample(self, obs, robot_ids=None, dropout_seeds=None):
+    def act(self, obs, robot_ids=None, deterministic=False, dropout_seeds=None, **kw):
         _RecordingStepper.seen.append(self.value(obs, robot_ids, dropout_seeds))
-        return super().sample(obs, robot_ids, dropout_seeds)
+        return super().act(obs, robot_ids, deterministic, dropout_seeds, **kw)
 
 
 @pytest.mark.parametrize("method", ["modumorph", "metamorph"])

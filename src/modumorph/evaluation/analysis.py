@@ -174,8 +174,9 @@ def run_rollout(
             tobs = _torch_obs(run, obs)
             record: list | None = [] if t == 0 else None
             with torch.no_grad():
-                inp = policy.prepare(tobs, ids)
-                action, _ = policy.sample_action(inp, deterministic, gen, record=record)
+                action, _, _ = policy.act(
+                    tobs, ids, deterministic, generator=gen, with_value=False, record=record
+                )
             if record:
                 attention = np.stack([a[0, :, :n, :n].float().numpy() for a in record])
             act = action[0].numpy()

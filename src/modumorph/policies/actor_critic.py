@@ -33,7 +33,8 @@ _LOG_SQRT_2PI = 0.5 * math.log(2 * math.pi)
 
 
 class ActorCritic(nn.Module):
-    """``act``/``forward`` for rollouts, ``evaluate_actions`` for the PPO update."""
+    """``act`` for rollouts and evaluation, ``evaluate_actions`` for the PPO update,
+    ``value`` for the bootstrap values."""
 
     def __init__(self, cfg: PolicyConfig, obs_norm: ObsNormalizer | None = None):
         """``obs_norm``: the observation normaliser (default: fresh statistics, clip 10); its
@@ -126,12 +127,19 @@ class ActorCritic(nn.Module):
         """Network ``network``'s (0 actor, 1 critic) stored modulation, if the input has one."""
         return None if inp.modulation is None else inp.modulation[network]
 
+    def _input(self, obs: Obs | PolicyInput, robot_ids, dropout_seeds) -> PolicyInput:
+        """``obs`` checked and grouped (a :class:`PolicyInput` is taken as prepared, as
+        ``RolloutStepper`` prepares it), with this call's dropout seeds."""
+        inp = obs if isinstance(obs, PolicyInput) else self.prepare(obs, robot_ids)
+        inp.dropout_seeds = dropout_seeds
+        return inp
+
     # -- network outputs ------------------------------------------------------------------------
     def action_mean(self, inp: PolicyInput, record: list[Tensor] | None = None) -> Tensor:
-        """Actor means (B, S, 2), fp32."""
+        """Actor means (B, S, 2), fp32; ``record`` collects the attention weights."""
         return self.actor(inp, self._modulation(inp, 0), record).float()
 
-    def value_of(self, inp: PolicyInput) -> Tensor:
+    def _value(self, inp: PolicyInput) -> Tensor:
         """Mean over real limbs of the critic's per-limb values, (B,)."""
         v = self.critic(inp, self._modulation(inp, 1))[..., 0].float()
         m = inp.limb_mask.float()
@@ -149,78 +157,46 @@ class ActorCritic(nn.Module):
         ent = (0.5 + _LOG_SQRT_2PI + self.log_std.float()).expand(action_mask.shape)
         return torch.where(action_mask, ent, torch.zeros_like(ent)).sum((1, 2))
 
+    def _draw(self, mean: Tensor, deterministic: bool, generator) -> Tensor:
+        """The action around ``mean``. Without ``generator`` the noise comes from torch's
+        global stream, and only when sampling (training). With one, the noise is drawn from
+        it in both modes, so that a seeded evaluation consumes its stream the same way
+        whether it samples or not."""
+        if generator is not None:
+            noise = torch.randn(mean.shape, generator=generator, device=generator.device)
+            noise = noise.to(mean.device)
+            return mean if deterministic else mean + torch.exp(self.log_std.float()) * noise
+        if deterministic:
+            return mean
+        return mean + torch.exp(self.log_std.float()) * torch.randn_like(mean)
+
     # -- public API -----------------------------------------------------------------------------
     def act(
         self,
-        obs: Obs,
+        obs: Obs | PolicyInput,
         robot_ids: Tensor | None = None,
         deterministic: bool = False,
         dropout_seeds: Tensor | None = None,
         generator: torch.Generator | None = None,
-    ) -> tuple[Tensor, Tensor, Tensor]:
-        """Sample (or take the mean of) the policy: action (B, S, 2) with masked slots zeroed,
-        its log-probability (B,) and the value (B,). ``dropout_seeds`` (B,): see
-        :mod:`.seeded_dropout` (train mode with embedding dropout only). ``generator``: see
-        :meth:`act_on`."""
-        inp = self.prepare(obs, robot_ids)
-        inp.dropout_seeds = dropout_seeds
-        return self.act_on(inp, deterministic, generator)
-
-    def act_on(
-        self,
-        inp: PolicyInput,
-        deterministic: bool = False,
-        generator: torch.Generator | None = None,
-    ) -> tuple[Tensor, Tensor, Tensor]:
-        """:meth:`act` on a prepared input (shared by ``RolloutStepper``)."""
-        action, log_prob = self.sample_on(inp, deterministic, generator)
-        return action, log_prob, self.value_of(inp)
-
-    def sample_on(
-        self,
-        inp: PolicyInput,
-        deterministic: bool = False,
-        generator: torch.Generator | None = None,
-    ) -> tuple[Tensor, Tensor]:
-        """:meth:`act_on` without the critic: the action and its log-probability, with the
-        same random draws. The trainer's rollout acts with this and computes the values of
-        all its steps afterwards in one batch, where they cost a third as much."""
-        action, mean = self.sample_action(inp, deterministic, generator)
-        return action, self.log_prob(mean, action, inp.action_mask)
-
-    def sample_action(
-        self,
-        inp: PolicyInput,
-        deterministic: bool = False,
-        generator: torch.Generator | None = None,
+        *,
+        with_value: bool = True,
         record: list[Tensor] | None = None,
-    ) -> tuple[Tensor, Tensor]:
-        """The actor alone: an action (B, S, 2), masked slots zeroed, and the mean it was
-        drawn around (the evaluator's and analysis' act, which need no value).
+    ) -> tuple[Tensor, Tensor, Tensor | None]:
+        """The one acting call: a sampled action (or the mean, ``deterministic``) (B, S, 2)
+        with masked slots zeroed, its log-probability (B,) and the value (B,), None without
+        ``with_value`` (the actor alone: the trainer's rollout, which takes the values
+        afterwards in one batch, and the evaluators).
 
-        Without ``generator`` the noise comes from torch's global stream, and only when
-        sampling (training). With one, the noise is drawn from it in both modes, so that a
-        seeded evaluation consumes its stream the same way whether it samples or not.
-        ``record`` collects the attention weights (see :meth:`action_mean`).
-        """
+        ``obs`` is the observation dict or an input prepared by :meth:`prepare` (or by
+        ``RolloutStepper``). ``dropout_seeds`` (B,): see :mod:`.seeded_dropout` (train mode
+        with embedding dropout only). ``generator``: see :meth:`_draw`. ``record`` collects
+        the actor's attention weights (see :meth:`action_mean`)."""
+        inp = self._input(obs, robot_ids, dropout_seeds)
         mean = self.action_mean(inp, record)
-        if generator is not None:
-            noise = torch.randn(mean.shape, generator=generator, device=generator.device)
-            noise = noise.to(mean.device)
-            action = mean if deterministic else mean + torch.exp(self.log_std.float()) * noise
-        elif deterministic:
-            action = mean
-        else:
-            action = mean + torch.exp(self.log_std.float()) * torch.randn_like(mean)
-        return torch.where(inp.action_mask, action, torch.zeros_like(action)), mean
-
-    def forward(
-        self,
-        obs: Obs,
-        robot_ids: Tensor | None = None,
-        deterministic: bool = False,
-    ) -> tuple[Tensor, Tensor, Tensor]:
-        return self.act(obs, robot_ids, deterministic)
+        action = self._draw(mean, deterministic, generator)
+        action = torch.where(inp.action_mask, action, torch.zeros_like(action))
+        log_prob = self.log_prob(mean, action, inp.action_mask)
+        return action, log_prob, self._value(inp) if with_value else None
 
     def evaluate_actions(
         self,
@@ -229,23 +205,33 @@ class ActorCritic(nn.Module):
         robot_ids: Tensor | None = None,
         dropout_seeds: Tensor | None = None,
     ) -> tuple[Tensor, Tensor, Tensor]:
-        """log-probability (B,), entropy (B,) and value (B,) of stored ``actions`` (B, S, 2)."""
-        inp = self.prepare(obs, robot_ids)
-        inp.dropout_seeds = dropout_seeds
+        """The update's call: log-probability (B,), entropy (B,) and value (B,) of stored
+        ``actions`` (B, S, 2)."""
+        inp = self._input(obs, robot_ids, dropout_seeds)
         mean = self.action_mean(inp)
         return (
             self.log_prob(mean, actions, inp.action_mask),
             self.entropy(inp.action_mask),
-            self.value_of(inp),
+            self._value(inp),
         )
 
     def value(
         self,
-        obs: Obs,
+        obs: Obs | PolicyInput,
         robot_ids: Tensor | None = None,
         dropout_seeds: Tensor | None = None,
     ) -> Tensor:
-        """The critic alone (e.g. to bootstrap a truncated episode), (B,)."""
-        inp = self.prepare(obs, robot_ids)
-        inp.dropout_seeds = dropout_seeds
-        return self.value_of(inp)
+        """The critic alone (to bootstrap returns), (B,); ``obs`` as in :meth:`act`."""
+        return self._value(self._input(obs, robot_ids, dropout_seeds))
+
+    def sample_action(
+        self,
+        inp: PolicyInput,
+        deterministic: bool = False,
+        generator: torch.Generator | None = None,
+    ) -> tuple[Tensor, Tensor]:
+        """The zero-shot evaluator's interface (:class:`~modumorph.evaluation.zero_shot.Actor`):
+        :meth:`act`'s action, without log-probability and value, and the mean."""
+        mean = self.action_mean(inp)
+        action = self._draw(mean, deterministic, generator)
+        return torch.where(inp.action_mask, action, torch.zeros_like(action)), mean

@@ -113,28 +113,21 @@ class RolloutStepper:
         deterministic: bool = False,
         dropout_seeds: Tensor | None = None,
         generator: torch.Generator | None = None,
-    ) -> tuple[Tensor, Tensor, Tensor]:
-        """Same as :meth:`ActorCritic.act` (same random draws)."""
-        inp = self.prepare(obs, robot_ids)
-        inp.dropout_seeds = dropout_seeds
-        return self.policy.act_on(inp, deterministic, generator)
-
-    def sample(
-        self, obs: Obs, robot_ids: Tensor | None = None, dropout_seeds: Tensor | None = None
-    ) -> tuple[Tensor, Tensor]:
-        """A sampled action and its log-probability, the actor alone (the trainer's
-        rollout, which takes the values afterwards); :meth:`ActorCritic.sample_on`."""
-        inp = self.prepare(obs, robot_ids)
-        inp.dropout_seeds = dropout_seeds
-        return self.policy.sample_on(inp)
+        *,
+        with_value: bool = True,
+        record: list[Tensor] | None = None,
+    ) -> tuple[Tensor, Tensor, Tensor | None]:
+        """:meth:`ActorCritic.act` on the slots' stored work (same random draws)."""
+        return self.policy.act(
+            self.prepare(obs, robot_ids), None, deterministic, dropout_seeds, generator,
+            with_value=with_value, record=record,
+        )  # fmt: skip
 
     def value(
         self, obs: Obs, robot_ids: Tensor | None = None, dropout_seeds: Tensor | None = None
     ) -> Tensor:
-        """Same as :meth:`ActorCritic.value`."""
-        inp = self.prepare(obs, robot_ids)
-        inp.dropout_seeds = dropout_seeds
-        return self.policy.value_of(inp)
+        """:meth:`ActorCritic.value` on the slots' stored work."""
+        return self.policy.value(self.prepare(obs, robot_ids), None, dropout_seeds)
 
     def _same_kind(self, key: tuple) -> bool:
         """Whether the stored key has this batch size and, like this call, ids or none."""

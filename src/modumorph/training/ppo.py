@@ -79,7 +79,9 @@ class PPO:
             n = self.cfg.num_envs
             seeds = torch.randint(0, 2**31 - 1, (n,), generator=self.generator).to(self.device)
         with torch.inference_mode():
-            action, log_prob = self._stepper.sample(obs, robot_ids, dropout_seeds=seeds)
+            action, log_prob, _ = self._stepper.act(
+                obs, robot_ids, dropout_seeds=seeds, with_value=False
+            )
         self._transition = (obs, action, log_prob, robot_ids, seeds)
         return action
 
