@@ -20,9 +20,8 @@ LAYERS = (
     "base", "robots", "envs", "policies", "runs", "training", "evaluation", "study", "commands",
 )  # fmt: skip
 BASE = {"modumorph", "modumorph.errors", "modumorph.fileio", "modumorph.config"}
-# Entry points above the commands: ``python -m modumorph`` and the re-export kept for the
-# ``modumorph`` scripts of older installs.
-ENTRY = {"modumorph.__main__", "modumorph.cli"}
+# The entry point above the commands: ``python -m modumorph``.
+ENTRY = {"modumorph.__main__"}
 
 # Known exceptions, each with its reason. An exception that no longer occurs fails the test
 # too, so that this list only shrinks.

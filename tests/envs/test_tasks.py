@@ -379,8 +379,8 @@ def test_every_task_steps_cleanly_from_its_start(name):
 
 
 def test_one_task_registry_for_env_presets_and_training():
-    """Every alias of the registry resolves the same everywhere a task is named (the presets
-    and the training config kept their own, shorter, list before)."""
+    """Every alias of the registry resolves the same everywhere a task is named: the presets
+    and the training config take the registry's names, not lists of their own."""
     from modumorph.envs.tasks import TASK_ALIASES, TASK_NAMES, resolve_task
     from modumorph.policies import presets
     from modumorph.runs.config import resolve_train_config

@@ -55,7 +55,7 @@ def test_padding_changes_no_real_output(method, task, with_ids, robots, obs_of, 
 
 @pytest.mark.parametrize("method", METHODS)
 def test_the_encoder_on_real_tokens_alone_equals_the_padded_encoder(method, obs_of, perturb):
-    """The plain forward packs the real tokens for the encoder (issue 13: a third of the
+    """The plain forward packs the real tokens for the encoder (a third of the
     slots are padding); the padded computation of the published code gives the same outputs
     at every real token, to float32 tolerance, with gradients."""
     policy = perturb(make_policy(method, "ft", size="small")).eval()

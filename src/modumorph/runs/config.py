@@ -16,7 +16,7 @@ from pathlib import Path
 from typing import Any
 
 from modumorph.config import from_dict, unknown_key_error
-from modumorph.envs.tasks import TASK_NAMES, resolve_task, task_spec
+from modumorph.envs.tasks import resolve_task, task_spec
 from modumorph.errors import ConfigError
 from modumorph.policies.config import PolicyConfig
 from modumorph.policies.presets import make_config, resolve_method
@@ -206,7 +206,7 @@ PRESETS: dict[str, dict[str, Any]] = {
         "checkpoint_every": 5,
         "eval_episodes": 2,
         # Small tensors: reused memory costs nothing here (peak RSS ~750 MB either way) and
-        # MetaMorph*'s update gains (runs/allocator.py; docs/training.md, session 11).
+        # MetaMorph*'s update gains (runs/allocator.py; docs/training.md).
         "keep_freed_memory": True,
         "ppo": {"num_envs": 16, "rollout_steps": 256, "epochs": 3, "minibatch_size": 1024},
         "policy": {"num_layers": 2, "ff_dim": 128},
@@ -308,8 +308,6 @@ def resolve_train_config(preset: str = "paper", *layers: dict) -> TrainConfig:
     top = from_dict(TrainConfig, raw)
     method = resolve_method(top.method)
     task = resolve_task(top.task)
-    if task not in TASK_NAMES:
-        raise ConfigError(f"unknown task '{top.task}'")
     if preset in PAPER_BUDGET_PRESETS and "total_steps" not in given:
         top = dataclasses.replace(top, total_steps=task_spec(task).paper_steps)
     policy = make_config(
