@@ -100,10 +100,10 @@ def identity_normalizer():
 def fake_run(path: Path, suite: Path | str = "default", checkpoint: bool = True, **config):
     """A run directory with an untrained checkpoint of the smoke-size model."""
     from modumorph.policies.actor_critic import ActorCritic
+    from modumorph.policies.normalize import ObsNormalizer
     from modumorph.runs.checkpoint import save_checkpoint
     from modumorph.runs.config import resolve_train_config
     from modumorph.runs.run_dir import RunDir
-    from modumorph.training.normalize import ObsNormalizer
 
     cfg = resolve_train_config("smoke", {"robots": str(suite), "eval_robots": None, **config})
     run = RunDir.create(path, cfg)

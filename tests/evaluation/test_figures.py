@@ -44,9 +44,9 @@ def make_run(
 
     from modumorph.config import save_yaml
     from modumorph.policies.actor_critic import ActorCritic
+    from modumorph.policies.normalize import ObsNormalizer
     from modumorph.runs.checkpoint import save_checkpoint
     from modumorph.runs.config import resolve_train_config
-    from modumorph.training.normalize import ObsNormalizer
 
     layer = {"robots": str(robots), "method": method, "seed": seed, "task": task,
              "total_steps": total_steps, "policy": dict(policy)}  # fmt: skip

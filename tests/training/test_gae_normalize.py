@@ -6,8 +6,9 @@ import numpy as np
 import pytest
 import torch
 
+from modumorph.policies.normalize import ObsNormalizer
 from modumorph.training.gae import compute_gae
-from modumorph.training.normalize import ObsNormalizer, RewardScaler
+from modumorph.training.reward_scale import RewardScaler
 
 
 def test_gae_matches_hand_computation_with_termination_and_truncation():

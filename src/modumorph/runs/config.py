@@ -74,7 +74,7 @@ class PPOConfig:
     # update (ratio 1 before any step); False draws fresh masks, as the reference did.
     consistent_dropout: bool = True
     # True counts padded tokens' zeros in the per-(slot, feature) observation statistics, as
-    # the reference did; False counts real limbs only (training/normalize.py).
+    # the reference did; False counts real limbs only (policies/normalize.py).
     norm_padded_tokens: bool = False
     obs_clip: float = 10.0
     reward_clip: float = 10.0

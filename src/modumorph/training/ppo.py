@@ -18,7 +18,7 @@ from modumorph.policies.actor_critic import ActorCritic
 from modumorph.policies.rollout import RolloutStepper
 from modumorph.runs.config import PPOConfig
 from modumorph.training.distributed import DistContext
-from modumorph.training.normalize import RewardScaler, sync_statistics
+from modumorph.training.reward_scale import RewardScaler, sync_statistics
 from modumorph.training.storage import Batch, RolloutStorage
 from modumorph.training.update import (
     NonFiniteError,

@@ -1,19 +1,14 @@
 """Reward scaling and the distributed merge of running statistics (training only).
 
-The observation normaliser is part of the policy (:mod:`modumorph.policies.normalize`); it is
-imported here too so that training code finds every running statistic in one place.
+The observation normaliser is part of the policy (:mod:`modumorph.policies.normalize`); the
+reward scaler is the algorithm's (:class:`~.ppo.PPO`), so it lives here.
 """
 
 from __future__ import annotations
 
 import numpy as np
 
-from modumorph.policies.normalize import (  # noqa: F401 (re-exported for the trainer)
-    UNSTABLE_LOOKBACK,
-    ObsNormalizer,
-    RunningMeanStd,
-    merge_moments,
-)
+from modumorph.policies.normalize import RunningMeanStd
 
 
 def sync_statistics(rms: RunningMeanStd, dist, what: str) -> None:
