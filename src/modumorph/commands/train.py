@@ -13,40 +13,16 @@ from pathlib import Path
 
 import numpy as np
 
-from modumorph.config import load_yaml, parse_overrides, to_dict
-from modumorph.envs.tasks import task_spec
+from modumorph.config import load_yaml, parse_overrides
 from modumorph.errors import ModumorphError
 from modumorph.robots.morphology import load_morphology
 from modumorph.robots.suites import Suite, held_out_split, resolve_suite
-from modumorph.runs.config import (
-    RESUME_OVERRIDES,
-    TrainConfig,
-    config_from_saved,
-    merge,
-    resolve_train_config,
-)
+from modumorph.runs.config import RESUME_OVERRIDES, TrainConfig, layered_config
 from modumorph.runs.run_dir import RunDir
 
-# Single-robot budgets of the paper. SR-fair is the per-robot share of the task's multi-robot
-# budget: the task's paper_steps (its spec) over the paper's 100 training robots, so 1M steps for ft, incline
-# and exploration and 2M for vt and obstacles (trained for 200M). SR-10M is 10M steps in every
-# task, trained until convergence.
-PAPER_TRAIN_ROBOTS = 100
-SR_10M_STEPS = 10_000_000
 
-
-def single_robot_steps(budget: str, task: str) -> int:
-    """Step budget of ``--single-robot sr-fair`` or ``sr-10m`` on ``task``."""
-    if budget == "sr-fair":
-        return task_spec(task).paper_steps // PAPER_TRAIN_ROBOTS
-    if budget == "sr-10m":
-        return SR_10M_STEPS
-    raise ModumorphError(f"--single-robot: expected sr-fair or sr-10m, got {budget!r}")
-
-
-def _flag_layer(args, task: str | None = None) -> dict:
-    """The command-line flags as a config layer; ``task`` is the resolved task, which the
-    single-robot budget depends on (None: the flag's own task, or ft)."""
+def _flag_layer(args) -> dict:
+    """The command-line flags as a config layer."""
     layer = {}
     for flag, key in (("task", "task"), ("method", "method"), ("robots", "robots"),
                       ("steps", "total_steps"), ("seed", "seed")):  # fmt: skip
@@ -55,9 +31,6 @@ def _flag_layer(args, task: str | None = None) -> dict:
             layer[key] = value
     if args.deterministic:
         layer["deterministic"] = True
-    if args.single_robot:
-        task = task or args.task or "ft"
-        layer["total_steps"] = single_robot_steps(args.single_robot, task)
     return layer
 
 
@@ -96,7 +69,7 @@ def _resumed_config(args) -> TrainConfig:
     changed = sorted(set(layer) - set(RESUME_OVERRIDES)) + sorted(_flag_layer(args))
     # Options that would be ignored by a resume are refused, not silently dropped.
     flags = [f"--{name.replace('_', '-')}" for name in ("config", "preset", "out", "force",
-             "dry_run") if getattr(args, name, None)]  # fmt: skip
+             "dry_run", "single_robot") if getattr(args, name, None)]  # fmt: skip
     if flags or changed:
         allowed = ", ".join(f"{key}=..." for key in RESUME_OVERRIDES)
         got = ", ".join(flags + changed)
@@ -111,9 +84,7 @@ def _resumed_config(args) -> TrainConfig:
             f"--resume: torch_threads={threads} would break the bitwise resume of this "
             f"deterministic run (it ran with torch_threads={cfg.torch_threads})"
         )
-    if layer:
-        cfg = config_from_saved(merge(to_dict(cfg), layer))
-    return cfg
+    return layered_config(saved=cfg, overrides=layer)
 
 
 def run_train(args) -> int:
@@ -123,17 +94,13 @@ def run_train(args) -> int:
     if args.resume:
         cfg = _resumed_config(args)
     else:
-        layers = []
-        if args.config:
-            layers.append(load_yaml(args.config))
-        layers.append(_flag_layer(args))
-        layers.append(parse_overrides(args.overrides))
-        cfg = resolve_train_config(preset, *layers)
-        if args.single_robot:  # the budget depends on the task, known only now
-            layers[-2] = _flag_layer(args, cfg.task)
-            cfg = resolve_train_config(preset, *layers)
-        if args.single_robot and cfg.method == "modumorph" and not args.method:
-            cfg = resolve_train_config(preset, *layers, {"method": "mlp"})
+        cfg = layered_config(
+            preset,
+            file=load_yaml(args.config) if args.config else None,
+            flags=_flag_layer(args),
+            overrides=parse_overrides(args.overrides),
+            single_robot=args.single_robot,
+        )
         if args.dry_run:
             import yaml
 

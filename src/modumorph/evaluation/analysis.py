@@ -124,6 +124,7 @@ def run_rollout(
     import torch
 
     from modumorph.envs.unimal_env import EnvConfig, UnimalEnv
+    from modumorph.policies.threads import inference_threads
     from modumorph.robots.morphology import load_morphology
 
     if steps < 1:
@@ -164,35 +165,32 @@ def run_rollout(
     frame_steps: list[int] = []
     n = morph.num_tokens
     episode = 0.0
-    # One sample per step: torch's intra-op threads only add hand-off overhead at B = 1
-    # (about 40x slower with 2 threads on a busy 2-core machine); restored afterwards.
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
+    # One sample per step: torch's intra-op threads only add hand-off overhead at B = 1.
     try:
-        obs, _ = env.reset(seed=seed)
-        for t in range(steps):
-            tobs = _torch_obs(run, obs)
-            record: list | None = [] if t == 0 else None
-            with torch.no_grad():
-                action, _, _ = policy.act(
-                    tobs, ids, deterministic, generator=gen, with_value=False, record=record
-                )
-            if record:
-                attention = np.stack([a[0, :, :n, :n].float().numpy() for a in record])
-            act = action[0].numpy()
-            controls[t] = np.clip(act[b.ctrl_token, b.ctrl_slot], lo, hi)
-            obs, reward, terminated, truncated, _ = env.step(act)
-            rewards[t] = reward
-            episode += float(reward)
-            if t in wanted:
-                frames.append(_render(env))
-                frame_steps.append(t)
-            if terminated or truncated:
-                returns.append(episode)
-                episode = 0.0
-                obs, _ = env.reset(seed=seed + len(returns))
+        with inference_threads(1):
+            obs, _ = env.reset(seed=seed)
+            for t in range(steps):
+                tobs = _torch_obs(run, obs)
+                record: list | None = [] if t == 0 else None
+                with torch.no_grad():
+                    action, _, _ = policy.act(
+                        tobs, ids, deterministic, generator=gen, with_value=False, record=record
+                    )
+                if record:
+                    attention = np.stack([a[0, :, :n, :n].float().numpy() for a in record])
+                act = action[0].numpy()
+                controls[t] = np.clip(act[b.ctrl_token, b.ctrl_slot], lo, hi)
+                obs, reward, terminated, truncated, _ = env.step(act)
+                rewards[t] = reward
+                episode += float(reward)
+                if t in wanted:
+                    frames.append(_render(env))
+                    frame_steps.append(t)
+                if terminated or truncated:
+                    returns.append(episode)
+                    episode = 0.0
+                    obs, _ = env.reset(seed=seed + len(returns))
     finally:
-        torch.set_num_threads(threads)
         env.close()
     return Rollout(
         robot=morph.name,

@@ -15,7 +15,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from modumorph.config import from_dict, unknown_key_error
+from modumorph.config import from_dict, to_dict, unknown_key_error
 from modumorph.envs.tasks import resolve_task, task_spec
 from modumorph.errors import ConfigError
 from modumorph.policies.config import PolicyConfig
@@ -319,6 +319,51 @@ def resolve_train_config(preset: str = "paper", *layers: dict) -> TrainConfig:
     if top.sampler not in ("balanced", "uniform"):
         raise ConfigError(f"sampler: expected balanced or uniform, got {top.sampler!r}")
     return dataclasses.replace(top, method=method, task=task, ppo=ppo, policy=policy)
+
+
+# Single-robot budgets of the paper. SR-fair is the per-robot share of the task's multi-robot
+# budget: its paper_steps over the paper's 100 training robots, so 1M steps for ft, incline
+# and exploration and 2M for vt and obstacles (trained for 200M). SR-10M is 10M steps in every
+# task, trained until convergence.
+PAPER_TRAIN_ROBOTS = 100
+SR_10M_STEPS = 10_000_000
+
+
+def single_robot_steps(budget: str, task: str) -> int:
+    """Step budget of ``--single-robot sr-fair`` or ``sr-10m`` on ``task``."""
+    if budget == "sr-fair":
+        return task_spec(task).paper_steps // PAPER_TRAIN_ROBOTS
+    if budget == "sr-10m":
+        return SR_10M_STEPS
+    raise ConfigError(f"--single-robot: expected sr-fair or sr-10m, got {budget!r}")
+
+
+def layered_config(
+    preset: str = "cpu",
+    *,
+    saved: TrainConfig | None = None,
+    file: dict | None = None,
+    flags: dict | None = None,
+    overrides: dict | None = None,
+    single_robot: str | None = None,
+) -> TrainConfig:
+    """The one place a run's settings are layered, later wins: the preset, the saved config
+    of a resumed run (which stands for the preset, the file and the flags), a YAML file, the
+    command-line flags, the dotted overrides.
+
+    ``single_robot`` (``sr-fair`` or ``sr-10m``) puts its budget at the flags' place, for the
+    task the layers give, and trains the MLP unless the flags name a method."""
+    if saved is not None:
+        return config_from_saved(merge(to_dict(saved), overrides)) if overrides else saved
+    flags = dict(flags or {})
+    layers = [file or {}, flags, overrides or {}]
+    cfg = resolve_train_config(preset, *layers)
+    if not single_robot:
+        return cfg
+    flags["total_steps"] = single_robot_steps(single_robot, cfg.task)
+    if cfg.method == "modumorph" and "method" not in flags:
+        layers.append({"method": "mlp"})
+    return resolve_train_config(preset, *layers)
 
 
 def config_from_saved(data: dict) -> TrainConfig:

@@ -22,6 +22,7 @@ import torch
 from modumorph.envs.vector import MultiRobotVectorEnv
 from modumorph.policies.inputs import torch_observation
 from modumorph.policies.normalize import ObsNormalizer
+from modumorph.policies.threads import inference_threads
 from modumorph.training.metrics import EpisodeLog
 from modumorph.training.ppo import PPO
 from modumorph.training.storage import RolloutStorage
@@ -106,13 +107,21 @@ class Collector:
         ``alg``'s storage; ``on_stop`` is called at each step after a stop signal."""
         if self._pending_obs is not None:  # the last rollout's final observation
             obs, self._pending_obs = self.torch_obs(self._pending_obs, update=True), None
-        steps = alg.cfg.rollout_steps
         alg.start_rollout(obs)
+        with inference_threads(1):
+            obs, robot_ids, t_sim, t_inf = self._steps(alg, obs, robot_ids, on_stop)
+            t0 = time.perf_counter()
+            last_values = alg.bootstrap_values(obs, robot_ids)
+        alg.end_rollout()  # every step's value, on the update's threads
+        t_inf += time.perf_counter() - t0
+        self.obs_norm.commit()  # before the statistics are merged across ranks and saved
+        return Collected(alg.storage, last_values, obs, robot_ids, t_sim, t_inf)
+
+    def _steps(self, alg: PPO, obs, robot_ids, on_stop) -> tuple:
+        """The rollout's env steps: the last observation and robot ids, the seconds spent
+        waiting for the envs and acting."""
+        steps = alg.cfg.rollout_steps
         t_sim = t_inf = 0.0
-        # Rollout batches are tiny: one inference thread is faster than several (thread
-        # start-up dominates) and leaves the other cores to the env workers.
-        update_threads = torch.get_num_threads()
-        torch.set_num_threads(1)
         for t in range(steps):
             if on_stop is not None:
                 on_stop()
@@ -133,8 +142,4 @@ class Collector:
             robot_ids = self.robot_ids(infos["robot_id"])
             t_sim += t2 - t1
             t_inf += t1 - t0 + (time.perf_counter() - t2)
-        t0 = time.perf_counter()
-        last_values = alg.end_rollout(obs, robot_ids, update_threads)
-        t_inf += time.perf_counter() - t0
-        self.obs_norm.commit()  # before the statistics are merged across ranks and saved
-        return Collected(alg.storage, last_values, obs, robot_ids, t_sim, t_inf)
+        return obs, robot_ids, t_sim, t_inf

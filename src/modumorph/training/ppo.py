@@ -113,22 +113,19 @@ class PPO:
         self.policy.train(training)
         self.storage.final_values[self._step - 1] = out
 
-    def end_rollout(
-        self, obs: dict[str, torch.Tensor], robot_ids: torch.Tensor, update_threads: int
-    ) -> np.ndarray:
-        """V(obs) of the observation after the last step (returned, it bootstraps the
-        returns) and of every stored step; ``update_threads`` is the thread count to put back
-        for the batched values."""
+    def bootstrap_values(self, obs: dict[str, torch.Tensor], robot_ids: torch.Tensor) -> np.ndarray:
+        """V(obs) of the observation after the last step, which bootstraps the returns."""
         self.policy.eval()  # bootstrap values without dropout noise
         with torch.inference_mode():
-            last_values = self._stepper.value(obs, robot_ids).cpu().numpy()
-        torch.set_num_threads(update_threads)
+            return self._stepper.value(obs, robot_ids).cpu().numpy()
+
+    def end_rollout(self) -> None:
+        """V(obs) of every stored step, in one batched pass (see :meth:`_rollout_values`)."""
         self.policy.train(self.dropout)  # the values as the actions were taken
         with torch.inference_mode():
             self._rollout_values()
         self.policy.eval()
         self._stepper = None
-        return last_values
 
     def _rollout_values(self) -> None:
         """V(obs) of every step of the rollout, in chunks of a minibatch, into the storage.
