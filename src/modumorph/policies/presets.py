@@ -11,7 +11,12 @@ from __future__ import annotations
 import difflib
 from typing import Any
 
-from modumorph.envs.tasks import TASK_NAMES, resolve_task, task_spec
+from modumorph.envs.tasks import (
+    TASK_NAMES,
+    TaskSpec,
+    resolve_task,  # noqa: F401 (the package's API re-exports it)
+    task_spec,
+)
 from modumorph.errors import ConfigError
 
 from .config import HeightMapConfig, PolicyConfig, config_field_names
@@ -40,11 +45,10 @@ _METHOD_FLAGS: dict[str, dict[str, Any]] = {
 }
 
 
-def _task_fields(task: str) -> dict[str, Any]:
+def _task_fields(spec: TaskSpec) -> dict[str, Any]:
     """The fields a task sets, from its spec: the height-map branch (HEIGHT_MAP_DIM-64-64)
     where the observation has a height map, and the decoder's hidden dims, as the published
     code sets them per task."""
-    spec = task_spec(task)
     out: dict[str, Any] = {}
     if spec.height_map:
         out["height_map"] = HeightMapConfig()
@@ -97,7 +101,7 @@ def make_config(
     (off) or a :class:`HeightMapConfig`. Unknown fields raise :class:`ConfigError`.
     """
     name = resolve_method(method)
-    task_name = resolve_task(task)
+    spec = task_spec(task)
     if size not in SIZES:
         raise _closest(str(size), SIZES, "policy size")
     valid = config_field_names()
@@ -105,7 +109,7 @@ def make_config(
         if key not in valid:
             raise _closest(key, valid, "policy config field")
     values: dict[str, Any] = {"method": name, "num_tokens": num_tokens}
-    for part in (_SIZE_FIELDS[size], _task_fields(task_name), _METHOD_FLAGS[name], overrides):
+    for part in (_SIZE_FIELDS[size], _task_fields(spec), _METHOD_FLAGS[name], overrides):
         values.update(part)
     hm = values.get("height_map")
     if hm is True:

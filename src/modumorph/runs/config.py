@@ -16,7 +16,7 @@ from pathlib import Path
 from typing import Any
 
 from modumorph.config import from_dict, to_dict, unknown_key_error
-from modumorph.envs.tasks import resolve_task, task_spec
+from modumorph.envs.tasks import task_spec
 from modumorph.errors import ConfigError
 from modumorph.policies.config import PolicyConfig
 from modumorph.policies.presets import make_config, resolve_method
@@ -307,15 +307,16 @@ def resolve_train_config(preset: str = "paper", *layers: dict) -> TrainConfig:
     ppo_raw = _section(raw.pop("ppo", {}), "ppo")
     top = from_dict(TrainConfig, raw)
     method = resolve_method(top.method)
-    task = resolve_task(top.task)
+    spec = task_spec(top.task)  # the task resolved once: its name, budget and KL table
+    task = spec.name
     if preset in PAPER_BUDGET_PRESETS and "total_steps" not in given:
-        top = dataclasses.replace(top, total_steps=task_spec(task).paper_steps)
+        top = dataclasses.replace(top, total_steps=spec.paper_steps)
     policy = make_config(
         method, task, size=top.policy_size, num_tokens=top.num_tokens, **policy_overrides
     )
     ppo = from_dict(PPOConfig, ppo_raw, where="ppo")
     if ppo.kl_threshold is None:
-        ppo = dataclasses.replace(ppo, kl_threshold=kl_threshold(method, task))
+        ppo = dataclasses.replace(ppo, kl_threshold=spec.kl_threshold[method])
     if top.sampler not in ("balanced", "uniform"):
         raise ConfigError(f"sampler: expected balanced or uniform, got {top.sampler!r}")
     return dataclasses.replace(top, method=method, task=task, ppo=ppo, policy=policy)
