@@ -24,6 +24,7 @@ from typing import Any
 
 import numpy as np
 
+from modumorph.envs.tasks import TASKS
 from modumorph.evaluation import figures
 from modumorph.evaluation.stats import mark_best, mean_std, welch
 from modumorph.fileio import write_text_atomic
@@ -31,9 +32,8 @@ from modumorph.fileio import write_text_atomic
 from .driver import INFO, ZERO_SHOT, Places, has_variants, is_recorded
 from .plan import Plan, StudyRun
 
-TASK_ORDER = ("ft", "incline", "exploration", "vt", "obstacles")
-TASK_LABELS = {"ft": "FT", "incline": "Incline", "exploration": "Exploration", "vt": "VT",
-               "obstacles": "Obstacles"}  # fmt: skip
+TASK_ORDER = tuple(TASKS)  # the paper's row order
+TASK_LABELS = {name: spec.label for name, spec in TASKS.items()}
 ARM_ORDER = ("metamorph", "metamorph-star", "metamorph-star-wide", "fa", "hn", "modumorph")
 ARM_LABELS = {"metamorph": "MetaMorph", "metamorph-star": "MetaMorph*",
               "metamorph-star-wide": "MetaMorph* wide", "fa": "FA", "hn": "HN",
@@ -52,8 +52,7 @@ PAPER = {
     "obstacles": {"metamorph": (866, 30), "metamorph-star": (829, 50), "fa": (937, 46),
                   "hn": (969, 47), "modumorph": (1133, 12)},
 }  # fmt: skip
-PAPER_STEPS = {"ft": 100e6, "incline": 100e6, "exploration": 100e6, "vt": 200e6,
-               "obstacles": 200e6}  # fmt: skip
+PAPER_STEPS = {name: spec.paper_steps for name, spec in TASKS.items()}
 PAPER_EPISODES = 64
 SCORES = (("zero_shot_mean", "all test files (the published split, comparable with the paper)"),
           ("zero_shot_distinct_unseen", "distinct test robots that no training robot "
