@@ -15,7 +15,7 @@ from modumorph.evaluation.evaluate import read_evaluation
 from modumorph.robots.generate import generate_suite
 from modumorph.runs import pretrained
 from modumorph.runs.checkpoint import load_checkpoint
-from tests.conftest import benchmark_module
+from tests.conftest import SHARED
 
 EVAL = ["--episodes", "2", "--episode-steps", "20", "--workers", "0", "--no-progress"]
 
@@ -36,9 +36,8 @@ def trained(tmp_path_factory):
         assert main(["evaluate", str(run), "--out", "base", *EVAL]) == 0  # on test/, held out
     finally:
         torch.set_num_threads(threads)
-    with benchmark_module("make_pretrained") as script:
-        assert script.main([str(run), "--name", "tiny", "--root", str(pkg), "--commit", "abc1",
-                            "--zero-shot", str(run / "evaluation" / "base")]) == 0  # fmt: skip
+    assert main(["pretrained", "pack", str(run), "--name", "tiny", "--root", str(pkg),
+                 "--commit", "abc1", "--zero-shot", str(run / "evaluation" / "base")]) == 0  # fmt: skip
     return {"run": run, "pkg": pkg, "train": train, "test": test}
 
 
@@ -91,7 +90,9 @@ def test_pack_writes_a_slim_checkpoint_config_and_card(trained, capsys):
     assert "robots: unimal-100/train\n" in text  # a name users can resolve, not this tmp path
     card = json.loads((folder / "card.json").read_text())
     assert card["training_suite"] == "unimal-100/train" and card["held_out"] == "unimal-100/test"
-    assert card["trained_on"] == str(trained["train"]) and card["source_commit"] == "abc1"
+    assert card["trained_on"] == "unimal-100/train" and card["source_commit"] == "abc1"
+    assert card["run"] == "run"  # the run folder's name: no path of the packing machine
+    assert not any(str(trained["run"].parent) in str(v) for v in card.values())
     assert (card["method"], card["task"], card["seed"]) == ("modumorph", "ft", 1409)
     assert (card["iteration"], card["env_steps"]) == (full["iteration"], full["env_steps"])
     base = read_evaluation(trained["run"] / "evaluation" / "base")
@@ -120,7 +121,9 @@ def test_a_folder_without_a_name_is_kept_and_said_so(trained, tmp_path):
     shutil.copytree(trained["train"], other)
     save_yaml(dataclasses.replace(cfg, robots=str(other)), run / "config.yaml")
     card = pretrained.pack_pretrained(run, "mine", tmp_path / "pkg").card
-    assert card["training_suite"] == str(other) and "not a named suite" in card["note"]
+    assert card["training_suite"] == card["trained_on"] == "mine"  # its name, not its path
+    assert "not a named suite" in card["note"] and str(tmp_path) not in json.dumps(card)
+    assert f"robots: {other}" in (tmp_path / "pkg" / "mine" / "config.yaml").read_text()
 
 
 def test_names_resolve_and_unknown_names_are_one_line(trained, tmp_path, capsys):
@@ -186,13 +189,74 @@ def test_render_and_report_write_to_out(trained, tmp_path, capsys):
     assert "--out DIR" in _one_line_error(capsys)
 
 
-def test_the_script_prints_the_size_and_replaces_with_force(trained, tmp_path, capsys):
-    args = [str(trained["run"]), "--name", "tiny", "--root", str(tmp_path)]
-    with benchmark_module("make_pretrained") as script:
-        assert script.main(args) == 0
-        assert " MB" in capsys.readouterr().out
-        with pytest.raises(ModumorphError, match="--force"):
-            script.main(args)
-        assert script.main([*args, "--force"]) == 0
+def test_pack_prints_the_size_and_replaces_with_force(trained, tmp_path, capsys):
+    args = ["pretrained", "pack", str(trained["run"]), "--name", "tiny", "--root", str(tmp_path)]
+    assert main(args) == 0
+    out = capsys.readouterr().out
+    assert " MB" in out and "pretrained:tiny" in out
+    assert main(args) == 2
+    assert "--force" in _one_line_error(capsys)
+    assert main([*args, "--force"]) == 0
     assert pretrained.available(tmp_path) == ["tiny"]  # no temporary folders left
     assert sorted(p.name for p in tmp_path.iterdir()) == ["tiny"]
+    card = json.loads((tmp_path / "tiny" / "card.json").read_text())
+    assert card["source_commit"] == pretrained.source_commit()  # the code at hand by default
+
+
+def test_pack_refuses_an_evaluation_of_another_checkpoint(trained, tmp_path, capsys):
+    other = tmp_path / "returns.json"
+    data = json.loads((trained["run"] / "evaluation" / "base" / "returns.json").read_text())
+    other.write_text(json.dumps({**data, "checkpoint": {**data["checkpoint"], "iteration": -1}}))
+    assert main(["pretrained", "pack", str(trained["run"]), "--name", "x", "--root",
+                 str(tmp_path / "pkg"), "--zero-shot", str(other)]) == 2  # fmt: skip
+    assert "not the packed" in _one_line_error(capsys) and not (tmp_path / "pkg" / "x").exists()
+
+
+def test_list_shows_each_controller_with_its_card(trained, capsys):
+    assert main(["pretrained", "list", "--root", str(trained["pkg"])]) == 0
+    (line,) = capsys.readouterr().out.strip().splitlines()
+    assert line.startswith("pretrained:tiny  modumorph on ft") and "commit abc1" in line
+    assert main(["pretrained", "list", "--json", "--root", str(trained["pkg"])]) == 0
+    row = json.loads(capsys.readouterr().out)
+    card = json.loads((trained["pkg"] / "tiny" / "card.json").read_text())
+    assert row["env_steps"] == card["env_steps"] and row["training_suite"] == "unimal-100/train"
+    assert row["zero_shot"] == round(card["scores"]["zero_shot"]["suite_mean"], 1)
+
+
+def test_the_installed_package_ships_ft_cpu_without_machine_paths(capsys):
+    assert "ft-cpu" in pretrained.available()
+    card = pretrained.read_card(pretrained.resolve_pretrained("pretrained:ft-cpu"))
+    assert card["method"] == "modumorph" and card["training_suite"] == "unimal-100/train"
+    text = json.dumps(card)
+    assert "/work" not in text and "/home" not in text and "/tmp" not in text
+    assert main(["pretrained", "list"]) == 0
+    assert "pretrained:ft-cpu  modumorph on ft, 5.0M steps" in capsys.readouterr().out
+
+
+SHARED_TEST = SHARED / "unimals_100" / "test"
+WALKER = "floor-1409-7-12-01-11-47-40"  # the held-out robot of the README's filmstrip
+
+
+@pytest.mark.skipif(not SHARED_TEST.is_dir(), reason=f"needs the real robots in {SHARED_TEST}")
+def test_ft_cpu_walks_zero_shot_on_real_held_out_robots(tmp_path, capsys):
+    """The shipped controller, loaded from the installed package, on two real Unimal-100 test
+    robots it never trained on. Both move forward: a return above 100 in 150 steps (the reward
+    is forward velocity; a policy that stands or falls scores near 0)."""
+    import shutil
+
+    suite = tmp_path / "two"
+    other = "floor-1409-0-14-01-12-42-39"
+    for name in (WALKER, other):
+        for sub, ext in (("xml", "xml"), ("metadata", "json")):
+            (suite / sub).mkdir(parents=True, exist_ok=True)
+            shutil.copy(SHARED_TEST / sub / f"{name}.{ext}", suite / sub)
+    out = tmp_path / "ev"
+    rc = main(["evaluate", "pretrained:ft-cpu", "--robots", str(suite), "--out", str(out),
+               "--episodes", "1", "--episode-steps", "150", "--workers", "0", "--no-progress",
+               "--deterministic", "--json"])  # fmt: skip
+    summary = json.loads(capsys.readouterr().out)
+    assert rc == 0 and summary["complete"] and summary["run"] == "pretrained:ft-cpu"
+    means = summary["robot_means"]
+    assert sorted(means) == sorted([WALKER, other])
+    assert summary["suite_mean"] == pytest.approx(sum(means.values()) / 2, rel=1e-6)
+    assert min(means.values()) > 100, means

@@ -118,12 +118,14 @@ def build_parser() -> argparse.ArgumentParser:
     tr.set_defaults(handler=_train)
 
     from modumorph.commands.evaluate import register as register_evaluation
+    from modumorph.commands.pretrained import register as register_pretrained
     from modumorph.commands.report import register as register_report
     from modumorph.commands.study import register as register_study
 
     register_evaluation(sub)
     register_report(sub)
     register_study(sub)
+    register_pretrained(sub)
 
     bench = sub.add_parser("bench", help="throughput benchmarks (pass --help after the name)")
     bench.add_argument("what", choices=["env", "model"], help="which benchmark")

@@ -142,16 +142,18 @@ def pack_pretrained(
         "iteration": int(state.get("iteration", 0)),
         "env_steps": int(state.get("env_steps", 0)),
         "source_commit": commit,
-        "training_suite": packed_cfg.robots,
-        "trained_on": cfg.robots,
+        # Names only, never a path of the machine that packed it: a suite name users can
+        # resolve, else the folder's name (the config keeps the path evaluation needs).
+        "training_suite": named or Path(robots).name,
+        "trained_on": named or Path(cfg.robots).name,
         "training_robots": len(state.get("robots", ())),
         "held_out": held_out_split(packed_cfg.robots) if named else None,
-        "run": str(run_dir),
+        "run": run.path.name,
         "scores": scores or {},
     }
     if named is None:
-        card["note"] = (f"trained on the folder {robots}, which is not a named suite; "
-                        "pass --robots to evaluate it elsewhere")  # fmt: skip
+        card["note"] = (f"trained on the folder {Path(robots).name}, which is not a named "
+                        "suite; pass --robots to evaluate it elsewhere")  # fmt: skip
 
     root.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix=f".{name}.", dir=root))
@@ -174,6 +176,41 @@ def pack_pretrained(
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
     return Packed(target, (target / CHECKPOINT).stat().st_size, card)
+
+
+def source_commit() -> str | None:
+    """The commit of the source tree this package is imported from (``+dirty`` when tracked
+    files changed), or None when it is not a git checkout (an installed wheel). Runs do not
+    record the commit that trained them, so packing defaults to the code at hand."""
+    import subprocess
+
+    repo = Path(__file__).resolve().parents[3]
+    try:
+        git = ["git", "-C", str(repo)]
+        head = subprocess.run([*git, "rev-parse", "HEAD"], check=True, capture_output=True,
+                              text=True).stdout.strip()  # fmt: skip
+        dirty = subprocess.run([*git, "status", "--porcelain", "--untracked-files=no"],
+                               check=True, capture_output=True, text=True).stdout.strip()  # fmt: skip
+    except (OSError, subprocess.CalledProcessError):
+        return None
+    return f"{head}+dirty" if dirty else head
+
+
+def describe(name: str, card: dict) -> dict:
+    """One row of ``modumorph pretrained list``: what a shipped controller is, from its card."""
+    zero_shot = (card.get("scores") or {}).get("zero_shot") or {}
+    mean = zero_shot.get("suite_mean")
+    return {
+        "name": f"{PREFIX}{name}",
+        "method": card.get("method"),
+        "task": card.get("task"),
+        "env_steps": card.get("env_steps"),
+        "training_suite": card.get("training_suite"),
+        "zero_shot": None if mean is None else round(float(mean), 1),
+        "zero_shot_on": card.get("held_out") if mean is not None else None,
+        "zero_shot_robots": zero_shot.get("num_robots"),
+        "commit": card.get("source_commit"),
+    }
 
 
 def _absolute(spec: str, run_dir: Path) -> str:
