@@ -28,6 +28,8 @@ import sys
 import tempfile
 from pathlib import Path
 
+from _common import add_record_flag, record
+
 ROOT = Path(__file__).resolve().parents[1]
 
 
@@ -46,6 +48,7 @@ def parse(argv: list[str] | None = None) -> tuple[argparse.Namespace, list[str]]
                    "(repeatable; default: config and method where present)")  # fmt: skip
     p.add_argument("--base-dir", help="keep the baseline worktree here")
     p.add_argument("--json", action="store_true", help="print the summary as JSON")
+    add_record_flag(p)
     args = p.parse_args(argv[:cut])
     command = argv[cut + 1 :]
     if not command:
@@ -149,6 +152,12 @@ def main(argv: list[str] | None = None) -> int:
                             str(base_tree)], capture_output=True)  # fmt: skip
             shutil.rmtree(base_tree.parent, ignore_errors=True)
     summary = summarise(base_runs, new_runs, args.key, args.label)
+    script = next((Path(c).stem for c in command if c.endswith(".py")), "command")
+    record(args, f"{script.removeprefix('bench_')}_vs_base_commit",
+           {"base": sha, "rounds": args.rounds, "results": summary},
+           ratio=summary[0]["ratio_median"] if summary else None, precision=None,
+           baseline=f"commit {sha[:10]} in alternating rounds (median of the first key's "
+           "per-round ratios)")  # fmt: skip
     if args.json:
         print(json.dumps({"base": sha, "command": command, "results": summary}))
         return 0

@@ -33,6 +33,8 @@ import tempfile
 import time
 from pathlib import Path
 
+from _common import add_record_flag, record
+
 BATCH = 16 * 256
 
 
@@ -79,6 +81,7 @@ def main(argv=None) -> int:
     p.add_argument("--rounds", type=int, default=2)
     p.add_argument("--bf16", choices=["on", "off"], default=None)
     p.add_argument("--json", action="store_true")
+    add_record_flag(p)
     a = p.parse_args(argv)
     results: dict[str, list[dict]] = {"1x2": [], "2x1": []}
     with tempfile.TemporaryDirectory() as tmp:
@@ -97,6 +100,12 @@ def main(argv=None) -> int:
         "iterations": a.iterations,
         "runs": results,
     }
+    numbers = {k: v for k, v in out.items() if k != "runs"}
+    numbers["round_ratios"] = [t["steps_per_s"] / o["steps_per_s"]
+                               for o, t in zip(results["1x2"], results["2x1"], strict=True)]  # fmt: skip
+    record(a, "distributed_two_ranks_vs_one", numbers, ratio=out["ratio"],
+           baseline="1 rank x 2 env workers on the same cores, same global batch, same run",
+           precision={"on": "bf16", "off": "fp32"}.get(a.bf16, "cpu preset"))  # fmt: skip
     if a.json:
         print(json.dumps(out))
         return 0

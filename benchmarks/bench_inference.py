@@ -30,6 +30,7 @@ import sys
 import time
 
 import torch
+from _common import add_record_flag, record
 
 
 class OldPath:
@@ -206,11 +207,15 @@ def main(argv=None) -> int:
     p.add_argument("--episode", type=float, default=50.0, help="policy part: mean episode")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--json", action="store_true", help="one JSON object per part")
+    add_record_flag(p)
     args = p.parse_args(argv)
     for part in args.parts:
         row = bench_policy(args) if part == "policy" else bench_trainer(args)
         print(json.dumps(row)) if args.json else _print(row)
         sys.stdout.flush()
+        ratio = row.get("ratio_new_old", row.get("ratio_new_old_inference"))
+        record(args, f"rollout_inference_{part}", row, ratio=ratio, precision="fp32",
+               baseline="the per-batch memo path of the same code, alternating rounds")  # fmt: skip
     return 0
 
 

@@ -2,8 +2,8 @@
 
 Usage (from the repository root)::
 
-    python benchmarks/bench_learning.py [--out docs/learning] [--steps 491520] [--seed 1409]
-        [--robots 10] [--methods metamorph-star modumorph] [--no-bf16] [--quick]
+    python benchmarks/bench_learning.py [--out DIR] [--steps 491520] [--seed 1409]
+        [--robots 10] [--methods metamorph-star modumorph] [--no-bf16] [--quick] [--record]
     python benchmarks/bench_learning.py --replot      # redo CSV/PNG/summary from saved runs
     python benchmarks/bench_learning.py --combine DIR [DIR ...] --out DIR  # seeds side by side
 
@@ -26,7 +26,10 @@ same task (ft), the same seed and the same step budget:
    ``--runs-dir`` (a temp folder by default), never into the repository.
 3. **Results** in ``--out``: ``curves.csv`` (one row per iteration and run, the random rollouts
    as run ``random``), ``curves.png`` (mean return vs env steps, random level as a horizontal
-   line; speed split per run) and ``summary.json``; a table is printed.
+   line; speed split per run) and ``summary.json``; a table is printed. ``--record`` appends
+   each run's final return and its ratio to the random level to
+   ``benchmarks/results/learning_vs_random.jsonl`` (``--combine``: the seeds' table to
+   ``learning_over_seeds.jsonl``).
 
 The final return of a run is the mean of ``mean_return`` over its last 10% of iterations; its
 ratio to the random mean is printed, and so is the difference in units of the random episode
@@ -54,6 +57,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+from _common import add_record_flag, record
 
 DEFAULT_STEPS = 491_520  # 120 iterations of the cpu preset's 16 x 256 = 4096 samples
 RUN_COLUMNS = (
@@ -72,7 +76,8 @@ RUN_COLUMNS = (
 
 def parse_args(argv=None) -> argparse.Namespace:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    p.add_argument("--out", default="docs/learning", help="results folder")
+    p.add_argument("--out", default=str(Path(tempfile.gettempdir()) / "modumorph-bench-learning-out"),
+                   help="results folder (curves.csv, curves.png, summary.json)")  # fmt: skip
     p.add_argument("--runs-dir", default=str(Path(tempfile.gettempdir()) / "modumorph-bench-learning"),
                    help="where the training run directories go")  # fmt: skip
     p.add_argument("--steps", type=int, default=DEFAULT_STEPS, help="env steps per method")
@@ -88,6 +93,7 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--combine", nargs="+", metavar="DIR",
                    help="no training: one table over several seeds' results folders "
                         "(their summary.json), written to --out/seeds.json")  # fmt: skip
+    add_record_flag(p)
     return p.parse_args(argv)
 
 
@@ -417,7 +423,7 @@ def bf16_verdict(summaries: dict) -> dict | None:
     }
 
 
-def combine(dirs: list[str], out: Path) -> dict:
+def combine(dirs: list[str], out: Path, args=None) -> dict:
     """Final returns of several seeds' runs side by side, with Welch's t-test of each method
     against the first (``--methods`` order), and the random level of each seed.
 
@@ -465,13 +471,18 @@ def combine(dirs: list[str], out: Path) -> dict:
     out.mkdir(parents=True, exist_ok=True)
     (out / "seeds.json").write_text(json.dumps(table, indent=1) + "\n")
     print(f"wrote {out / 'seeds.json'}")
+    if len(names) > 1:
+        last, first = table["runs"][names[-1]], table["runs"][names[0]]
+        record(args, "learning_over_seeds", table, ratio=last["mean"] / first["mean"],
+               precision=None, baseline=f"{names[0]} over the same seeds (final return, "
+               f"{names[-1]} / {names[0]})")  # fmt: skip
     return table
 
 
 def main(argv=None) -> int:
     args = parse_args(argv)
     if args.combine:
-        combine(args.combine, Path(args.out))
+        combine(args.combine, Path(args.out), args)
         return 0
     os.environ.setdefault("MPLBACKEND", "Agg")
     out, runs_dir = Path(args.out), Path(args.runs_dir)
@@ -550,6 +561,13 @@ def main(argv=None) -> int:
               f"{'same within noise' if verdict['same_within_noise'] else 'DIFFERENT'}; "
               f"update time x{verdict['update_time_ratio_bf16_over_fp32']:.2f}")  # fmt: skip
     print(f"wrote {out / 'curves.csv'}, {out / 'curves.png'}, {out / 'summary.json'}")
+    for name, run in summaries.items():
+        numbers = {"run": name, "seed": args.seed, "steps": args.steps, "robots": len(suite),
+                   "random_mean": random["mean"], **run}  # fmt: skip
+        record(args, "learning_vs_random", numbers, ratio=run["ratio_to_random"],
+               precision="bf16" if "bf16" in name else "fp32",
+               baseline="a random policy in the same vector env and robots, same run "
+               "(final return / random mean)")  # fmt: skip
     return 0
 
 

@@ -40,6 +40,7 @@ from torch import Tensor, nn
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
+from _common import add_record_flag, record  # noqa: E402
 from _reference_harness import (  # noqa: E402
     CONTEXT_DIM,
     METHODS,
@@ -59,7 +60,8 @@ from modumorph.runs.allocator import keep_freed_memory  # noqa: E402
 from modumorph.runs.config import cpu_supports_bf16  # noqa: E402
 
 PRECISIONS = ("fp32", "bf16")
-GOALS = {"fp32": 1.5, "bf16": 5.0}  # issue 13, point 3: ours / published samples/s
+# The learner speed goals: ours / published samples/s at paper size on a 2-core CPU.
+GOALS = {"fp32": 1.5, "bf16": 5.0}
 CHECK_BATCH = 256
 CHECK_RTOL, CHECK_ATOL = 1e-5, 1e-4  # fp32, two code paths (log-probs are sums of ~20 terms)
 
@@ -231,6 +233,7 @@ def _spread(xs: list[float]) -> dict[str, float]:
 
 
 def run(args: argparse.Namespace, log: Callable[[str], None]) -> list[dict]:
+    counts = token_counts(args.robots_dir) if args.robots_dir else None  # inputs first
     ref = load_reference(args.reference_dir)
     # As the trainer's keep_freed_memory=true (runs/allocator.py); process-wide: both models.
     args.kept_freed_memory = getattr(args, "keep_freed_memory", False) and keep_freed_memory()
@@ -247,7 +250,6 @@ def run(args: argparse.Namespace, log: Callable[[str], None]) -> list[dict]:
     # fp32 first, so that the first fp32 steps of both models run on the same weights.
     precisions = [p for p in PRECISIONS if p in asked]
     args.precisions = ",".join(precisions)
-    counts = token_counts(args.robots_dir) if args.robots_dir else None
     mb = args.minibatch
     setups = {}
     for m in methods:
@@ -515,6 +517,7 @@ def main(argv: list[str] | None = None) -> int:
         "metadata/*.json instead of the synthetic 3-11 uniform ones",
     )
     parser.add_argument("--json", action="store_true", help="one JSON object per line")
+    add_record_flag(parser)
     parser.add_argument("--quick", action="store_true", help="minibatch 512 and 2 rounds")
     parser.add_argument("--rounds", type=int, default=None, help="timed rounds (default 5)")
     parser.add_argument("--minibatch", type=int, default=None, help="default 5120 (quick 512)")
@@ -564,6 +567,17 @@ def main(argv: list[str] | None = None) -> int:
     else:
         print(_table(rows))
         print(f"{time.perf_counter() - t0:.0f} s")
+    times = [r for r in rows if r["kind"] == "time"]
+    for r in (r for r in rows if r["kind"] == "ratio"):
+        sides = {t["model"]: t["samples_per_s"] for t in times
+                 if (t["method"], t["precision"]) == (r["method"], r["precision"])}  # fmt: skip
+        numbers = {"method": r["method"], "samples_per_s": sides, "ratio_spread":
+                   r["ours_over_published"], "goal": r["goal"], "goal_met": r["goal_met"],
+                   "minibatch": r.get("minibatch"), "rounds": r.get("rounds")}  # fmt: skip
+        record(args, "reference_model_learner", numbers, precision=r["precision"],
+               ratio=r["ours_over_published"]["median"],
+               baseline="the published model.py, same weights and batch, alternating in the "
+               "same run (ours / published samples/s, median over rounds)")  # fmt: skip
     return 0
 
 

@@ -22,6 +22,8 @@ import sys
 import time
 from pathlib import Path
 
+from _common import add_record_flag, record
+
 from modumorph.envs.stability import measure_robot, summarise, target_misses
 from modumorph.errors import ModumorphError
 from modumorph.robots.morphology import load_morphology
@@ -62,11 +64,19 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--episodes", type=int, default=2, help="random-action episodes/robot")
     parser.add_argument("--limit", type=int, help="only the first N robots of each suite")
     parser.add_argument("--json", action="store_true", help="one JSON object")
+    add_record_flag(parser)
     args = parser.parse_args(argv)
     reference = args.reference or default_reference(args.split)
     ours_suite, ours, t_ours = measure(args.suite, args.split, args.episodes, args.limit)
     ref_suite, ref, t_ref = measure(reference, args.split, args.episodes, args.limit)
     misses = target_misses(ours, ref)
+    ratio = ours.random_quartiles[1] / ref.random_quartiles[1]
+    record(args, "default_suite_vs_unimal100",
+           {"suite": ours_suite.root.name, "reference": ref_suite.root.name,
+            "ours": ours.to_dict(), "unimal_100": ref.to_dict(), "target_met": not misses},
+           ratio=ratio, precision="fp64 physics",
+           baseline="Unimal-100's robots in the same run (ratio: median random-action "
+           "episode length, this suite / Unimal-100)")  # fmt: skip
     if args.json:
         out = {
             "suite": str(ours_suite.root),

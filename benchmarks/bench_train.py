@@ -49,6 +49,7 @@ import time
 from pathlib import Path
 
 import torch
+from _common import add_record_flag, record
 
 PAPER_PPO = {"num_envs": 32, "rollout_steps": 320, "epochs": 8, "minibatch_size": 5120}
 
@@ -76,7 +77,28 @@ def parse_args(argv=None) -> argparse.Namespace:
                    "num_envs=32 rollout_steps=512 minibatch_size=2048)")  # fmt: skip
     p.add_argument("--quick", action="store_true",
                    help="tiny shapes to check the script (not a measurement)")  # fmt: skip
+    add_record_flag(p)
     return p.parse_args(argv)
+
+
+def record_row(args, r: dict, first: dict) -> None:
+    """The row's ratio against what the same run measured beside it: the physics limit
+    (``--physics-seconds``), else the fp32 replay of the same update (bf16 / fp32 time), else
+    the first method of the same configuration (env steps/s)."""
+    precision = "bf16" if r["bf16"] else "fp32"
+    if "physics" in r:
+        ratio, baseline = (
+            r["physics"]["train_fraction_of_physics"],
+            ("raw mj_step on the same robots, envs and workers, right after, same run"),
+        )
+        what = "train_fraction_of_physics"
+    elif "bf16_update" in r:
+        ratio = r["bf16_update"]["ratio_bf16_over_fp32"]
+        baseline, what = "the same update replayed in fp32, same run (time ratio)", "train_speed"
+    else:
+        ratio = r["steps_per_s"] / first["steps_per_s"]
+        baseline, what = f"{first['method']} in the same run (env steps/s)", "train_speed"
+    record(args, what, r, ratio=ratio, baseline=baseline, precision=precision)
 
 
 def make_config(args, preset: str, method: str):
@@ -289,6 +311,7 @@ def main(argv=None) -> int:
         for method in args.methods:
             r = bench_one(args, preset, method)
             results.append(r)
+            record_row(args, r, next(x for x in results if x["config"] == preset))
             if args.json:
                 print(json.dumps(r), flush=True)
             print(f"[{preset}/{method}] {r['steps_per_s']:.0f} steps/s "

@@ -43,6 +43,8 @@ import time
 from pathlib import Path
 
 import torch
+from _common import add_record_flag
+from _common import record as record_result
 from bench_inference import _config  # the cpu preset of a method on a suite
 
 
@@ -216,6 +218,7 @@ def main(argv=None) -> int:
     for s in (u, c):
         s.add_argument("--repeats", type=int, default=3)
         s.add_argument("--json", action="store_true")
+        add_record_flag(s)
     args = p.parse_args(argv)
     if args.what == "record":
         record(args)
@@ -227,6 +230,13 @@ def main(argv=None) -> int:
         else:
             print("  ".join(f"{k}={v:.4g}" if isinstance(v, float) else f"{k}={v}"
                             for k, v in row.items()))  # fmt: skip
+        # Alone, a replay has no baseline in the run: its ratio comes from bench_commits.py
+        # (against another commit) or from --compile (against eager, alternating).
+        compiled = "ratio_compiled_over_eager" in row
+        record_result(args, f"ppo_update_compile_{args.compile}" if compiled else f"ppo_{args.what}",
+               row, ratio=row.get("ratio_compiled_over_eager"),
+               baseline="eager, alternating pairs in the same process" if compiled else None,
+               precision="bf16" if row.get("bf16") else "fp32")  # fmt: skip
     return 0
 
 

@@ -36,6 +36,7 @@ import time
 from pathlib import Path
 
 import torch
+from _common import add_record_flag, record
 
 from modumorph.policies.actor_critic import ActorCritic
 from modumorph.policies.synthetic import random_robots
@@ -220,6 +221,7 @@ def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--device", default="cuda")
     p.add_argument("--iterations", type=int, default=3)
+    add_record_flag(p)
     a = p.parse_args(argv)
     if a.device.startswith("cuda") and not torch.cuda.is_available():
         print(json.dumps({"error": "CUDA is not available"}))
@@ -245,6 +247,11 @@ def main(argv=None) -> int:
         and report["collectives"]["ok"]
     )
     print(json.dumps(report))
+    speed = report["speed"]
+    record(a, "gpu_check", report, ratio=speed.get("ratio_device_over_cpu"),
+           precision="bf16" if ((speed.get("cpu_preset") or {}).get(a.device) or {}).get("bf16")
+           else "fp32",
+           baseline="the cpu preset with the learner on the CPU, same run (env steps/s)")  # fmt: skip
     return 0 if report["ok"] else 1
 
 

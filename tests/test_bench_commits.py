@@ -1,73 +1,90 @@
-"""The A/B runner of benchmarks/bench_commits.py: ratios of this checkout to a baseline commit,
-rounds alternating, each side importing its own checkout."""
+"""The A/B runner benchmarks/bench_commits.py, run as a script: ratios of this checkout to a
+baseline commit, rounds alternating, each side importing its own checkout."""
 
 from __future__ import annotations
 
 import json
+import os
 import shutil
 import subprocess
-from pathlib import Path
+import sys
 
 import pytest
 
-from tests.conftest import benchmark_module
+from tests.conftest import REPO
 
-ROOT = Path(__file__).resolve().parents[1]
-BENCH = ROOT / "benchmarks"
+SCRIPT = REPO / "benchmarks" / "bench_commits.py"
+needs_git = pytest.mark.skipif(shutil.which("git") is None or not (REPO / ".git").exists(),
+                               reason="needs a git checkout")  # fmt: skip
+
+
+def _run(tmp_path, *args: str) -> subprocess.CompletedProcess:
+    env = {**os.environ, "PYTHONPATH": str(REPO / "src"),
+           "MODUMORPH_RESULTS": str(tmp_path / "results")}  # fmt: skip
+    return subprocess.run([sys.executable, str(SCRIPT), *args], capture_output=True, text=True,
+                          env=env, timeout=300, cwd=REPO)  # fmt: skip
+
+
+def _head() -> str:
+    return subprocess.run(["git", "-C", str(REPO), "rev-parse", "HEAD"], capture_output=True,
+                          text=True, check=True).stdout.strip()  # fmt: skip
 
 
 @pytest.fixture(scope="module")
-def bench():
-    with benchmark_module("bench_commits") as module:
-        yield module
+def base_tree(tmp_path_factory):
+    """One kept baseline worktree (at HEAD) for the module's runs, removed at the end."""
+    path = tmp_path_factory.mktemp("base") / "tree"
+    yield path
+    subprocess.run(["git", "-C", str(REPO), "worktree", "remove", "--force", str(path)],
+                   capture_output=True)  # fmt: skip
 
 
-def test_summary_pairs_lines_by_position_and_takes_median_ratios(bench):
-    base = [[{"config": "cpu", "v": 10.0}], [{"config": "cpu", "v": 20.0}],
-            [{"config": "cpu", "v": 10.0}]]  # fmt: skip
-    new = [[{"config": "cpu", "v": 20.0}], [{"config": "cpu", "v": 20.0}],
-           [{"config": "cpu", "v": 30.0}]]  # fmt: skip
-    (s,) = bench.summarise(base, new, ["v"], [])
-    assert s["line"] == "cpu" and s["key"] == "v" and s["rounds"] == 3
-    assert s["base_median"] == 10.0 and s["new_median"] == 20.0
-    assert s["ratio_median"] == pytest.approx(2.0)
-    assert (s["ratio_min"], s["ratio_max"]) == (pytest.approx(1.0), pytest.approx(3.0))
+# The benchmark command: each side tells by where it imported modumorph from whether it is
+# this checkout ("new") or the baseline's tree; the new side's values grow by round (a count
+# in a file), so the per-round ratios are 2, 2 and 3.
+CODE = """
+import json, modumorph, pathlib, sys
+here = pathlib.Path(modumorph.__file__).resolve().is_relative_to(pathlib.Path({root!r}))
+count = pathlib.Path({count!r})
+n = int(count.read_text()) if count.exists() else 0
+if here:
+    count.write_text(str(n + 1))
+v = [20.0, 20.0, 30.0][n] if here else 10.0
+print(json.dumps({{"config": "cpu", "v": v, "ms": {{"new": 2.0 if here else 4.0}}}}))
+"""
 
 
-def test_dotted_keys_read_nested_fields(bench):
-    base = [[{"part": "policy", "ms": {"new": 4.0}}]]
-    new = [[{"part": "policy", "ms": {"new": 2.0}}]]
-    (s,) = bench.summarise(base, new, ["ms.new", "ms.old"], [])  # a missing key is left out
-    assert s["line"] == "policy" and s["key"] == "ms.new" and s["ratio_median"] == 0.5
+@needs_git
+def test_median_ratios_per_key_each_side_its_own_checkout_and_the_record(tmp_path, base_tree):
+    code = CODE.format(root=str(REPO), count=str(tmp_path / "count"))
+    proc = _run(tmp_path, "--base", "HEAD", "--rounds", "3", "--key", "v", "--key", "ms.new",
+                "--key", "ms.old", "--json", "--record", "--base-dir", str(base_tree),
+                "--", "-c", code)  # fmt: skip
+    assert proc.returncode == 0, proc.stderr
+    out = json.loads(proc.stdout.strip().splitlines()[-1])
+    assert out["base"] == _head()
+    v, ms = out["results"]  # a key no line has (ms.old) is left out
+    assert (v["line"], v["key"], v["rounds"]) == ("cpu", "v", 3)
+    assert v["base_median"] == 10.0 and v["new_median"] == 20.0
+    assert v["ratio_median"] == pytest.approx(2.0)
+    assert (v["ratio_min"], v["ratio_max"]) == (pytest.approx(2.0), pytest.approx(3.0))
+    assert ms["key"] == "ms.new" and ms["ratio_median"] == pytest.approx(0.5)
+    (line,) = (tmp_path / "results" / "command_vs_base_commit.jsonl").read_text().splitlines()
+    rec = json.loads(line)
+    assert rec["ratio"] == pytest.approx(2.0) and rec["numbers"]["base"] == out["base"]
+    assert out["base"][:10] in rec["baseline"]
 
 
-def test_the_command_is_required(bench):
-    with pytest.raises(SystemExit, match="after '--'"):
-        bench.parse(["--key", "v"])
+@needs_git
+def test_a_kept_tree_at_another_commit_is_refused(tmp_path, base_tree):
+    if not base_tree.exists():
+        _run(tmp_path, "--base", "HEAD", "--rounds", "1", "--key", "v", "--base-dir",
+             str(base_tree), "--", "-c", "print('{\"v\": 1}')")  # fmt: skip
+    proc = _run(tmp_path, "--base", "HEAD~1", "--key", "v", "--base-dir", str(base_tree),
+                "--", "-c", "print(1)")  # fmt: skip
+    assert proc.returncode != 0 and "holds" in proc.stderr
 
 
-@pytest.mark.skipif(
-    shutil.which("git") is None or not (ROOT / ".git").exists(), reason="needs a git checkout"
-)
-def test_each_side_imports_its_own_checkout(bench, tmp_path, capsys):
-    # The command prints where modumorph was imported from: the baseline side must see the
-    # worktree's copy, the new side this checkout's.
-    code = ("import json, modumorph, pathlib; p = pathlib.Path(modumorph.__file__).resolve(); "
-            f"print(json.dumps({{'here': float(p.is_relative_to({str(ROOT)!r})) }}))")  # fmt: skip
-    head = subprocess.run(["git", "-C", str(ROOT), "rev-parse", "HEAD"], capture_output=True,
-                          text=True).stdout.strip()  # fmt: skip
-    base_dir = tmp_path / "base"
-    try:
-        assert bench.main(["--base", head, "--rounds", "2", "--key", "here", "--json",
-                           "--base-dir", str(base_dir), "--", "-c", code]) == 0  # fmt: skip
-        first = capsys.readouterr().out
-        with pytest.raises(SystemExit, match="holds"):  # a kept tree at another commit
-            bench.main(["--base", f"{head}~1", "--key", "here", "--base-dir", str(base_dir),
-                        "--", "-c", code])  # fmt: skip
-    finally:
-        subprocess.run(["git", "-C", str(ROOT), "worktree", "remove", "--force", str(base_dir)],
-                       capture_output=True)  # fmt: skip
-    out = json.loads(first.strip().splitlines()[-1])
-    assert out["base"] == head
-    (s,) = out["results"]
-    assert s["new_median"] == 1.0 and s["base_median"] == 0.0  # the base side ran its own copy
+def test_the_command_is_required(tmp_path):
+    proc = _run(tmp_path, "--key", "v")
+    assert proc.returncode != 0 and "after '--'" in proc.stderr
