@@ -195,3 +195,36 @@ def test_evaluate_uses_no_more_workers_than_the_cpus_it_may_run_on(monkeypatch):
     assert _workers(SimpleNamespace(workers=3), cfg) == 3
     monkeypatch.setattr(vector, "usable_cpus", lambda: 4)
     assert _workers(SimpleNamespace(workers=None), cfg) == 2
+
+
+def test_train_ends_with_the_per_robot_curve_and_the_command_that_renders_it(tmp_path, capsys):
+    """The closing lines of ``modumorph train``: the per-robot training return (the paper's
+    curve, read back from the run's metrics), where the curve is, the zero-shot score, and a
+    render command that works as printed."""
+    import csv
+    import shlex
+
+    import numpy as np
+
+    from modumorph.robots.generate import generate_suite
+
+    generate_suite(tmp_path / "s" / "train", count=2, seed=3)
+    generate_suite(tmp_path / "s" / "test", count=1, seed=4)
+    run_dir = tmp_path / "run"
+    assert main(["train", "--preset", "smoke", "--robots", str(tmp_path / "s" / "train"),
+                 "--out", str(run_dir), "--no-progress", "--steps", "512"]) == 0  # fmt: skip
+    lines = capsys.readouterr().out.strip().splitlines()
+    curve, where, zero_shot, watch = lines[-4:]
+    with open(run_dir / "metrics.csv", newline="") as f:
+        ret = np.array([float(r["robot_return"]) for r in csv.DictReader(f)])
+    ret = ret[np.isfinite(ret)]
+    k = max(1, len(ret) // 5)
+    assert curve.startswith("training return per robot")
+    assert f"{np.mean(ret[:k]):.1f} in the first fifth" in curve
+    assert f"{np.mean(ret[-k:]):.1f} in the last" in curve and "ending in a fall" in curve
+    assert where.startswith(f"curve: {run_dir / 'metrics.csv'}")
+    assert zero_shot.startswith("zero-shot on 1 held-out robots")
+    assert watch.startswith("watch it: modumorph render ")
+    argv = shlex.split(watch.removeprefix("watch it: modumorph "))
+    assert main([*argv, "--steps", "4", "--width", "64", "--height", "48"]) == 0
+    assert (run_dir / "walk.gif").is_file() and (run_dir / "walk.png").is_file()

@@ -164,14 +164,58 @@ def _finish(args, cfg: TrainConfig, run: RunDir | None, dist, result) -> int:
         return 130
     if not dist.is_main:
         return 0
-    curve = [r for r in result.mean_returns if np.isfinite(r)]
-    if curve:
-        k = max(1, len(curve) // 5)
-        print(f"mean return: first iterations {np.mean(curve[:k]):.1f}, "
-              f"last iterations {np.mean(curve[-k:]):.1f}")  # fmt: skip
+    _print_curve(run, result)
     if cfg.eval_robots and not (args.no_eval or run.options.get("no_eval")):
         _evaluate(cfg, run)
+    print(f"watch it: modumorph render {run.path} --out {run.path / 'walk.gif'} "
+          f"--filmstrip {run.path / 'walk.png'}")  # fmt: skip
     return 0
+
+
+def _print_curve(run: RunDir, result) -> None:
+    """The training return per robot, the curve the paper plots (each robot's mean over its
+    last episodes, then the mean over robots), at the start and the end of the run, read back
+    from the run's metrics so that a resumed run reports its whole curve. The mean over the
+    episodes that end in an iteration would weight the robots that fall (a faller ends many
+    short episodes while a walker ends one), so it is only the fallback for a run without the
+    per-robot columns."""
+    import csv
+
+    path = run.path / "metrics.csv"
+    rows = []
+    try:
+        with open(path, newline="", encoding="utf-8") as f:
+            rows = list(csv.DictReader(f))
+    except (OSError, csv.Error):
+        pass
+
+    def column(key: str) -> np.ndarray:
+        out = []
+        for row in rows:
+            try:
+                out.append(float(row.get(key) or "nan"))
+            except ValueError:
+                out.append(float("nan"))
+        return np.asarray(out)
+
+    ret = column("robot_return")
+    ok = np.isfinite(ret)
+    if ok.any():
+        ret, length, falls = ret[ok], column("robot_length")[ok], column("robot_fall_fraction")[ok]
+        k = max(1, len(ret) // 5)
+        print(f"training return per robot (each robot's last episodes, then the mean over "
+              f"robots: the paper's curve): {np.mean(ret[:k]):.1f} in the first fifth of "
+              f"training, {np.mean(ret[-k:]):.1f} in the last; episodes of {length[-1]:.0f} "
+              f"steps at the end, {falls[-1]:.0%} of them ending in a fall")  # fmt: skip
+    else:
+        curve = [r for r in result.mean_returns if np.isfinite(r)]
+        if not curve:
+            return
+        k = max(1, len(curve) // 5)
+        print(f"mean return per episode: first fifth of training {np.mean(curve[:k]):.1f}, "
+              f"last fifth {np.mean(curve[-k:]):.1f}")  # fmt: skip
+    print(f"curve: {path} (robot_return per iteration); plotted with: modumorph report "
+          f"{run.path} --out {run.path / 'report'}")  # fmt: skip
 
 
 def _leave_broken_group(exc: BaseException) -> None:
