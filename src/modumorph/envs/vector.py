@@ -102,9 +102,8 @@ class VectorEnvOptions:
     spin_wait_s: float = 0.02
     """The first worker polls for its next command for up to this long before it blocks
     (0: every worker blocks at once). Why: where an idle CPU halts (a VM's vCPU), waking a
-    process on it is slow (about 0.4-0.5 ms median, over 1 ms at the 90th percentile on the
-    project's 2-core VM, against 25 us for a partner that is awake), and every step starts
-    after the policy acted for a few ms. One polling worker keeps one CPU awake, and the
+    process on it costs far more than a message to a partner that is awake, and every step
+    starts after the policy has acted for a few ms. One polling worker keeps one CPU awake, and the
     others wake beside the parent, which blocks as soon as it has sent the step. Only one
     polls, so that the policy's CPU stays the policy's; none polls where the process has a
     single CPU. Several training ranks on one machine leave it off (``Trainer``)."""

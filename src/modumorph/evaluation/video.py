@@ -2,8 +2,8 @@
 
 Frames come from :func:`.analysis.run_rollout` with the env's tracking camera (MuJoCo's
 offscreen renderer; on a machine without a display set ``MUJOCO_GL=egl`` before mujoco is
-imported and install Debian's ``libegl1 libegl-mesa0 libgl1``: Mesa's llvmpipe renders a
-320x240 frame in about 50 ms).
+imported and install Debian's ``libegl1 libegl-mesa0 libgl1``: Mesa's llvmpipe renders on
+the CPU).
 
 Writers, chosen by the file suffix:
 

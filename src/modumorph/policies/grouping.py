@@ -79,7 +79,7 @@ class SlotPlan:
 
     Why: the (chunk, every slot) layout computed the padded slots too and needed two
     transposing copies around the ``bmm``; this one does the same per-row arithmetic on the
-    real rows only (0.87x the update time of ModuMorph's cpu preset, the same numbers).
+    real rows only, with the same numbers.
     """
 
     entries: int  # E
@@ -263,11 +263,9 @@ class Tokens:
         1/64 of R above 2,048 rows: at most ~3 % more there).
 
         Why: bf16 matrix products on CPU go through oneDNN, which builds (JIT-compiles) a
-        kernel for every new shape and caches it; a linear layer's forward and backward on a
-        row count it has not seen cost about 1.5 ms more than on one it has (1,600 against
-        3,100 us for the cpu preset's 9,000 x 64 -> 128 on two threads). The real-token
-        count of a PPO minibatch changes every time, so without this each minibatch paid for
-        new kernels in every layer. The extra rows are the first real token's values all
+        kernel for every new shape and caches it, and a new shape costs about as much again
+        as the product itself. The real-token count of a PPO minibatch changes every time,
+        so with exact sizes each minibatch would pay for new kernels in every layer. The extra rows are the first real token's values all
         the way through (every layer is row-wise, and attention reads only the real rows),
         :meth:`unpack` drops them, and they get zero gradient."""
         r = int(self.index.numel())

@@ -22,11 +22,11 @@ from .grouping import Tokens
 def softmax_rows(scores: Tensor) -> Tensor:
     """``softmax(scores.float(), -1)`` for attention scores (..., S, S) with a short last dim.
 
-    Why not ``torch.softmax(..., -1)`` on CPU: PyTorch's CPU kernel over a last dim of 12
-    is slow (3 ms for the cpu preset's 1024 x 2 x 12 x 12 scores on two threads, about
-    20 ns an element); the same softmax taken over dim 0 of the transposed (S, N) view runs
-    its vectorised kernel across rows (0.8 ms forward, 1.6 ms against 5.4 ms with the
-    backward). Same values to float rounding; other devices keep the plain call.
+    Why not ``torch.softmax(..., -1)`` on CPU: PyTorch's CPU kernel over a last dim as short
+    as 12 vectorises poorly on some CPUs; the same softmax taken over dim 0 of the
+    transposed (S, N) view runs its vectorised kernel across rows, and is as fast everywhere
+    as the better of the two. Same values to float rounding; other devices keep the plain
+    call.
     """
     scores = scores.float()
     if scores.device.type != "cpu":
@@ -35,17 +35,17 @@ def softmax_rows(scores: Tensor) -> Tensor:
     return torch.softmax(rows.t(), dim=0).t().reshape(scores.shape)
 
 
-# On CPU, PyTorch's fused attention wins only for the rollout's few samples: for a batch
-# of 1,024 (a minibatch, the batched value pass) it is 3x slower than the explicit form on
-# two threads (7.6 against 2.3 ms; its backward 16.8 against 2.8 ms), and several times
-# slower under bf16 autocast at any size (12 tokens are too few for its tiling).
+# On CPU, PyTorch's fused attention wins only for the rollout's few samples: for a
+# minibatch or the batched value pass the explicit form (two matrix products and a
+# softmax) is faster, forward and backward, and under bf16 autocast it is at any size
+# (12 tokens are too few for the fused kernel's tiling).
 FUSED_ATTENTION_MAX_BATCH_CPU = 64
 
 
 def _fused_attention_pays(x: Tensor, batch: int) -> bool:
-    """Whether ``F.scaled_dot_product_attention`` beats the explicit form here (measured in
-    ``docs/training.md``, session 11): never under autocast; in fp32 on accelerators, and
-    on CPU for small batches only."""
+    """Whether ``F.scaled_dot_product_attention`` beats the explicit form here (as measured,
+    ``docs/training.md``): never under autocast; in fp32 on accelerators, and on CPU for
+    small batches only."""
     if torch.is_autocast_enabled(x.device.type):
         return False
     return x.device.type != "cpu" or batch <= FUSED_ATTENTION_MAX_BATCH_CPU

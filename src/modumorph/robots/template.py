@@ -9,7 +9,7 @@ visual section differs from today's DERL template, spec 3.5), checked against th
 
 ``visual=False`` leaves out materials, textures, the light and the visual section (and the
 ``material`` references of the defaults): the physics is identical and the model compiles
-about 20x faster, which is what the generator's validity checks use.
+far faster without the textures, which is what the generator's validity checks use.
 """
 
 from __future__ import annotations

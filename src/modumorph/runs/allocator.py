@@ -4,8 +4,8 @@ Why: glibc's malloc serves every block above 32 MB (and, until a block that size
 above 128 kB) with a fresh ``mmap`` and unmaps it on ``free``. PyTorch's CPU tensors come
 from malloc, so every large activation of a PPO update (the paper size's feed-forward
 output is 46,000 x 1,024 floats, 190 MB) is new memory whose pages the kernel faults in and
-zeroes one by one at first touch: a ReLU over it took 83 ms, 10 ms into reused memory (2
-threads, the AVX2 EPYC of ``docs/training.md``). With ``M_MMAP_MAX`` 0 and a trim threshold
+zeroes one by one at first touch, which costs several times the arithmetic of a ReLU over
+it. With ``M_MMAP_MAX`` 0 and a trim threshold
 of 2 GB, malloc takes every block from its heap and keeps freed blocks there for the next
 minibatch, as PyTorch's GPU caching allocator does for GPU memory.
 

@@ -245,7 +245,7 @@ def run(
 
 
 def _targets(by: dict, common: dict) -> list[dict]:
-    """The issue's speed targets, evaluated on this run's numbers."""
+    """The controller speed targets, evaluated on this run's numbers."""
     out = []
 
     def add(what: str, value: float | None, limit: str, met: bool | None, **extra) -> None:
