@@ -6,7 +6,7 @@ checks the exit code, that a failure is one line on stderr, and that the run sti
 afterwards. Runs use the smoke preset and 2-3 generated robots (seconds each).
 
 Disk-full and read-only faults need a private mount (``unshare -m``, as root); elsewhere they
-are skipped with the reason. README's reliability section counts what this module tries.
+are skipped with the reason. docs/reliability.md counts what this module tries.
 """
 
 from __future__ import annotations

@@ -127,12 +127,11 @@ def test_eval_protocol_is_checked():
 
 
 def test_readme_lists_every_switch_of_the_reference_preset():
-    """The README's differences section names the preset and each switch back to the
-    published behaviour, with the value the reference preset gives it."""
+    """docs/differences.md names the preset and each switch back to the published
+    behaviour, with the value the reference preset gives it."""
     from pathlib import Path
 
-    readme = (Path(__file__).resolve().parents[2] / "README.md").read_text()
-    section = readme.split("## Differences from the published code", 1)[1].split("\n## ", 1)[0]
+    section = (Path(__file__).resolve().parents[2] / "docs" / "differences.md").read_text()
     ref = resolve_train_config("reference")
     switches = {
         "ppo.bootstrap_truncated=false": not ref.ppo.bootstrap_truncated,
