@@ -4,10 +4,7 @@ benchmark scripts as modules."""
 
 from __future__ import annotations
 
-import contextlib
-import importlib
 import os
-import sys
 
 # Headless rendering on CPU machines: Mesa EGL (Debian: libegl1 libegl-mesa0 libgl1). Must be
 # set before mujoco is imported anywhere.
@@ -127,15 +124,3 @@ def f1_path() -> Path:
 @pytest.fixture
 def f3_path() -> Path:
     return shared_robot(F3)
-
-
-@contextlib.contextmanager
-def benchmark_module(name: str):
-    """A script of ``benchmarks/`` imported as a module, with that folder on ``sys.path``
-    while it is in use (the scripts import their helpers from beside them)."""
-    folder = str(REPO / "benchmarks")
-    sys.path.insert(0, folder)
-    try:
-        yield importlib.import_module(name)
-    finally:
-        sys.path.remove(folder)
