@@ -22,12 +22,12 @@ import argparse
 import datetime
 import json
 import os
-import platform
 import sys
 import time
 from pathlib import Path
 
 import numpy as np
+from _common import cpu_flags, cpu_model, git_commit
 
 from modumorph.errors import ModumorphError
 
@@ -36,18 +36,8 @@ RESULTS = REPO / "benchmarks" / "results" / "evaluate.jsonl"
 
 
 def cpu_info() -> tuple[str, list[str]]:
-    """(model name, flags) of the first CPU in /proc/cpuinfo (the platform's name elsewhere)."""
-    found: dict[str, str] = {}
-    try:
-        lines = Path("/proc/cpuinfo").read_text().splitlines()
-    except OSError:
-        lines = []
-    for line in lines:
-        key, _, value = line.partition(":")
-        found.setdefault(key.strip(), value.strip())
-    return found.get("model name", platform.processor() or platform.machine()), found.get(
-        "flags", ""
-    ).split()
+    """(model name, which of the SIMD flags that decide the learner's speed) of this CPU."""
+    return cpu_model(), cpu_flags()
 
 
 def run_once(loaded, make_env, names, protocol, workers: int, batch: int) -> dict:
@@ -137,12 +127,13 @@ def main(argv: list[str] | None = None) -> int:
               f"once {fast:.0f} env steps/s, ratio {fast / base:.2f}; returns identical: "
               f"{equal} (max abs difference {worst})")  # fmt: skip
     record = {
-        "what": f"zero-shot evaluation speed, {args.policy} on {len(names)} robots of "
+        "what": "evaluate",
+        "description": f"zero-shot evaluation speed, {args.policy} on {len(names)} robots of "
         f"{suite.root.name}: batched (several robots per step) vs robot by robot",
         "command": " ".join(["python", "benchmarks/bench_evaluate.py", *sys.argv[1:]]),
         "commit": _commit(),
         "cpu_model": model,
-        "cpu_flags": " ".join(flags),
+        "cpu_flags": flags,
         "precision": "fp32",
         "torch": torch.__version__,
         "mujoco": mujoco.__version__,
@@ -162,9 +153,6 @@ def main(argv: list[str] | None = None) -> int:
 
 
 def _commit() -> str | None:
-    sys.path.insert(0, str(Path(__file__).resolve().parent))
-    from make_pretrained import git_commit
-
     return git_commit(REPO)
 
 
