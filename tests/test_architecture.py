@@ -175,8 +175,6 @@ CONVENTIONS = {"_exit", "_replace", "_asdict", "_make", "_fields"}
 KNOWN_PRIVATE: set[tuple[str, str]] = {
     # the reference env step re-implements UnimalEnv.step line by line to compare with it
     ("tests/envs/_reference.py", "_info"),
-    # the published-model test drives the benchmark's setup without its command line
-    ("tests/test_bench_reference_model.py", "_setup"),
 }
 
 
