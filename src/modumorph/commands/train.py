@@ -18,6 +18,7 @@ from modumorph.errors import ModumorphError
 from modumorph.robots.morphology import load_morphology
 from modumorph.robots.suites import Suite, held_out_split, resolve_suite
 from modumorph.runs.config import RESUME_OVERRIDES, TrainConfig, layered_config
+from modumorph.runs.memory import check_memory
 from modumorph.runs.run_dir import RunDir
 
 
@@ -114,6 +115,7 @@ def run_train(args) -> int:
     suite = training_suite(cfg.robots, cfg.num_tokens)
     if args.single_robot and len(suite) != 1:
         raise ModumorphError(f"--single-robot needs one robot, the suite has {len(suite)}")
+    check_memory(cfg, len(suite))  # before the run directory and the workers
     from modumorph.training.distributed import init_distributed
     from modumorph.training.placement import check_layout, learner_device
     from modumorph.training.trainer import train
