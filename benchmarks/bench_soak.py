@@ -5,24 +5,29 @@ Usage (from the repository root)::
     python benchmarks/bench_soak.py [--minutes 60] [--robots unimal-100/train]
         [--eval-robots unimal-100/train] [--note TEXT] [--quick]
 
-``modumorph train --preset cpu`` runs as a subprocess on the training robots with a step
+``modumorph train --preset cpu`` runs in this process on the training robots with a step
 budget it does not reach; after ``--minutes`` it gets SIGINT (the clean stop: the last update
 is saved). Then ``modumorph evaluate`` runs the trained policy briefly on a large suite (one
-short episode per robot). At every training iteration (a new row in the run's
-``metrics.jsonl``) and every ``--eval-every`` seconds of the evaluation, the resident memory
-(``VmRSS`` from ``/proc``) of the learner and of each of its processes is sampled: the
-multiprocessing fork server, its resource tracker and the env workers (children of the fork
-server, numbered in start order).
+short episode per robot). At every training iteration (the trainer's per-iteration log is
+wrapped, nothing else) and every ``--eval-every`` seconds of the evaluation, the resident
+memory (``VmRSS`` from ``/proc``) of the learner (this process) and of each env worker is
+sampled, with the env objects each worker has built so far.
+
+Why the envs built matter: a worker keeps one compiled env per robot it has run (and per
+env slot), so its memory rises until it has drawn every robot; on 100 robots and a slow
+machine that takes longer than the warm-up. Growth is therefore given twice per worker: as
+measured, and net of its env pool (the RSS minus ``runs.memory.ENV_BYTES`` per env built
+since the baseline), which is what a leak would show in.
 
 Growth: the first ``--warmup`` fraction of the training samples is warm-up (the allocator
-reaching its working set, every robot compiled in every worker, the optimizer's state made).
-The baseline is the median of the next ``--window`` fraction of samples, the end the median
-of the last ``--window`` fraction; ``ratio`` = end / baseline per process and ``growth`` =
-ratio - 1 (the target is under 0.10). The evaluation is reported by its peak and the same
-ratio over its own samples.
+reaching its working set, the optimizer's state made). The baseline is the median of the next
+``--window`` fraction of samples, the end the median of the last ``--window`` fraction;
+``ratio`` = end / baseline per process and ``growth`` = ratio - 1 (the target is under 0.10).
+The evaluation is reported by its peak and the same ratio over its own samples.
 
-Writes the curve (``--curve``, CSV: phase, iteration, seconds, then one RSS column in MB per
-process) and appends one JSON record to ``--record`` (default ``benchmarks/results/soak.jsonl``).
+Writes the curve (``--curve``, CSV: phase, iteration, seconds, then per process its RSS in MB
+and, for workers, the envs built) and appends one JSON record to ``--record`` (default
+``benchmarks/results/soak.jsonl``).
 """
 
 from __future__ import annotations
@@ -38,13 +43,14 @@ import statistics
 import subprocess
 import sys
 import tempfile
+import threading
 import time
 from pathlib import Path
 
 REPO = Path(__file__).resolve().parent.parent
 SHARED_TRAIN = Path("/work/shared/unimals_100/train")
 FLAGS = ("avx2", "avx512f", "avx512_bf16", "amx_tile")
-PAGE_MB = 1 / 1024  # VmRSS is in kB
+KEYS = ("phase", "iteration", "seconds")
 
 
 def parse_args(argv=None) -> argparse.Namespace:
@@ -67,7 +73,7 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--overrides", nargs="*", default=[], metavar="KEY=VALUE",
                    help="extra config overrides of the training run")  # fmt: skip
     p.add_argument("--quick", action="store_true",
-                   help="about a minute on the embedded suite to check the script (not a "
+                   help="the embedded suite, to check the script (not a "
                    "measurement; no record)")  # fmt: skip
     return p.parse_args(argv)
 
@@ -75,153 +81,163 @@ def parse_args(argv=None) -> argparse.Namespace:
 # -- processes --------------------------------------------------------------------------------
 
 
-def _rss_mb(pid: int) -> float | None:
+def rss_mb(pid: int) -> float | None:
+    """Resident memory of ``pid`` in MB (``VmRSS``), None once it is gone."""
     try:
         for line in Path(f"/proc/{pid}/status").read_text().splitlines():
             if line.startswith("VmRSS:"):
-                return int(line.split()[1]) * PAGE_MB
+                return int(line.split()[1]) / 1024
     except (OSError, ValueError):
         return None
     return None
 
 
-def _children(pid: int) -> list[int]:
-    out = []
-    try:
-        tasks = os.listdir(f"/proc/{pid}/task")
-    except OSError:
-        return out
-    for tid in tasks:
+def descendants(pid: int) -> list[int]:
+    """Every process below ``pid`` (children first), from ``/proc/PID/task/*/children``."""
+    out, todo = [], [pid]
+    while todo:
+        parent = todo.pop(0)
         try:
-            out += [int(c) for c in Path(f"/proc/{pid}/task/{tid}/children").read_text().split()]
+            tasks = os.listdir(f"/proc/{parent}/task")
         except OSError:
-            pass
-    return sorted(set(out))
+            continue
+        for tid in tasks:
+            try:
+                kids = Path(f"/proc/{parent}/task/{tid}/children").read_text().split()
+            except OSError:
+                continue
+            for kid in map(int, kids):
+                if kid not in out:
+                    out.append(kid)
+                    todo.append(kid)
+    return out
 
 
-def _cmdline(pid: int) -> str:
+def cmdline(pid: int) -> bytes:
     try:
-        return Path(f"/proc/{pid}/cmdline").read_bytes().replace(b"\0", b" ").decode()
+        return Path(f"/proc/{pid}/cmdline").read_bytes()
     except OSError:
-        return ""
-
-
-class ProcessTree:
-    """Names the processes under a root pid, stably across samples: ``root``, ``forkserver``,
-    ``resource_tracker``, and ``worker0``... for the fork server's children in start order
-    (a worker that is replaced gets the next number)."""
-
-    def __init__(self, root: int, root_name: str):
-        self.root = root
-        self.root_name = root_name
-        self.names: dict[int, str] = {root: root_name}
-        self._workers = 0
-
-    def sample(self) -> dict[str, float]:
-        for child in _children(self.root):
-            if child in self.names:
-                continue
-            cmd = _cmdline(child)
-            if "resource_tracker" in cmd:
-                self.names[child] = "resource_tracker"
-            elif "forkserver" in cmd:
-                self.names[child] = "forkserver"
-            else:
-                self.names[child] = f"{self.root_name}_child{child}"
-        for pid, name in list(self.names.items()):
-            if name != "forkserver":
-                continue
-            for worker in _children(pid):
-                if worker not in self.names:
-                    self.names[worker] = f"worker{self._workers}"
-                    self._workers += 1
-        out = {}
-        for pid, name in self.names.items():
-            rss = _rss_mb(pid)
-            if rss is not None:
-                out[name] = rss
-        return out
+        return b""
 
 
 # -- phases -----------------------------------------------------------------------------------
 
 
-def _count_lines(path: Path) -> int:
-    try:
-        with open(path, "rb") as fh:
-            return sum(1 for line in fh if line.endswith(b"\n"))
-    except OSError:
-        return 0
+def train_phase(argv: list[str], seconds: float, rows: list) -> int:
+    """``modumorph train`` in this process until ``seconds`` have passed, sampling after
+    every iteration's log; returns the iterations done."""
+    from modumorph.commands import main
+    from modumorph.training import trainer as trainer_module
 
-
-def train_phase(cmd: list[str], run: Path, seconds: float, rows: list) -> int:
-    """Train until ``seconds`` have passed, sampling at every new iteration; returns the
-    iterations done."""
-    proc = subprocess.Popen(cmd, cwd=REPO)
-    tree = ProcessTree(proc.pid, "learner")
-    start, seen, stopped = time.monotonic(), 0, False
-    try:
-        while proc.poll() is None:
-            time.sleep(0.5)
-            now = time.monotonic() - start
-            if not stopped and now >= seconds:
-                proc.send_signal(signal.SIGINT)
-                stopped = True
-            done = _count_lines(run / "metrics.jsonl")
-            if done > seen:
-                seen = done
-                rows.append({"phase": "train", "iteration": done, "seconds": round(now, 1),
-                             **tree.sample()})  # fmt: skip
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-    if proc.returncode not in (0, 130):
-        raise SystemExit(f"bench_soak: training ended with status {proc.returncode}")
-    return seen
-
-
-def eval_phase(cmd: list[str], every: float, rows: list) -> float:
-    proc = subprocess.Popen(cmd, cwd=REPO, stdout=subprocess.DEVNULL)
-    tree = ProcessTree(proc.pid, "evaluator")
+    original = trainer_module.Trainer._log
     start = time.monotonic()
-    while proc.poll() is None:
-        rows.append({"phase": "eval", "iteration": None,
-                     "seconds": round(time.monotonic() - start, 1), **tree.sample()})  # fmt: skip
-        time.sleep(every)
-    if proc.returncode != 0:
-        raise SystemExit(f"bench_soak: evaluation ended with status {proc.returncode}")
+    state = {"stopped": False, "iterations": 0}
+
+    def logged(self, *args, **kwargs):
+        out = original(self, *args, **kwargs)
+        now = time.monotonic() - start
+        row = {"phase": "train", "iteration": self.iteration, "seconds": round(now, 1),
+               "learner": rss_mb(os.getpid())}  # fmt: skip
+        for index, proc in enumerate(self.envs._procs):
+            row[f"worker{index}"] = rss_mb(proc.pid)
+            row[f"worker{index}_envs"] = self.envs._built[index]
+        rows.append(row)
+        state["iterations"] = self.iteration
+        if now >= seconds and not state["stopped"]:
+            state["stopped"] = True
+            os.kill(os.getpid(), signal.SIGINT)  # the clean stop: this update is saved
+        return out
+
+    trainer_module.Trainer._log = logged
+    try:
+        code = main(argv)
+    finally:
+        trainer_module.Trainer._log = original
+    if code not in (0, 130):
+        raise SystemExit(f"bench_soak: training ended with status {code}")
+    return state["iterations"]
+
+
+def eval_phase(argv: list[str], every: float, rows: list) -> float:
+    """``modumorph evaluate`` in this process, sampled every ``every`` seconds (its env
+    workers: the fork server's children, numbered in start order)."""
+    from modumorph.commands import main
+
+    done = threading.Event()
+    start = time.monotonic()
+    names: dict[int, str] = {}
+
+    def sample():
+        while not done.wait(every):
+            row = {"phase": "eval", "iteration": None,
+                   "seconds": round(time.monotonic() - start, 1),
+                   "learner": rss_mb(os.getpid())}  # fmt: skip
+            for pid in descendants(os.getpid()):
+                if b"resource_tracker" in cmdline(pid):
+                    continue
+                if pid not in names:
+                    names[pid] = "forkserver" if not names else f"worker{len(names) - 1}"
+                if names[pid] != "forkserver":
+                    row[names[pid]] = rss_mb(pid)
+            rows.append(row)
+
+    thread = threading.Thread(target=sample, daemon=True)
+    thread.start()
+    try:
+        code = main(argv)
+    finally:
+        done.set()
+        thread.join()
+    if code != 0:
+        raise SystemExit(f"bench_soak: evaluation ended with status {code}")
     return time.monotonic() - start
 
 
 # -- figures ----------------------------------------------------------------------------------
 
 
-def growth(rows: list[dict], warmup: float, window: float) -> tuple[dict, dict, dict]:
-    """Per process: the post-warm-up baseline (MB), the end (MB) and end / baseline."""
-    names = sorted({k for r in rows for k in r} - {"phase", "iteration", "seconds"})
-    baseline, end, ratio = {}, {}, {}
-    for name in names:
-        values = [r[name] for r in rows if name in r]
-        if len(values) < 3:
+def _names(rows: list[dict]) -> list[str]:
+    return sorted({k for r in rows for k in r} - set(KEYS) - {k for r in rows for k in r
+                                                             if k.endswith("_envs")})  # fmt: skip
+
+
+def growth(rows: list[dict], warmup: float, window: float, env_mb: float = 0.0) -> dict:
+    """Per process: baseline and end (MB, medians of a window after the warm-up and at the
+    end), ratio end / baseline, and for workers the envs built at both and the ratio net of
+    the envs built in between (``env_mb`` each)."""
+    out = {}
+    for name in _names(rows):
+        have = [r for r in rows if r.get(name) is not None]
+        if len(have) < 3:
             continue
-        skip = int(len(values) * warmup)
-        width = max(1, int(len(values) * window))
-        base = statistics.median(values[skip : skip + width])
-        last = statistics.median(values[-width:])
-        baseline[name], end[name] = round(base, 1), round(last, 1)
-        ratio[name] = round(last / base, 4)
-    return baseline, end, ratio
+        skip = int(len(have) * warmup)
+        width = max(1, int(len(have) * window))
+        base = statistics.median(r[name] for r in have[skip : skip + width])
+        last = statistics.median(r[name] for r in have[-width:])
+        item = {"baseline_mb": round(base, 1), "end_mb": round(last, 1),
+                "ratio": round(last / base, 4)}  # fmt: skip
+        envs = f"{name}_envs"
+        if all(envs in r for r in have):
+            built_base = statistics.median(r[envs] for r in have[skip : skip + width])
+            built_end = statistics.median(r[envs] for r in have[-width:])
+            item["envs_baseline"], item["envs_end"] = built_base, built_end
+            net = last - env_mb * (built_end - built_base)
+            item["ratio_net_of_envs"] = round(net / base, 4)
+        out[name] = item
+    return out
 
 
 def write_curve(path: Path, rows: list[dict]) -> None:
-    names = sorted({k for r in rows for k in r} - {"phase", "iteration", "seconds"})
+    cols = sorted({k for r in rows for k in r} - set(KEYS))
     path.parent.mkdir(parents=True, exist_ok=True)
     with open(path, "w", newline="") as fh:
         writer = csv.writer(fh)
-        writer.writerow(["phase", "iteration", "seconds"] + [f"{n}_mb" for n in names])
+        writer.writerow([*KEYS, *(c if c.endswith("_envs") else f"{c}_mb" for c in cols)])
         for r in rows:
+            values = [r.get(c) for c in cols]
             writer.writerow([r["phase"], r["iteration"], r["seconds"]]
-                            + [round(r[n], 1) if n in r else "" for n in names])  # fmt: skip
+                            + [round(v, 1) if isinstance(v, float) else ("" if v is None else v)
+                               for v in values])  # fmt: skip
 
 
 def git_commit() -> str | None:
@@ -251,86 +267,91 @@ def cpu_info() -> tuple[str, list[str]]:
 def main(argv=None) -> int:
     args = parse_args(argv)
     if args.quick:
-        args.minutes, args.robots, args.no_record = min(args.minutes, 1.0), "default", True
+        args.robots, args.no_record = "default", True
     eval_robots = args.eval_robots or args.robots
     commit, started = git_commit(), dt.datetime.now(dt.UTC).isoformat(timespec="seconds")
     runs = Path(args.runs_dir)
     runs.mkdir(parents=True, exist_ok=True)
     run = Path(tempfile.mkdtemp(prefix="soak-", dir=runs))
-    py = [sys.executable, "-m", "modumorph"]
-    train_cmd = py + ["train", "--preset", "cpu", "--robots", args.robots, "--out", str(run),
-                      "--force", "--no-eval", "--no-progress", "total_steps=1000000000",
-                      *args.overrides]  # fmt: skip
-    eval_cmd = py + ["evaluate", str(run), "--robots", eval_robots, "--episodes", "1",
-                     "--episode-steps", str(args.eval_episode_steps), "--no-progress",
-                     "--out", "soak"]  # fmt: skip
+    train_argv = ["train", "--preset", "cpu", "--robots", args.robots, "--out", str(run),
+                  "--force", "--no-eval", "--no-progress", "total_steps=1000000000",
+                  *args.overrides]  # fmt: skip
+    eval_argv = ["evaluate", str(run), "--robots", eval_robots, "--episodes", "1",
+                 "--episode-steps", str(args.eval_episode_steps), "--no-progress",
+                 "--out", "soak", "--json"]  # fmt: skip
     rows: list[dict] = []
-    iterations = train_phase(train_cmd, run, args.minutes * 60, rows)
-    eval_seconds = eval_phase(eval_cmd, args.eval_every, rows)
+    iterations = train_phase(train_argv, args.minutes * 60, rows)
+    eval_seconds = eval_phase(eval_argv, args.eval_every, rows)
+
+    import mujoco
+    import torch
+    import yaml
+
+    from modumorph.runs.memory import ENV_BYTES
+
+    cfg = yaml.safe_load((run / "config.yaml").read_text())
+    env_mb = ENV_BYTES[cfg["task"]] / 2**20
     train_rows = [r for r in rows if r["phase"] == "train"]
     eval_rows = [r for r in rows if r["phase"] == "eval"]
-    baseline, end, ratio = growth(train_rows, args.warmup, args.window)
-    _, _, eval_ratio = growth(eval_rows, args.warmup, args.window)
-    eval_peak = {k: round(max(r[k] for r in eval_rows if k in r), 1)
-                 for k in sorted({k for r in eval_rows for k in r}
-                                 - {"phase", "iteration", "seconds"})}  # fmt: skip
+    figures = growth(train_rows, args.warmup, args.window, env_mb)
+    eval_figures = growth(eval_rows, args.warmup, args.window)
+    eval_peak = {n: round(max(r[n] for r in eval_rows if r.get(n) is not None), 1)
+                 for n in _names(eval_rows)}  # fmt: skip
     write_curve(Path(args.curve), rows)
-    precision = "fp32"
-    config = run / "config.yaml"
-    if config.is_file():
-        import yaml
-
-        precision = "bf16" if yaml.safe_load(config.read_text()).get("bf16") else "fp32"
+    watched = [n for n in figures if n == "learner" or n.startswith("worker")]
     numbers = {
         "train_minutes": args.minutes,
         "iterations": iterations,
         "samples": len(train_rows),
         "warmup_samples": int(len(train_rows) * args.warmup),
-        "end_mb": end,
-        "growth": {k: round(v - 1, 4) for k, v in ratio.items()},
-        "max_growth_learner_and_workers": round(
-            max(
-                (v - 1 for k, v in ratio.items() if k == "learner" or k.startswith("worker")),
-                default=float("nan"),
-            ),
-            4,
-        ),  # fmt: skip
+        "growth": {n: round(figures[n]["ratio"] - 1, 4) for n in watched},
+        "growth_net_of_envs": {
+            n: round(f["ratio_net_of_envs"] - 1, 4)
+            for n, f in figures.items()
+            if "ratio_net_of_envs" in f
+        },  # fmt: skip
+        "envs_built": {
+            n: [f["envs_baseline"], f["envs_end"]] for n, f in figures.items() if "envs_end" in f
+        },  # fmt: skip
+        "env_mb_assumed": round(env_mb, 2),
+        "end_mb": {n: figures[n]["end_mb"] for n in watched},
         "eval_seconds": round(eval_seconds, 1),
         "eval_peak_mb": eval_peak,
-        "eval_ratio": eval_ratio,
+        "eval_ratio": {n: f["ratio"] for n, f in eval_figures.items()},
     }
     print(f"soak: {iterations} iterations in {args.minutes:g} min on {args.robots}, "
           f"then {eval_seconds:.0f} s of evaluation on {eval_robots}")  # fmt: skip
-    for name in sorted(ratio):
-        print(f"  {name:>18}: {baseline[name]:8.1f} MB after warm-up -> {end[name]:8.1f} MB "
-              f"at the end, growth {100 * (ratio[name] - 1):+.1f} %")  # fmt: skip
+    for name in watched:
+        f = figures[name]
+        line = (f"  {name:>8}: {f['baseline_mb']:7.1f} MB after warm-up -> {f['end_mb']:7.1f} MB "
+                f"at the end, growth {100 * (f['ratio'] - 1):+.1f} %")  # fmt: skip
+        if "ratio_net_of_envs" in f:
+            line += (f" (envs built {f['envs_baseline']:g} -> {f['envs_end']:g}; net of them "
+                     f"{100 * (f['ratio_net_of_envs'] - 1):+.1f} %)")  # fmt: skip
+        print(line)
     for name, peak in eval_peak.items():
-        print(
-            f"  eval {name:>13}: peak {peak:8.1f} MB, end / baseline {eval_ratio.get(name, 1):.3f}"
-        )
+        ratio = eval_figures.get(name, {}).get("ratio", 1.0)
+        print(f"  eval {name:>8}: peak {peak:7.1f} MB, end / baseline {ratio:.3f}")
     print(f"curve: {args.curve}")
-    import mujoco
-    import torch
-
     model, flags = cpu_info()
     record = {
-        "what": "soak: resident memory of the learner and env workers over a long cpu-preset "
-        "training run, then a short evaluation on a large suite",
+        "what": "soak: resident memory of the learner and each env worker over a long "
+        "cpu-preset training run (in-process), then a short evaluation on a large suite",
         "command": " ".join(["python", "benchmarks/bench_soak.py", *(argv or sys.argv[1:])]),
-        "train_command": " ".join(train_cmd[2:]),
-        "eval_command": " ".join(eval_cmd[2:]),
+        "train_command": "modumorph " + " ".join(train_argv),
+        "eval_command": "modumorph " + " ".join(eval_argv),
         "commit": commit,
         "cpu_model": model,
         "cpu_flags": flags,
         "cores": os.cpu_count(),
-        "precision": precision,
+        "precision": "bf16" if cfg.get("bf16") else "fp32",
         "torch": torch.__version__,
         "mujoco": mujoco.__version__,
         "date": started,
         "note": args.note,
         "numbers": numbers,
-        "baseline": baseline,
-        "ratio": ratio,
+        "baseline": {n: figures[n]["baseline_mb"] for n in watched},
+        "ratio": {n: figures[n]["ratio"] for n in watched},
     }
     if not args.no_record:
         path = Path(args.record)
