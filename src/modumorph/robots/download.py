@@ -14,6 +14,12 @@ anything is installed: the zip's integrity, every ``xml/`` file paired with its
 ``metadata/`` file, every robot loading. The install is one rename of a complete folder, so
 an interrupted download, a truncated or corrupt archive or a bad robot leaves the cache as it
 was and says what was wrong. The archive's sha256 is recorded in ``install.json``.
+
+An archive cannot blow up (a zip bomb: a few MB that unpack to many GB): a robot file above
+:data:`MAX_MEMBER_BYTES`, an archive above :data:`MAX_TOTAL_BYTES` uncompressed or with more
+than :data:`MAX_MEMBERS` entries is refused from the zip's directory before anything is read,
+and because a directory can lie, the bytes are counted again as they are decompressed, in
+chunks straight to disk, stopping at the limit. Memory stays at a chunk whatever the archive.
 """
 
 from __future__ import annotations
@@ -54,6 +60,11 @@ DRIVE_URL = f"https://drive.google.com/uc?export=download&id={DRIVE_FILE_ID}"
 MANIFEST_FORMAT = "modumorph-benchmark-install/1"
 REQUIRED = ("train", "test")
 _CHUNK = 1 << 20
+# Real robot files are under 100 kB; the real archive unpacks to a few hundred MB.
+MAX_MEMBER_BYTES = 8 << 20
+MAX_TOTAL_BYTES = 4 << 30
+MAX_MEMBERS = 100_000
+MAX_DOWNLOAD_BYTES = 4 << 30
 _TIMEOUT_S = 60
 
 Progress = Callable[[int, int | None], None]  # (bytes so far, total or None)
@@ -203,8 +214,14 @@ def _stream(resp, dest: Path, what: str, progress: Progress | None) -> None:
                     break
                 fh.write(block)
                 done += len(block)
+                if done > MAX_DOWNLOAD_BYTES:
+                    raise LimitExceeded(f"more than {MAX_DOWNLOAD_BYTES:,} bytes")
                 if progress is not None:
                     progress(done, total)
+    except LimitExceeded:
+        dest.unlink(missing_ok=True)
+        raise ModumorphError(f"{what}: more than {_size(MAX_DOWNLOAD_BYTES)}, far more than the "
+                             "benchmark archive; nothing was installed") from None  # fmt: skip
     except (OSError, http.client.HTTPException) as exc:
         dest.unlink(missing_ok=True)
         got = f"after {done:,} of {total:,} bytes" if total else f"after {done:,} bytes"
@@ -403,30 +420,109 @@ def _stage(found: dict[str, _Folder], staged: Path, write) -> dict[str, _Folder]
     return found
 
 
+class LimitExceeded(ModumorphError):
+    """A stream went past its byte limit (:func:`copy_limited`)."""
+
+
+_ROBOT_LIMIT = "for a robot file (real ones are under 100 kB)"
+_TOTAL_LIMIT = "for the whole archive unpacked"
+
+
+def _size(nbytes: int) -> str:
+    return f"{nbytes / 2**30:g} GB" if nbytes >= 2**30 else f"{nbytes / 2**20:g} MB"
+
+
+def _too_large(where: str, member: str, size: str, limit: int, what: str) -> ModumorphError:
+    return ModumorphError(f"{where}:{member}: {size} uncompressed, more than the "
+                          f"{_size(limit)} allowed {what}; nothing was installed")  # fmt: skip
+
+
+def check_sizes(where: str, sizes: list[tuple[str, int]], robots: set[str]) -> None:
+    """Refuse, from the declared ``(member, size)`` list, an archive that would unpack too
+    large: more than :data:`MAX_MEMBERS` entries, a robot file (a member in ``robots``)
+    above :data:`MAX_MEMBER_BYTES`, or all members together above :data:`MAX_TOTAL_BYTES`."""
+    if len(sizes) > MAX_MEMBERS:
+        raise ModumorphError(f"{where}: {len(sizes):,} entries, more than the {MAX_MEMBERS:,} "
+                             "allowed (the benchmark has a few thousand); nothing was installed")  # fmt: skip
+    total = 0
+    for member, size in sizes:
+        if member in robots and size > MAX_MEMBER_BYTES:
+            raise _too_large(where, member, f"{size:,} bytes", MAX_MEMBER_BYTES, _ROBOT_LIMIT)
+        total += size
+        if total > MAX_TOTAL_BYTES:
+            raise _too_large(where, member, f"{total:,} bytes with the members before it",
+                             MAX_TOTAL_BYTES, _TOTAL_LIMIT)  # fmt: skip
+
+
+def copy_limited(src, dest: Path, limit: int) -> int:
+    """Copy the stream ``src`` to ``dest`` a chunk at a time and return the bytes copied;
+    past ``limit`` bytes stop at once, remove ``dest`` and raise :class:`LimitExceeded`."""
+    done = 0
+    try:
+        with dest.open("wb") as out:
+            while block := src.read(min(_CHUNK, limit + 1 - done)):
+                done += len(block)
+                if done > limit:
+                    raise LimitExceeded(f"more than {limit:,} bytes")
+                out.write(block)
+    except BaseException:
+        dest.unlink(missing_ok=True)
+        raise
+    return done
+
+
+def _robot_members(found: dict[str, _Folder]) -> set[str]:
+    return {m for f in found.values() for m in (*f.xml.values(), *f.metadata.values())}
+
+
 def _stage_from_zip(archive: Path, staged: Path) -> dict[str, _Folder]:
     try:
         zf = zipfile.ZipFile(archive)
     except (zipfile.BadZipFile, OSError) as exc:
         raise ModumorphError(f"{archive}: not a readable zip archive, or a truncated one ({exc});"
                              " nothing was installed") from None  # fmt: skip
+    where, left = str(archive), [MAX_TOTAL_BYTES]
 
     def write(member: str, dest: Path) -> None:
+        """One member, counted as it is decompressed: the directory's sizes may lie."""
+        limit = min(MAX_MEMBER_BYTES, left[0])
         try:
-            data = zf.read(member)  # checks the member's CRC
+            with zf.open(member) as src:  # checks the member's CRC at its end
+                left[0] -= copy_limited(src, dest, limit)
+        except LimitExceeded:
+            whole = limit < MAX_MEMBER_BYTES
+            raise _too_large(where, member, "more data than the directory says",
+                             MAX_TOTAL_BYTES if whole else MAX_MEMBER_BYTES,
+                             _TOTAL_LIMIT if whole else _ROBOT_LIMIT) from None  # fmt: skip
         except (zipfile.BadZipFile, OSError, EOFError, zlib.error) as exc:
-            raise ModumorphError(f"{archive}:{member}: corrupt archive member "
+            raise ModumorphError(f"{where}:{member}: corrupt archive member "
                                  f"({exc}); nothing was installed") from None  # fmt: skip
-        dest.write_bytes(data)
 
     with zf:
-        names = [i.filename for i in zf.infolist()]
-        return _stage(find_robot_folders(names, str(archive)), staged, write)
+        infos = zf.infolist()
+        sizes = [(i.filename, i.file_size) for i in infos]
+        check_sizes(where, sizes[: MAX_MEMBERS + 1], set())  # the entry count, first
+        found = find_robot_folders([i.filename for i in infos], where)
+        check_sizes(where, sizes, _robot_members(found))
+        return _stage(found, staged, write)
 
 
 def _stage_from_folder(source: Path, staged: Path) -> dict[str, _Folder]:
     names = [p.relative_to(source).as_posix() for p in sorted(source.rglob("*")) if p.is_file()]
     found = find_robot_folders(names, str(source))
-    return _stage(found, staged, lambda member, dest: shutil.copyfile(source / member, dest))
+    robots = _robot_members(found)
+    check_sizes(str(source), [(n, (source / n).stat().st_size) for n in names if n in robots],
+                robots)  # fmt: skip
+
+    def write(member: str, dest: Path) -> None:
+        with (source / member).open("rb") as src:
+            try:
+                copy_limited(src, dest, MAX_MEMBER_BYTES)
+            except LimitExceeded:  # it grew since it was listed
+                raise _too_large(str(source), member, "more data than listed",
+                                 MAX_MEMBER_BYTES, _ROBOT_LIMIT) from None  # fmt: skip
+
+    return _stage(found, staged, write)
 
 
 def _check(found: dict[str, _Folder], staged: Path, where: str) -> dict[str, int]:

@@ -13,7 +13,8 @@ The parts, per training process (a distributed run has one per local rank):
 * the env workers' shared step buffers, one ``(num_envs, ...)`` array per observation part;
 * the env objects: each worker keeps one compiled env per env slot and per robot it has run
   (:class:`~modumorph.envs.vector_worker._EnvPool`), at a per-task size measured on the
-  unimal-100 robots, and each worker process's own interpreter and libraries;
+  unimal-100 robots plus what the allocator keeps of each compile, and each worker
+  process's own interpreter and libraries;
 * the learner: its interpreter and libraries, the parameters, gradients and Adam moments;
 * the update's activations at ``ppo.minibatch_size``: the tensors one forward of the real
   policy saves for backward, measured on two small synthetic batches and scaled linearly,
@@ -39,12 +40,20 @@ from modumorph.envs.tasks import make_task, observation_space
 from modumorph.errors import ConfigError
 from modumorph.runs.config import TrainConfig
 
-# Resident memory of one UnimalEnv object (compiled model, data, the touched part of its
-# arena), built, reset and stepped: the mean over the 100 unimal-100 training robots.
-ENV_BYTES = {"ft": 3.6e6, "incline": 3.5e6, "exploration": 3.5e6, "vt": 5.8e6, "obstacles": 7.3e6}
+# Resident memory of one UnimalEnv object of its own (compiled model, data, the touched part
+# of its arena; the height field of vt and obstacles), built, reset and stepped: the mean over
+# the 100 unimal-100 training robots, with glibc's mmap threshold fixed so that freed memory
+# goes back. With the default, adaptive threshold glibc's heap also keeps part of each
+# compile's temporaries: between 1.2 and 3.0 MB more per env built, counted as ENV_HEAP_SLACK.
+ENV_OWN_BYTES = {"ft": 0.8e6, "incline": 0.8e6, "exploration": 0.8e6, "vt": 5.9e6,
+                 "obstacles": 5.6e6}  # fmt: skip
+ENV_HEAP_SLACK = 3.0e6
+ENV_BYTES = {task: own + ENV_HEAP_SLACK for task, own in ENV_OWN_BYTES.items()}
 WORKER_BYTES = 60e6  # an env worker process before its envs (interpreter, numpy, MuJoCo)
-LEARNER_BYTES = 260e6  # the training process before its tensors (torch and modumorph loaded)
-ACTIVATION_PEAK = 1.3  # peak of one forward and backward / the tensors saved for backward
+# The training process before its run-sized tensors: the interpreter, torch, MuJoCo and the
+# metrics writers loaded, the thread pools and the kernels of the first update (smoke preset).
+LEARNER_BYTES = 450e6
+ACTIVATION_PEAK = 1.15  # peak of one PPO minibatch step / the tensors saved for backward
 EVAL_BLOCK = 32  # envs run together per robot in the evaluation (EvalProtocol.envs_per_robot)
 WARN_FRACTION = 0.5  # warn above this share of the available memory
 
