@@ -497,3 +497,89 @@ def test_the_update_stops_on_a_nan_loss_before_stepping(monkeypatch):
         ppo_mod.ppo_update(Policy(), opt, batch, cfg, torch.Generator().manual_seed(0))
     for k, v in policy.state_dict().items():
         assert torch.equal(v, before[k])  # no step was taken
+
+
+# -- 17. runs and archives too large for the machine -------------------------------------------
+
+TOO_LARGE = [
+    ("ppo.num_envs=200000", "ppo.num_envs=200000: the env pool (200002 envs) needs about"),
+    ("ppo.rollout_steps=10000000",
+     "ppo.num_envs=2 x ppo.rollout_steps=10000000: the rollout needs about"),
+]  # fmt: skip
+
+
+@pytest.mark.parametrize(("arg", "message"), TOO_LARGE, ids=[a for a, _ in TOO_LARGE])
+def test_a_run_too_large_for_the_memory_is_one_line_before_anything_is_created(
+    suite, tmp_path, capsys, monkeypatch, arg, message
+):
+    from modumorph.runs import memory
+
+    monkeypatch.setattr(memory, "available_memory", lambda: 16 * 10**9)
+    out = tmp_path / "run"
+    code, _, err = cli(capsys, "train", *SMOKE, "--robots", suite, "--out", out, arg)
+    assert_one_line_error(code, err, message, "this machine has 16.0 GB available")
+    assert not out.exists()
+
+
+def _bomb_archive(suite: Path, out: Path, nbytes: int) -> Path:
+    """The download's layout (train and test: the suite's robots) plus one robot file of
+    ``nbytes`` blanks, a few hundred kB compressed."""
+    import zipfile
+
+    with zipfile.ZipFile(out, "w", zipfile.ZIP_DEFLATED) as zf:
+        for split in ("train", "test"):
+            for path in sorted(suite.rglob("*.*")):
+                zf.write(path, f"unimals_100/{split}/{path.relative_to(suite).as_posix()}")
+        meta = next((suite / "metadata").glob("*.json"))
+        zf.write(meta, "unimals_100/train/metadata/zz-bomb.json")
+        with zf.open("unimals_100/train/xml/zz-bomb.xml", "w") as fh:
+            for _ in range(nbytes >> 20):
+                fh.write(b" " * (1 << 20))
+    return out
+
+
+def test_the_zip_bomb_download_is_one_line_and_installs_nothing(suite, tmp_path, capsys,
+                                                                 monkeypatch):  # fmt: skip
+    archive = _bomb_archive(suite, tmp_path / "bomb.zip", 64 << 20)
+    monkeypatch.setenv("MODUMORPH_CACHE", str(tmp_path / "cache"))
+    code, _, err = cli(capsys, "robots", "download", "unimal-100", "--from", archive,
+                       "--no-progress")  # fmt: skip
+    assert_one_line_error(code, err, "unimals_100/train/xml/zz-bomb.xml: 67,108,864 bytes",
+                          "more than the 8 MB allowed for a robot file", "nothing was installed")  # fmt: skip
+    assert not any((tmp_path / "cache").rglob("*"))
+
+
+@pytest.mark.parametrize("case", ["num_envs", "rollout_steps", "zip_bomb"])
+def test_the_refusals_take_seconds_and_little_memory_as_processes(suite, tmp_path, case):
+    """Each refusal above as the user meets it, a separate process: one line within 30 s,
+    under 1 GB of resident memory, nothing left behind."""
+    from modumorph.runs import memory
+    from modumorph.runs.config import resolve_train_config
+
+    out, cache = tmp_path / "big", tmp_path / "cache"
+    if case == "zip_bomb":
+        args = ["robots", "download", "unimal-100", "--no-progress", "--from",
+                str(_bomb_archive(suite, tmp_path / "bomb.zip", 256 << 20))]  # fmt: skip
+    else:
+        override = {"num_envs": "ppo.num_envs=200000", "rollout_steps":
+                    "ppo.rollout_steps=10000000"}[case]  # fmt: skip
+        key, value = override.split("=")
+        cfg = resolve_train_config("smoke", {"ppo": {key.split(".")[1]: int(value)}})
+        if memory.estimate_memory(cfg, 2).peak < (memory.available_memory() or 0):
+            pytest.skip(f"this machine has the memory for {override}")
+        args = ["train", *SMOKE, "--robots", str(suite), "--out", str(out), override]
+    env = {**os.environ, "MODUMORPH_CACHE": str(cache)}
+    start = time.monotonic()
+    proc = subprocess.Popen([sys.executable, "-m", "modumorph", *args], env=env,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)  # fmt: skip
+    while (found := os.wait4(proc.pid, os.WNOHANG))[0] == 0:
+        if time.monotonic() - start > 60:
+            proc.kill()
+            pytest.fail(f"{case}: still running after 60 s")
+        time.sleep(0.05)
+    seconds, peak_mb = time.monotonic() - start, found[2].ru_maxrss / 1024
+    proc.returncode = os.waitstatus_to_exitcode(found[1])
+    err = proc.stderr.read().strip().splitlines()
+    assert_one_line_error(proc.returncode, err)
+    assert seconds < 30 and peak_mb < 1024, (seconds, peak_mb)
+    assert not out.exists() and not any(cache.rglob("*"))

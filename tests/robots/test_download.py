@@ -8,8 +8,12 @@ variant sets are fabricated by copying a few robots under variant names. Every t
 from __future__ import annotations
 
 import http.server
+import io
 import json
+import struct
 import threading
+import time
+import tracemalloc
 import zipfile
 from contextlib import contextmanager
 from pathlib import Path
@@ -17,7 +21,14 @@ from pathlib import Path
 import pytest
 
 from modumorph.errors import ModumorphError
-from modumorph.robots.download import drive_confirm_url, install, split_of
+from modumorph.robots import download
+from modumorph.robots.download import (
+    LimitExceeded,
+    copy_limited,
+    drive_confirm_url,
+    install,
+    split_of,
+)
 from modumorph.robots.suites import (
     held_out_split,
     resolve_robot,
@@ -202,6 +213,121 @@ def test_a_robot_that_does_not_load_installs_nothing(tmp_path, cache):
     with pytest.raises(ModumorphError, match=r"unimals_100/train/xml/broken.xml: malformed MJCF"):
         install(str(archive))
     assert _nothing_installed(cache)  # nor the good robots of the same archive
+
+
+# -- archives that would blow up -----------------------------------------------------------------
+
+
+def add_blank_robot(archive: Path, nbytes: int) -> str:
+    """Append a robot (metadata copied from a real one) whose xml is ``nbytes`` of blanks:
+    a few kB compressed. Returns the xml member's name."""
+    meta = sorted((UNIMALS / "train" / "metadata").glob("*.json"))[0]
+    member = "unimals_100/train/xml/zz-bomb.xml"
+    with zipfile.ZipFile(archive, "a", zipfile.ZIP_DEFLATED) as zf:
+        zf.write(meta, "unimals_100/train/metadata/zz-bomb.json")
+        with zf.open(member, "w") as fh:
+            block = b" " * (1 << 20)
+            for _ in range(nbytes >> 20):
+                fh.write(block)
+    return member
+
+
+def lie_about_size(archive: Path, member: str, declared: int) -> None:
+    """Patch the uncompressed size of ``member`` in its local header and in the central
+    directory: the zip's directory then says ``declared`` bytes."""
+    data = bytearray(archive.read_bytes())
+    with zipfile.ZipFile(archive) as zf:
+        info = zf.getinfo(member)
+    struct.pack_into("<I", data, info.header_offset + 22, declared)
+    entry = data.find(b"PK\x01\x02")  # the central directory's first entry
+    while data[entry + 46 : entry + 46 + len(member)] != member.encode():
+        entry = data.find(b"PK\x01\x02", entry + 4)
+    struct.pack_into("<I", data, entry + 24, declared)
+    archive.write_bytes(bytes(data))
+    with zipfile.ZipFile(archive) as zf:
+        assert zf.getinfo(member).file_size == declared
+
+
+def refused(source: str, *fragments: str) -> tuple[float, int]:
+    """Install ``source``, which must fail in one line with ``fragments``; returns (seconds,
+    the peak of Python's allocations in bytes: zlib's output buffers are among them)."""
+    tracemalloc.start()
+    start = time.monotonic()
+    try:
+        with pytest.raises(ModumorphError) as exc:
+            install(source)
+        peak = tracemalloc.get_traced_memory()[1]
+    finally:
+        tracemalloc.stop()
+    message = str(exc.value)
+    assert "\n" not in message and message.endswith("nothing was installed"), message
+    for fragment in fragments:
+        assert fragment in message, (fragment, message)
+    return time.monotonic() - start, peak
+
+
+def test_a_robot_file_too_large_is_refused_from_the_zip_directory(tmp_path, cache):
+    archive = make_archive(tmp_path / "bomb.zip", limit=2, variants=False)
+    member = add_blank_robot(archive, 64 << 20)
+    assert archive.stat().st_size < 1 << 20
+    seconds, peak = refused(str(archive), f"{archive}:{member}: 67,108,864 bytes uncompressed",
+                            "more than the 8 MB allowed for a robot file")  # fmt: skip
+    assert seconds < 10 and peak < 16 << 20
+    assert _nothing_installed(cache)
+
+
+@pytest.mark.parametrize("declared", [1000, 5 << 20], ids=["1kB", "5MB"])
+def test_a_zip_directory_that_lies_about_a_size_is_caught_while_unpacking(
+    tmp_path, cache, declared
+):
+    """The directory says the 64 MB member is small: it is read a chunk at a time and no
+    further than the directory says, and its checksum then fails."""
+    archive = make_archive(tmp_path / "liar.zip", limit=2, variants=False)
+    member = add_blank_robot(archive, 64 << 20)
+    lie_about_size(archive, member, declared)
+    seconds, peak = refused(str(archive), f"{archive}:{member}: corrupt archive member")
+    assert seconds < 10 and peak < 16 << 20
+    assert _nothing_installed(cache)
+
+
+def test_an_archive_too_large_unpacked_or_with_too_many_entries_is_refused(
+    tmp_path, cache, monkeypatch
+):
+    archive = make_archive(tmp_path / "a.zip", limit=3, variants=False)
+    with zipfile.ZipFile(archive) as zf:
+        total, entries = sum(i.file_size for i in zf.infolist()), len(zf.infolist())
+    monkeypatch.setattr(download, "MAX_TOTAL_BYTES", total - 1)
+    refused(str(archive), "uncompressed, more than the", "allowed for the whole archive unpacked")
+    monkeypatch.setattr(download, "MAX_TOTAL_BYTES", total)
+    monkeypatch.setattr(download, "MAX_MEMBERS", entries - 1)
+    refused(str(archive), f"{archive}: {entries:,} entries, more than the {entries - 1:,} allowed")
+    assert _nothing_installed(cache)
+
+
+def test_a_large_file_in_an_unpacked_folder_is_refused_before_it_is_read(tmp_path, cache):
+    src = tmp_path / "unpacked"
+    with zipfile.ZipFile(make_archive(tmp_path / "a.zip", limit=2, variants=False)) as zf:
+        zf.extractall(src)
+    big = next((src / "unimals_100" / "test" / "xml").glob("*.xml"))
+    with big.open("r+b") as fh:
+        fh.truncate(1 << 30)  # sparse: 1 GB that takes no disk
+    refused(str(src), f"unimals_100/test/xml/{big.name}: 1,073,741,824 bytes uncompressed")
+    assert _nothing_installed(cache)
+
+
+def test_copying_stops_at_the_limit_and_leaves_no_file(tmp_path):
+    class Endless(io.RawIOBase):
+        read_bytes = 0
+
+        def read(self, n=-1):
+            self.read_bytes += n
+            return b"x" * n
+
+    src, dest = Endless(), tmp_path / "out"
+    with pytest.raises(LimitExceeded, match="more than 3,000,000 bytes"):
+        copy_limited(src, dest, 3_000_000)
+    assert not dest.exists() and src.read_bytes == 3_000_001
+    assert copy_limited(io.BytesIO(b"y" * 3_000_000), dest, 3_000_000) == 3_000_000
 
 
 def test_failed_reinstall_keeps_the_previous_install(tmp_path, cache):
