@@ -555,6 +555,7 @@ def test_the_refusals_take_seconds_and_little_memory_as_processes(suite, tmp_pat
     under 1 GB of resident memory, nothing left behind."""
     from modumorph.runs import memory
     from modumorph.runs.config import resolve_train_config
+    from tests.test_memory import run_modumorph
 
     out, cache = tmp_path / "big", tmp_path / "cache"
     if case == "zip_bomb":
@@ -568,18 +569,7 @@ def test_the_refusals_take_seconds_and_little_memory_as_processes(suite, tmp_pat
         if memory.estimate_memory(cfg, 2).peak < (memory.available_memory() or 0):
             pytest.skip(f"this machine has the memory for {override}")
         args = ["train", *SMOKE, "--robots", str(suite), "--out", str(out), override]
-    env = {**os.environ, "MODUMORPH_CACHE": str(cache)}
-    start = time.monotonic()
-    proc = subprocess.Popen([sys.executable, "-m", "modumorph", *args], env=env,
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)  # fmt: skip
-    while (found := os.wait4(proc.pid, os.WNOHANG))[0] == 0:
-        if time.monotonic() - start > 60:
-            proc.kill()
-            pytest.fail(f"{case}: still running after 60 s")
-        time.sleep(0.05)
-    seconds, peak_mb = time.monotonic() - start, found[2].ru_maxrss / 1024
-    proc.returncode = os.waitstatus_to_exitcode(found[1])
-    err = proc.stderr.read().strip().splitlines()
-    assert_one_line_error(proc.returncode, err)
+    done, seconds, peak_mb = run_modumorph(args, tmp_path, env={"MODUMORPH_CACHE": str(cache)})
+    assert_one_line_error(done.returncode, done.stderr.strip().splitlines())
     assert seconds < 30 and peak_mb < 1024, (seconds, peak_mb)
     assert not out.exists() and not any(cache.rglob("*"))

@@ -57,18 +57,32 @@ def _run_python(script: str, timeout: float = 300, env: dict | None = None) -> s
     return done.stdout
 
 
-def _wait_child(proc: subprocess.Popen, timeout: float) -> tuple[int, float]:
-    """Wait for ``proc`` with ``os.wait4``: (exit code, that child's own peak RSS in MB)."""
-    deadline = time.monotonic() + timeout
-    while True:
-        pid, status, usage = os.wait4(proc.pid, os.WNOHANG)
-        if pid == proc.pid:
-            proc.returncode = os.waitstatus_to_exitcode(status)
-            return proc.returncode, usage.ru_maxrss / 1024
-        if time.monotonic() > deadline:
-            proc.kill()
-            raise AssertionError(f"{proc.args} ran past {timeout} s")
-        time.sleep(0.05)
+# Runs ``modumorph`` with the arguments after ``-c`` and writes its peak resident memory
+# (VmHWM, kB) to $MODUMORPH_PEAK_FILE at exit. Read from the process itself: the rusage of a
+# child also counts the memory of the process it was forked from (pytest, often 1 GB).
+_PEAK_WRAPPER = """
+import atexit, os, runpy, sys
+def _peak():
+    for line in open("/proc/self/status"):
+        if line.startswith("VmHWM:"):
+            open(os.environ["MODUMORPH_PEAK_FILE"], "w").write(line.split()[1])
+atexit.register(_peak)
+sys.argv = ["modumorph", *sys.argv[1:]]
+runpy.run_module("modumorph", run_name="__main__")
+"""
+
+
+def run_modumorph(
+    args: list[str], tmp_path: Path, env: dict | None = None, timeout: float = 300
+) -> tuple[subprocess.CompletedProcess, float, float]:
+    """``modumorph ARGS`` as a process: (its result, seconds, peak resident memory in MB)."""
+    peak_file = tmp_path / "peak.kb"
+    env = {**os.environ, "PYTHONPATH": str(REPO / "src"), **(env or {}),
+           "MODUMORPH_PEAK_FILE": str(peak_file)}  # fmt: skip
+    start = time.monotonic()
+    done = subprocess.run([sys.executable, "-c", _PEAK_WRAPPER, *map(str, args)], env=env,
+                          capture_output=True, text=True, timeout=timeout)  # fmt: skip
+    return done, time.monotonic() - start, int(peak_file.read_text()) / 1024
 
 
 # -- the rollout and the shared buffer -------------------------------------------------------
@@ -197,16 +211,13 @@ def test_the_update_part_is_the_peak_of_a_real_ppo_update(method):
 
 
 def test_a_whole_smoke_run_peaks_near_the_estimate(suite, tmp_path):
+    sizes = ["ppo.num_envs=4", "ppo.rollout_steps=256", "ppo.minibatch_size=512"]
     cfg = resolve_train_config("smoke", {"ppo": {"num_envs": 4, "rollout_steps": 256,
                                                  "minibatch_size": 512}})  # fmt: skip
-    env = {**os.environ, "PYTHONPATH": str(REPO / "src")}
-    proc = subprocess.Popen([sys.executable, "-m", "modumorph", "train", "--preset", "smoke",
-                             "--robots", str(suite), "--out", str(tmp_path / "run"), "--no-eval",
-                             "--no-progress", "ppo.num_envs=4", "ppo.rollout_steps=256",
-                             "ppo.minibatch_size=512"], env=env, stdout=subprocess.DEVNULL,
-                            stderr=subprocess.PIPE)  # fmt: skip
-    code, peak_mb = _wait_child(proc, timeout=300)
-    assert code == 0, proc.stderr.read()
+    done, _, peak_mb = run_modumorph(["train", "--preset", "smoke", "--robots", suite, "--out",
+                                      tmp_path / "run", "--no-eval", "--no-progress", *sizes],
+                                     tmp_path)  # fmt: skip
+    assert done.returncode == 0, done.stderr
     estimate = memory.estimate_memory(cfg, 2).peak
     assert close(estimate, peak_mb * 2**20), (estimate, peak_mb * 2**20)
 
