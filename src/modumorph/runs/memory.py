@@ -27,7 +27,6 @@ the two phases. The estimate is of the host's memory; a CUDA learner's tensors a
 
 from __future__ import annotations
 
-import math
 import os
 import sys
 from dataclasses import dataclass
@@ -178,10 +177,15 @@ def learner_bytes(cfg: TrainConfig, num_robots: int, minibatch: int) -> tuple[fl
 
 
 def estimate_memory(
-    cfg: TrainConfig, num_robots: int, world_size: int = 1, local_ranks: int = 1
+    cfg: TrainConfig,
+    num_robots: int,
+    world_size: int = 1,
+    local_ranks: int = 1,
+    measure: bool = True,
 ) -> MemoryEstimate:
     """What a run of ``cfg`` on ``num_robots`` robots holds on this machine, where
-    ``local_ranks`` of its ``world_size`` training processes run."""
+    ``local_ranks`` of its ``world_size`` training processes run. ``measure=False`` leaves
+    out the policy's parameters and activations (nothing is built): a lower bound."""
     if cfg.task not in ENV_BYTES:
         raise ConfigError(f"unknown task {cfg.task!r}")
     ppo, ranks = cfg.ppo, max(1, local_ranks)
@@ -192,7 +196,7 @@ def estimate_memory(
     # Per worker: an env per slot, and per robot it has run one kept for the next episode.
     envs = max(1, workers) * min(slots * num_robots, slots + num_robots)
     env_bytes = ENV_BYTES[cfg.task]
-    params, activations = learner_bytes(cfg, num_robots, minibatch)
+    params, activations = learner_bytes(cfg, num_robots, minibatch) if measure else (0, 0)
     per_sample = rollout_bytes(1, 1, cfg)
     each = "" if ranks == 1 else f" ({ranks} ranks on this machine)"
     learner = Part("policy_size", f"the learner process{each}",
@@ -256,14 +260,17 @@ def check_memory(
         return None
     world = int(os.environ.get("WORLD_SIZE", "1") or 1)
     local = int(os.environ.get("LOCAL_WORLD_SIZE", str(world)) or world)
-    est = estimate_memory(cfg, num_robots, world_size=world, local_ranks=local)
+    # A part that alone cannot fit is refused before the policy is built and measured.
+    est = estimate_memory(cfg, num_robots, world, local, measure=False)
+    if est.largest.nbytes <= available:
+        est = estimate_memory(cfg, num_robots, world, local)
     big = est.largest
+    if big.nbytes > available:
+        raise ConfigError(f"{big.field}: {big.what} needs about {gb(big.nbytes)}, this machine "
+                          f"has {gb(available)} available")  # fmt: skip
     if est.peak > available:
-        whole = "" if math.isclose(big.nbytes, est.peak) else f" (the run about {gb(est.peak)})"
-        raise ConfigError(
-            f"{big.field}: {big.what} needs about {gb(big.nbytes)}{whole}, this machine has "
-            f"{gb(available)} available"
-        )
+        raise ConfigError(f"{big.field}: {big.what} needs about {gb(big.nbytes)} and the run "
+                          f"about {gb(est.peak)}, this machine has {gb(available)} available")  # fmt: skip
     if est.peak > WARN_FRACTION * available and int(os.environ.get("RANK", "0") or 0) == 0:
         print(f"modumorph: warning: the run needs about {gb(est.peak)} of memory, more than "
               f"half of the {gb(available)} available (largest: {big.what}, {gb(big.nbytes)}, "
