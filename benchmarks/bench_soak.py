@@ -129,7 +129,7 @@ def train_phase(argv: list[str], seconds: float, rows: list) -> int:
     from modumorph.commands import main
     from modumorph.training import trainer as trainer_module
 
-    original = trainer_module.Trainer._log
+    original = trainer_module.Trainer.log
     start = time.monotonic()
     state = {"stopped": False, "iterations": 0}
 
@@ -148,11 +148,11 @@ def train_phase(argv: list[str], seconds: float, rows: list) -> int:
             os.kill(os.getpid(), signal.SIGINT)  # the clean stop: this update is saved
         return out
 
-    trainer_module.Trainer._log = logged
+    trainer_module.Trainer.log = logged
     try:
         code = main(argv)
     finally:
-        trainer_module.Trainer._log = original
+        trainer_module.Trainer.log = original
     if code not in (0, 130):
         raise SystemExit(f"bench_soak: training ended with status {code}")
     return state["iterations"]
