@@ -99,8 +99,10 @@ def test_inspect_reports_every_robot_and_then_each_bad_one(tmp_path):
     (suite / "xml" / "z-lost.xml").write_bytes((suite / "xml" / "gen-3-0.xml").read_bytes())
     proc = run("robots", "inspect", str(suite))
     assert proc.returncode == 2 and "Traceback" not in proc.stderr
-    rows = proc.stdout.strip().splitlines()
+    table, identity = proc.stdout.strip().split("\n\n")
+    rows = table.splitlines()
     assert [r.split()[0] for r in rows[1:]] == ["gen-3-0", "gen-3-1"]  # the good ones, all
+    assert identity.startswith("2 files, 2 distinct robots")
     errors = proc.stderr.strip().splitlines()
     assert len(errors) == 2
     assert "a-broken.xml: malformed MJCF" in errors[0]

@@ -55,14 +55,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     robots_cmd.register_vary(rsub)
 
-    insp = rsub.add_parser("inspect", help="one record per robot: limbs, dof, tokens, checks")
-    insp.add_argument(
-        "paths", nargs="+", help="robot files, suite dirs, or named suites (default[:test], "
-        "unimal-100/train, ...)",
-    )  # fmt: skip
-    insp.add_argument("--json", action="store_true", help="one JSON object per line")
-    insp.add_argument("--tokens", type=int, default=12, help="token count S to check against")
-    insp.set_defaults(handler=robots_cmd.inspect)
+    robots_cmd.register_inspect(rsub)
 
     down = rsub.add_parser(
         "download",

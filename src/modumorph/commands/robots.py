@@ -78,22 +78,46 @@ def vary(args) -> int:
     return 0
 
 
+def register_inspect(rsub) -> None:
+    parser = rsub.add_parser(
+        "inspect",
+        help="one record per robot: limbs, dof, tokens, checks, duplicates",
+        description="One record per robot file, then the files that hold the same robot as "
+        "another (by content: the same MJCF after normalisation, docs/unimal100.md) and, with "
+        "--against, the files whose robot is also in that suite.",
+    )
+    parser.add_argument(
+        "paths", nargs="+", help="robot files, suite dirs, or named suites (default[:test], "
+        "unimal-100/train, ...)",
+    )  # fmt: skip
+    parser.add_argument("--json", action="store_true", help="one JSON object per line")
+    parser.add_argument("--tokens", type=int, default=12, help="token count S to check against")
+    parser.add_argument("--against", metavar="SUITE",
+                        help="also report the robots that appear in SUITE (e.g. the training "
+                        "suite of a test split)")  # fmt: skip
+    parser.set_defaults(handler=inspect)
+
+
 def inspect(args) -> int:
-    """Every robot is reported: a table (or JSON lines) of the good ones, then one error line
-    per robot that does not load, and exit status 2 if there was any."""
+    """Every robot is reported: a table (or JSON lines) of the good ones, then their identity
+    (duplicates, overlap with --against), then one error line per robot that does not load,
+    and exit status 2 if there was any."""
     from modumorph.errors import RobotFileError
     from modumorph.robots.design_space import check
+    from modumorph.robots.identity import fingerprint_files, suite_identity
     from modumorph.robots.morphology import load_morphology
     from modumorph.robots.suites import robot_files
 
     paths = robot_files(args.paths)
-    records, bad = [], []
+    against = robot_files([args.against]) if args.against else []
+    records, bad, good = [], [], []
     for path in paths:
         try:
             morph = load_morphology(path)
         except RobotFileError as exc:
             bad.append(str(exc))
             continue
+        good.append(path)
         records.append(
             {
                 "name": morph.name,
@@ -105,6 +129,13 @@ def inspect(args) -> int:
                 "outside_design_space": check(morph),
             }
         )
+    prints = fingerprint_files(good)
+    identity = suite_identity(prints, fingerprint_files(against), args.against)
+    for rec, fp in zip(records, prints, strict=True):
+        rec["fingerprint"] = fp.fingerprint
+        rec["duplicate_of"] = identity.duplicate_of[fp.name]
+        if args.against:
+            rec["in_against"] = list(identity.in_training[fp.name])
     if args.json:
         for rec in records:
             print(json.dumps(rec))
@@ -117,10 +148,37 @@ def inspect(args) -> int:
                 f"{rec['name']:<36} {rec['num_limbs']:>5} {rec['dof']:>4} {rec['tokens']:>6}"
                 f"{fits}  {issues}"
             )
+        print()
+        print("\n".join(identity_lines(identity, len(against))))
     sys.stdout.flush()
     for line in bad:
         print(f"modumorph: error: {line}", file=sys.stderr)
     return 2 if bad else 0
+
+
+def identity_lines(identity, against_files: int) -> list[str]:
+    """The identity report of ``robots inspect``: counts, duplicate groups, overlap."""
+    bodies = identity.bodies
+    groups = [files for files in bodies.values() if len(files) > 1]
+    lines = [
+        f"{len(identity.names)} files, {len(bodies)} distinct robots (same robot = same MJCF "
+        "after normalisation; docs/unimal100.md)"
+    ]
+    if groups:
+        extra = sum(len(g) - 1 for g in groups)
+        lines.append(f"{len(groups)} robots appear in more than one file ({extra} extra files):")
+        for files in groups:
+            lines.append(f"  {' = '.join(files)}  ({identity.kinds[files[0]]})")
+    if identity.training is not None:
+        seen = identity.overlaps_training
+        lines.append(
+            f"against {identity.training} ({against_files} files): {len(seen)} files hold a "
+            f"robot of it; {len(identity.distinct_unseen)} distinct robots are not in it"
+        )
+        for name in seen:
+            others = ", ".join(f"{identity.training}/{o}" for o in identity.in_training[name])
+            lines.append(f"  {name} = {others}  ({identity.kinds[name]})")
+    return lines
 
 
 def download(args) -> int:
