@@ -400,3 +400,71 @@ def test_a_checkpoint_with_the_normaliser_beside_the_model_is_evaluated(tmp_path
     save_checkpoint(state, run / "checkpoint.pt")
     with pytest.raises(ModumorphError, match="checkpoint.pt: not a training checkpoint"):
         load_run_policy(run)
+
+
+def _copy_robot(src_suite: Path, name: str, dest_suite: Path, new_name: str, edit=None) -> None:
+    for sub, ext in (("xml", ".xml"), ("metadata", ".json")):
+        (dest_suite / sub).mkdir(parents=True, exist_ok=True)
+        text = (src_suite / sub / f"{name}{ext}").read_text()
+        if edit is not None and sub == "xml":
+            text = edit(text)
+        (dest_suite / sub / f"{new_name}{ext}").write_text(text)
+
+
+def test_training_robots_and_duplicates_are_recorded_and_scored_apart(tmp_path, capsys):
+    """A test split with a training robot and one robot in two files: returns.json says which
+    files they are, the distinct-unseen mean averages the two files of one robot and leaves
+    the training robot out, and one warning line says so before the first episode."""
+    from modumorph.evaluation.unseen import zero_shot_means
+
+    train, new, test = tmp_path / "train", tmp_path / "new", tmp_path / "test"
+    generate_suite(train, count=2, seed=2)
+    generate_suite(new, count=1, seed=3)
+    _copy_robot(train, "gen-2-1", test, "a-seen")
+    _copy_robot(new, "gen-3-0", test, "b-new")
+    _copy_robot(new, "gen-3-0", test, "c-twin", edit=lambda t: t.replace(
+        '<mujoco model="unimal">', '<mujoco model="twin">\n<!-- same body -->'))  # fmt: skip
+    _copy_robot(train, "gen-2-0", test, "d-new", edit=lambda t: t.replace('gear="', 'gear="1'))
+    run = fake_run(tmp_path / "run", train)
+    args = ["evaluate", str(run), "--robots", str(test), "--episodes", "1", "--episode-steps",
+            "5", "--workers", "0", "--no-progress"]  # fmt: skip
+    assert main(args) == 0
+    captured = capsys.readouterr()
+    warnings = [line for line in captured.err.splitlines() if "warning" in line]
+    assert len(warnings) == 1 and warnings[0].startswith("modumorph: warning: 1 of the 4 ")
+    assert "1 files repeat another file's robot" in warnings[0]
+    data = read_evaluation(run / "evaluation" / "test_paper_e1_t5")
+    robots = data["robots"]
+    assert {n: (r["duplicate_of"], r["in_training"]) for n, r in robots.items()} == {
+        "a-seen": (None, ["gen-2-1"]), "b-new": (None, []), "c-twin": ("b-new", []),
+        "d-new": (None, []),
+    }  # fmt: skip
+    means = {n: r["mean"] for n, r in robots.items()}
+    unseen = np.mean([np.mean([means["b-new"], means["c-twin"]]), means["d-new"]])
+    assert data["suite_mean"] == pytest.approx(np.mean(list(means.values())))
+    assert data["suite_mean_distinct_unseen"] == pytest.approx(unseen)
+    assert data["num_distinct_unseen"] == 2
+    ident = data["identity"]
+    assert (ident["n_files"], ident["n_distinct"], ident["n_files_in_training"]) == (4, 3, 1)
+    assert "distinct unseen robots: " in captured.out
+    rows = {r["robot"]: r for r in csv.DictReader((run / "evaluation" / "test_paper_e1_t5" /
+                                                   ROBOTS_CSV).open())}  # fmt: skip
+    assert rows["c-twin"]["duplicate_of"] == "b-new" and rows["a-seen"]["in_training"] == "gen-2-1"
+    # The library function a study calls: the recorded fields, or (older files) the suites.
+    both = zero_shot_means(run / "evaluation" / "test_paper_e1_t5")
+    assert both["all"] == pytest.approx(data["suite_mean"]) and both["n_all"] == 4
+    assert both["distinct_unseen"] == pytest.approx(unseen) and both["n_distinct_unseen"] == 2
+    old = {k: v for k, v in data.items() if k not in ("identity", "suite_mean_distinct_unseen",
+                                                      "num_distinct_unseen")}  # fmt: skip
+    old["robots"] = {n: {k: v for k, v in r.items() if k not in ("duplicate_of", "in_training")}
+                     for n, r in robots.items()}  # fmt: skip
+    again = zero_shot_means(old, str(train))
+    assert again["distinct_unseen"] == pytest.approx(unseen) and again["n_in_training"] == 1
+    with pytest.raises(ModumorphError, match="pass the run's training suite"):
+        zero_shot_means(old)
+    # A suite apart from the training robots: no warning, both means equal.
+    capsys.readouterr()
+    assert main([*args[:3], str(new), *args[4:]]) == 0
+    assert "warning" not in capsys.readouterr().err
+    data = read_evaluation(run / "evaluation" / "new_paper_e1_t5")
+    assert data["suite_mean_distinct_unseen"] == pytest.approx(data["suite_mean"])

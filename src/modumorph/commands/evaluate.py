@@ -106,9 +106,13 @@ class _Printer:
 
     def start(self, ev) -> None:
         from modumorph.evaluation.evaluate import format_header
+        from modumorph.evaluation.unseen import overlap_warning
 
         self.folder = ev.path
         self.say(format_header(ev))
+        warning = overlap_warning(ev.identity) if ev.identity is not None else None
+        if warning is not None:  # on stderr, before the first episode
+            print(f"modumorph: {warning}", file=sys.stderr, flush=True)
         done = len(ev.results)
         if done:
             self.say(f"  resuming: {done} of {len(ev.names)} robots already evaluated")
@@ -235,6 +239,8 @@ def json_summary(ev) -> dict:
         "complete": full["complete"],
         "suite_mean": full["suite_mean"],
         "suite_std_over_robots": full["suite_std_over_robots"],
+        "suite_mean_distinct_unseen": full.get("suite_mean_distinct_unseen"),
+        "num_distinct_unseen": full.get("num_distinct_unseen"),
         "robot_means": {name: r["mean"] for name, r in full["robots"].items()},
         "evaluation": str(ev.path),
     }

@@ -3,7 +3,10 @@
 - :mod:`.loading`: ``load_run_policy(run_dir)`` -> policy, frozen normaliser, config.
 - :mod:`.zero_shot`: the rollout engine (``EvalProtocol``, ``rollout_robots``).
 - :mod:`.evaluate`: an evaluation of a run on a suite, resumable, with its files.
-- :mod:`.variants`: kinematics/dynamics variants, one score per parameter.
+- :mod:`.unseen`: which evaluation robots are distinct and unseen in training, and
+  ``zero_shot_means`` (the published split and the distinct unseen robots).
+- :mod:`.variants`: kinematics/dynamics variants, one score per parameter; the per-parameter
+  table and figure over runs.
 - :mod:`.stats`: aggregation and Welch's test, without envs.
 - :mod:`.compare`: the methods x tasks table (Markdown, LaTeX, CSV).
 

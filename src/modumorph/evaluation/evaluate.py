@@ -33,6 +33,7 @@ import numpy as np
 
 from modumorph.errors import ModumorphError
 from modumorph.evaluation.stats import mean_std
+from modumorph.evaluation.unseen import evaluation_identity, split_means, training_suite
 from modumorph.evaluation.zero_shot import (
     EvalProtocol,
     RobotResult,
@@ -41,6 +42,7 @@ from modumorph.evaluation.zero_shot import (
     suite_factory,
 )
 from modumorph.fileio import write_text_atomic
+from modumorph.robots.identity import SuiteIdentity
 from modumorph.robots.suites import Suite
 
 FORMAT = "modumorph-evaluation/1"
@@ -69,6 +71,7 @@ class Evaluation:
     names: tuple[str, ...]  # the robots requested, in order
     results: dict[str, RobotResult]
     robot_meta: dict[str, dict[str, str]]  # robot -> {"variant_of", "parameter"} if varied
+    identity: SuiteIdentity | None = None  # duplicates and training robots (docs/evaluation.md)
 
     @property
     def complete(self) -> bool:
@@ -97,10 +100,11 @@ class Evaluation:
                 "std": std,
                 "unstable": r.unstable,
                 **self.robot_meta.get(name, {}),
+                **(self.identity.robot_fields(name) if self.identity is not None else {}),
             }
         means = list(self.robot_means.values())
         mean, std = mean_std(means) if means else (None, None)
-        return {
+        out = {
             "format": FORMAT,
             **self.header,
             "num_robots": len(self.names),
@@ -108,8 +112,22 @@ class Evaluation:
             "complete": self.complete,
             "suite_mean": mean,
             "suite_std_over_robots": std,
-            "robots": robots,
         }
+        split = self.split
+        if split is not None:
+            unseen = split["distinct_unseen"]
+            out["suite_mean_distinct_unseen"] = unseen if split["n_distinct_unseen"] else None
+            out["num_distinct_unseen"] = split["n_distinct_unseen"]
+            out["identity"] = self.identity.summary()
+        return {**out, "robots": robots}
+
+    @property
+    def split(self) -> dict[str, Any] | None:
+        """Both suite means (all files, distinct unseen robots) and their counts, over the
+        robots finished so far; None when no identity was computed."""
+        if self.identity is None:
+            return None
+        return split_means(self.robot_means, self.identity)
 
 
 # -- files ----------------------------------------------------------------------------------
@@ -165,7 +183,7 @@ def write_files(ev: Evaluation) -> None:
     ew, rw = csv.writer(episodes, lineterminator="\n"), csv.writer(robots, lineterminator="\n")
     ew.writerow(["robot", "episode", "return", "length"])
     rw.writerow(["robot", "episodes", "mean", "std", "min", "max", "unstable", "variant_of",
-                 "parameter"])  # fmt: skip
+                 "parameter", "duplicate_of", "in_training"])  # fmt: skip
     for name in ev.names:
         if name not in ev.results:
             continue
@@ -174,9 +192,11 @@ def write_files(ev: Evaluation) -> None:
             ew.writerow([name, k, repr(ret), length])
         mean, std = mean_std(r.returns)
         meta = ev.robot_meta.get(name, {})
+        ident = ev.identity.robot_fields(name) if ev.identity is not None else {}
         rw.writerow([name, len(r.returns), repr(mean), repr(std), repr(min(r.returns)),
                      repr(max(r.returns)), r.unstable, meta.get("variant_of", ""),
-                     meta.get("parameter", "")])  # fmt: skip
+                     meta.get("parameter", ""), ident.get("duplicate_of") or "",
+                     ";".join(ident.get("in_training", []))])  # fmt: skip
     write_text_atomic(ev.path / RETURNS_CSV, episodes.getvalue())
     write_text_atomic(ev.path / ROBOTS_CSV, robots.getvalue())
 
@@ -220,6 +240,7 @@ def evaluate_to(
     robot_meta: dict[str, dict[str, str]] | None = None,
     progress: Progress | None = None,
     env_names: Sequence[str] | None = None,
+    identity: SuiteIdentity | None = None,
 ) -> Evaluation:
     """Evaluate (or finish evaluating) ``names`` into ``directory``; returns every result.
 
@@ -236,7 +257,7 @@ def evaluate_to(
     directory.mkdir(parents=True, exist_ok=True)
     done = read_progress(directory / PROGRESS)
     ev = Evaluation(directory, header, tuple(names), {n: done[n] for n in names if n in done},
-                    robot_meta or {})  # fmt: skip
+                    robot_meta or {}, identity)  # fmt: skip
     write_files(ev)
     if progress is not None:
         progress.start(ev)
@@ -318,9 +339,13 @@ def evaluate_run(
     names: Sequence[str] | None = None,
     robot_meta: dict[str, dict[str, str]] | None = None,
     progress: Progress | None = None,
+    identity: bool = True,
 ) -> Evaluation:
     """Evaluate a :class:`~modumorph.evaluation.loading.LoadedRun` on ``suite`` (or the
-    robots ``names`` of it) into ``<loaded.evaluations>/<name>`` (``RUN_DIR/evaluation``)."""
+    robots ``names`` of it) into ``<loaded.evaluations>/<name>`` (``RUN_DIR/evaluation``).
+
+    ``identity``: record which robots duplicate another file's and which are the run's
+    training robots (by content), and the suite mean over the distinct unseen robots."""
     cfg = loaded.config
     names = tuple(suite.names if names is None else names)
     subset = Suite(suite.root, names)
@@ -344,8 +369,12 @@ def evaluate_run(
     }
     directory = loaded.evaluations / header["name"]
     meta = suite_robot_meta(subset) if robot_meta is None else robot_meta
+    ident = None
+    if identity:
+        train = training_suite(cfg.robots, tuple(loaded.robots))
+        ident = evaluation_identity(subset, train, None if train is None else str(cfg.robots))
     return evaluate_to(directory, header, loaded.policy, loaded.obs_norm, make_env, names,
-                       protocol, workers, meta, progress)  # fmt: skip
+                       protocol, workers, meta, progress, identity=ident)  # fmt: skip
 
 
 # -- printing -------------------------------------------------------------------------------
@@ -383,4 +412,18 @@ def format_table(ev: Evaluation) -> str:
         lines.append(
             f"suite mean: {mean:.2f} (std over robots {std:.2f}, {len(means)} robots){status}"
         )
+        split = ev.split
+        if split is not None:
+            lines.append(split_line(split))
     return "\n".join(lines)
+
+
+def split_line(split: dict[str, Any]) -> str:
+    """The distinct-unseen line under a suite mean."""
+    if split["training_suite"] is None:
+        where = "training suite not found here, so training robots are not excluded"
+    else:
+        where = f"{split['n_in_training']} files of training robots left out"
+    value = "n/a" if not split["n_distinct_unseen"] else f"{split['distinct_unseen']:.2f}"
+    return (f"distinct unseen robots: {value} over {split['n_distinct_unseen']} robots "
+            f"(files of one robot averaged; {where})")  # fmt: skip

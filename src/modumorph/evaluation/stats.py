@@ -34,6 +34,22 @@ def suite_mean(returns: Mapping[str, Sequence[float]]) -> float:
     return float(np.mean(list(means.values())))
 
 
+def body_mean(
+    robot_means: Mapping[str, float], bodies: Mapping[str, Sequence[str]]
+) -> tuple[float, int]:
+    """(mean over bodies, number of bodies): each body weighs once, its files averaged first.
+
+    ``bodies`` maps a body to its files; files missing from ``robot_means`` (not evaluated yet)
+    are left out, and so is a body with none of its files there. (nan, 0) when none is left.
+    """
+    values = []
+    for files in bodies.values():
+        got = [robot_means[f] for f in files if f in robot_means]
+        if got:
+            values.append(float(np.mean(got)))
+    return (float(np.mean(values)), len(values)) if values else (float("nan"), 0)
+
+
 def mean_std(values: Sequence[float], ddof: int = 0) -> tuple[float, float]:
     """(mean, std) of a sample; std is 0 for a single value."""
     arr = np.asarray(values, dtype=np.float64)
