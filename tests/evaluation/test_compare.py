@@ -27,12 +27,21 @@ VT = {"modumorph": [900.0, 910.0, 920.0], "fa": [700.0, 710.0, 720.0],
       "metamorph-star": [960.0, 1000.0, 1040.0]}  # fmt: skip
 
 
-def _scores(table: dict[str, dict[str, list[float]]]) -> list[RunScore]:
+# FT over the distinct unseen robots: another best (fa), so each split is marked on its own.
+FT_UNSEEN = {"modumorph": [700.0, 650.0, 750.0], "fa": [800.0, 790.0, 810.0],
+             "metamorph-star": [600.0, 610.0, 620.0]}  # fmt: skip
+
+
+def _scores(table: dict[str, dict[str, list[float]]],
+            unseen: dict[str, dict[str, list[float]]] | None = None) -> list[RunScore]:  # fmt: skip
+    unseen = unseen or {}
     return [
-        RunScore(Path(f"/runs/{task}/{m}/{seed}"), m, task, seed, "test_paper", v, "same")
+        RunScore(Path(f"/runs/{task}/{m}/{seed}"), m, task, seed, "test_paper", v, "same",
+                 unseen[task][m][i] if task in unseen else None, 102,
+                 86 if task in unseen else None)  # fmt: skip
         for task, cells in table.items()
         for m, values in cells.items()
-        for seed, v in zip((1409, 1410, 1411), values, strict=False)
+        for i, (seed, v) in enumerate(zip((1409, 1410, 1411), values, strict=False))
     ]
 
 
@@ -51,7 +60,7 @@ def test_welch_matches_scipy_and_decides_the_degenerate_cases():
 
 
 def test_table_marks_and_the_three_formats():
-    table = build_table(_scores({"ft": FT, "vt": VT}))
+    table = build_table(_scores({"ft": FT, "vt": VT}, {"ft": FT_UNSEEN}))
     assert table.groups == ["metamorph-star", "fa", "modumorph"]  # the paper's order
     assert table.tasks == ["ft", "vt"]
     ft = {g: table.cells[(g, "ft")] for g in table.groups}
@@ -62,17 +71,28 @@ def test_table_marks_and_the_three_formats():
     mean, std = ft["modumorph"].mean, ft["modumorph"].std
     assert (mean, std) == (1490.0, float(np.std(FT["modumorph"])))
 
+    unseen = {g: table.unseen[(g, "ft")] for g in table.groups}
+    assert unseen["fa"].best and unseen["modumorph"].not_different  # marked on its own
+    assert unseen["fa"].values == FT_UNSEEN["fa"] and ("fa", "vt") not in table.unseen
+    assert unseen["modumorph"].p_value == sps.ttest_ind(
+        FT_UNSEEN["modumorph"], FT_UNSEEN["fa"], equal_var=False
+    ).pvalue
+
     md = to_markdown(table)
     lines = md.splitlines()
-    assert lines[0] == "| Method | FT | VT |"
-    assert lines[2].startswith("| MetaMorph* | 1266 ± 13 | **1000 ± 33** |")
-    assert "| FA | 1439 ± 24 † |" in lines[3]
-    assert lines[4].startswith("| FA+HN | **1490 ± 49** |")
+    assert lines[0] == ("| Method | FT (all 102) | FT (distinct unseen 86) | VT (all 102) | "
+                        "VT (distinct unseen) |")  # fmt: skip
+    assert lines[2] == "| MetaMorph* | 1266 ± 13 | 610 ± 8 | **1000 ± 33** | n/a |"
+    assert "| FA | 1439 ± 24 † | **800 ± 8** |" in lines[3]
+    assert lines[4].startswith("| FA+HN | **1490 ± 49** | 700 ± 41 † |")
     assert "Welch's t-test" in md and "3 training seed(s)" in md
+    assert "distinct unseen: each robot once" in md
 
     tex = to_latex(table, transpose=True)  # the paper's orientation
     assert r"Environment & MetaMorph* & FA & FA+HN \\" in tex
-    assert r"FT & $1266\pm13$ & $\underline{1439\pm24}$ & $\bf{1490\pm49}$ \\" in tex
+    assert r"FT (all 102) & $1266\pm13$ & $\underline{1439\pm24}$ & $\bf{1490\pm49}$ \\" in tex
+    assert (r"FT (distinct unseen 86) & $610\pm8$ & $\bf{800\pm8}$ & $\underline{700\pm41}$ \\"
+            in tex)  # fmt: skip
     assert r"\toprule" in tex and r"\bottomrule" in tex
 
     rows = list(csv.DictReader(io.StringIO(to_csv(table))))
@@ -82,6 +102,9 @@ def test_table_marks_and_the_three_formats():
     assert by[("metamorph-star", "ft")]["not_significantly_different"] == "false"
     assert float(by[("fa", "ft")]["p_value_vs_best"]) == ft["fa"].p_value
     assert by[("fa", "ft")]["seeds"] == "1409;1410;1411"
+    assert by[("fa", "ft")]["unseen_best"] == "true" and by[("fa", "ft")]["n_robots"] == "102"
+    assert float(by[("fa", "ft")]["unseen_mean"]) == 800.0
+    assert by[("fa", "ft")]["n_distinct_unseen"] == "86" and by[("fa", "vt")]["unseen_mean"] == ""
 
 
 def test_single_seed_has_no_test_and_says_so():
@@ -191,3 +214,31 @@ def test_the_training_commands_zero_shot_json_is_read(tmp_path):
     (run / "evaluation" / "zero_shot.json").write_text(json.dumps(data))
     score = run_score(run)
     assert score.evaluation == "zero_shot" and score.score == 7.5 and score.group == "modumorph"
+
+
+def test_compare_scores_the_distinct_unseen_robots_beside_all(tmp_path, capsys):
+    """Evaluations written without identities are compared by content with the run's training
+    suite: the training robot in the test folder is left out of the distinct-unseen column."""
+    from modumorph.robots.generate import generate_suite
+
+    train, test = tmp_path / "train", tmp_path / "test"
+    generate_suite(train, count=1, seed=2)
+    generate_suite(test, count=2, seed=3)  # gen-3-0 and gen-3-1; gen-3-1 becomes gen-2-0
+    for sub, ext in (("xml", ".xml"), ("metadata", ".json")):
+        (test / sub / f"gen-3-1{ext}").write_text((train / sub / f"gen-2-0{ext}").read_text())
+    runs = []
+    for method, values in (("modumorph", [10.0, 12.0]), ("fa", [20.0, 22.0])):
+        for seed, value in zip((1409, 1410), values, strict=True):
+            run = fake_run(tmp_path / f"{method}-{seed}", train, checkpoint=False,
+                           method=method, seed=seed)  # fmt: skip
+            _evaluation(run, "test_paper", [value, 100.0 * value])
+            data = json.loads((run / "evaluation" / "test_paper" / "returns.json").read_text())
+            data["robots"] = {f"gen-3-{i}": r for i, r in enumerate(data["robots"].values())}
+            data["suite"] = str(test)
+            (run / "evaluation" / "test_paper" / "returns.json").write_text(json.dumps(data))
+            runs.append(str(run))
+    assert main(["compare", *runs, "--decimals", "1"]) == 0
+    lines = capsys.readouterr().out.splitlines()
+    assert lines[0] == "| Method | FT (all 2) | FT (distinct unseen 1) |"
+    assert lines[2] == "| FA | **1060.5 ± 50.5** | **21.0 ± 1.0** |"  # gen-3-0 only
+    assert lines[3] == "| FA+HN | 555.5 ± 50.5 | 11.0 ± 1.0 |"

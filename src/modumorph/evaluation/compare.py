@@ -9,6 +9,12 @@ writes): the one named by ``--eval``, else the one on the run's own test split, 
 under the table say which one each column used. Runs of one task must have been evaluated the
 same way (same protocol and robots): mixing them is refused, because it would compare
 different things.
+
+Every task gets two columns side by side: the suite mean over **all** files (the published
+split, comparable with the paper's numbers) and over the **distinct unseen** robots (files of
+one robot averaged, the run's training robots left out; :mod:`modumorph.evaluation.unseen`),
+each with its own best and ties. The published Unimal-100 test split holds 102 files of 90
+robots, 5 of them training robots, so the two differ there (``docs/unimal100.md``).
 """
 
 from __future__ import annotations
@@ -52,6 +58,9 @@ class RunScore:
     evaluation: str
     score: float
     signature: str  # protocol and robots: equal for runs that may be compared
+    distinct_unseen: float | None = None  # the mean over the distinct unseen robots
+    n_all: int | None = None  # files scored
+    n_distinct_unseen: int | None = None  # distinct unseen robots scored
 
 
 def _group_value(cfg, key: str) -> str:
@@ -165,7 +174,54 @@ def run_score(run_dir: str | Path, evaluation: str | None = None, by: str = "met
             f"{run.path}: evaluation {name!r} is incomplete ({status}); rerun the same "
             "modumorph evaluate command to finish it"
         )
-    return RunScore(run.path, _group_value(cfg, by), cfg.task, cfg.seed, name, score, signature)
+    split = _split(found[name], cfg)
+    return RunScore(run.path, _group_value(cfg, by), cfg.task, cfg.seed, name, score, signature,
+                    *split)  # fmt: skip
+
+
+def _split(path: Path, cfg) -> tuple[float | None, int | None, int | None]:
+    """(distinct-unseen mean, files, distinct unseen robots) of an evaluation: as recorded, or
+    computed from its robot files and the run's training suite; Nones when neither can be
+    (the training command's summary, robot files that are not here)."""
+    import numpy as np
+
+    from modumorph.evaluation.unseen import recorded_identity, split_means
+
+    if path.suffix == ".json":  # the training command's summary: {robot: [returns]}
+        data = json.loads(path.read_text(encoding="utf-8"))
+        means = {n: float(np.mean(v)) for n, v in data.get("returns", {}).items() if len(v)}
+        identity = None
+    else:
+        data = read_evaluation(path)
+        means = {n: float(r["mean"]) for n, r in data["robots"].items()}
+        identity = recorded_identity(data)
+    if identity is None:
+        identity = _identity(data.get("suite"), cfg.robots)
+        if identity is None:
+            return None, len(means), None
+    split = split_means(means, identity)
+    unseen = split["distinct_unseen"] if split["n_distinct_unseen"] else None
+    return unseen, split["n_all"], split["n_distinct_unseen"]
+
+
+_IDENTITIES: dict[tuple[str, str], object] = {}  # one fingerprinting per suite pair and process
+
+
+def _identity(suite_dir: str | None, training: str | None):
+    from modumorph.evaluation.unseen import evaluation_identity, training_suite
+    from modumorph.robots.suites import open_suite
+
+    key = (str(suite_dir), str(training))
+    if key not in _IDENTITIES:
+        train = training_suite(training)
+        ident = None
+        if suite_dir and Path(suite_dir).is_dir() and train is not None:
+            try:
+                ident = evaluation_identity(open_suite(suite_dir), train, str(training))
+            except ModumorphError:
+                ident = None
+        _IDENTITIES[key] = ident
+    return _IDENTITIES[key]
 
 
 @dataclass
@@ -179,10 +235,11 @@ class Cell:
     not_different: bool = False  # not significantly different from the best (tie)
     p_value: float | None = None  # Welch's test against the best (None: best or untestable)
     test_note: str = ""  # why no test was possible
+    value: Callable[[RunScore], float] = field(default=lambda s: s.score, repr=False)
 
     @property
     def values(self) -> list[float]:
-        return [s.score for s in self.scores]
+        return [self.value(s) for s in self.scores]
 
     @property
     def seeds(self) -> list[int]:
@@ -199,6 +256,23 @@ class Table:
     ddof: int
     signatures: dict[str, str]  # task -> how its runs were evaluated
     notes: list[str] = field(default_factory=list)
+    # the same cells over the distinct unseen robots (a cell is absent when no run of it
+    # records that mean)
+    unseen: dict[tuple[str, str], Cell] = field(default_factory=dict)
+
+    def view(self, split: str) -> dict[tuple[str, str], Cell]:
+        """The cells of one split: ``all`` (the published split) or ``unseen``."""
+        return self.cells if split == ALL else self.unseen
+
+    def robots(self, task: str, split: str) -> str:
+        """How many files (``all``) or distinct unseen robots a task's column scores."""
+        scores = [s for c in self.cells.values() if c.task == task for s in c.scores]
+        counts = {s.n_all if split == ALL else s.n_distinct_unseen for s in scores} - {None}
+        return "/".join(str(n) for n in sorted(counts))
+
+
+ALL, UNSEEN = "all", "unseen"
+SPLITS = (ALL, UNSEEN)
 
 
 def build_table(scores: Sequence[RunScore], by: str = "method", alpha: float = 0.05,
@@ -223,31 +297,51 @@ def build_table(scores: Sequence[RunScore], by: str = "method", alpha: float = 0
                 f"compare: runs of task {s.task} were evaluated differently ({first.run}: "
                 f"{first.signature}; {s.run}: {s.signature}); choose one with --eval NAME"
             )
+    groups = _order({s.group for s in scores}, METHODS if by == "method" else ())
+    tasks = _order({s.task for s in scores}, TASK_NAMES)
+    cells = _cells(scores, lambda s: s.score, ddof)
+    unseen = _cells([s for s in scores if s.distinct_unseen is not None],
+                    lambda s: s.distinct_unseen, ddof)  # fmt: skip
+    table = Table(by, groups, tasks, cells, alpha, ddof, signatures, unseen=unseen)
+    untested: list[str] = []
+    for task in tasks:
+        untested += _mark(cells, groups, task, alpha, by)
+        _mark(unseen, groups, task, alpha, by)
+    table.notes = _notes(table, untested)
+    return table
+
+
+def _cells(scores: Sequence[RunScore], value: Callable[[RunScore], float],
+           ddof: int) -> dict[tuple[str, str], Cell]:  # fmt: skip
+    """Cells per (group, task); ``value`` picks the score (all files or distinct unseen)."""
     cells: dict[tuple[str, str], Cell] = {}
     for s in scores:
         cells.setdefault((s.group, s.task), Cell(s.group, s.task, [], 0.0, 0.0)).scores.append(s)
     for cell in cells.values():
         cell.scores.sort(key=lambda s: s.seed)
+        cell.value = value
         cell.mean, cell.std = mean_std(cell.values, ddof=ddof)
-    groups = _order({s.group for s in scores}, METHODS if by == "method" else ())
-    tasks = _order({s.task for s in scores}, TASK_NAMES)
-    table = Table(by, groups, tasks, cells, alpha, ddof, signatures)
-    untested: list[str] = []
-    for task in tasks:
-        column = {g: cells[(g, task)].values for g in groups if (g, task) in cells}
-        marks: Marks = mark_best(column, alpha)
-        for g in column:
-            cell = cells[(g, task)]
-            cell.best = g == marks.best
-            test = marks.tests.get(g)
-            if test is not None:
-                cell.p_value = test.p
-                cell.not_different = marks.not_different(g)
-                cell.test_note = test.reason
-                if not test.testable:
-                    untested.append(f"{label(by, g)} on {TASK_LABELS.get(task, task)}")
-    table.notes = _notes(table, untested)
-    return table
+    return cells
+
+
+def _mark(cells, groups, task: str, alpha: float, by: str) -> list[str]:
+    """Best and Welch's-test ties of one column; the entries that could not be tested."""
+    column = {g: cells[(g, task)].values for g in groups if (g, task) in cells}
+    if not column:
+        return []
+    marks: Marks = mark_best(column, alpha)
+    untested = []
+    for g in column:
+        cell = cells[(g, task)]
+        cell.best = g == marks.best
+        test = marks.tests.get(g)
+        if test is not None:
+            cell.p_value = test.p
+            cell.not_different = marks.not_different(g)
+            cell.test_note = test.reason
+            if not test.testable:
+                untested.append(f"{label(by, g)} on {TASK_LABELS.get(task, task)}")
+    return untested
 
 
 def _order(values: set[str], preferred: Sequence[str]) -> list[str]:
@@ -264,7 +358,10 @@ def _notes(table: Table, untested: list[str]) -> list[str]:
     seeds = "/".join(str(n) for n in counts)
     notes = [
         f"Mean ± std (ddof={table.ddof}) over {seeds} training seed(s) of each run's mean "
-        "return over the evaluation robots."
+        "return over the evaluation robots.",
+        "all: every file of the evaluation suite (the published split); distinct unseen: each "
+        "robot once (its files averaged), the run's training robots left out; n/a where an "
+        "evaluation's robots could not be compared (robot files not here).",
     ]
     if counts == [1]:
         notes.append(
@@ -293,21 +390,28 @@ def _decimals(table: Table, decimals: int | None) -> int:
     return 0 if biggest >= 100 else 1 if biggest >= 10 else 2
 
 
-def _grid(
-    table: Table, transpose: bool
-) -> tuple[list[str], list[str], Callable[[str, str], Cell | None]]:
-    """Row keys, column keys and a lookup (row, col) -> cell, in the requested orientation."""
+def _grid(table: Table, transpose: bool) -> tuple[list, list, Callable[..., Cell | None]]:
+    """Row keys, column keys and a lookup (row, col) -> cell, in the requested orientation.
+    A task is two keys, ``(task, "all")`` and ``(task, "unseen")``, side by side."""
+    tasks = [(t, split) for t in table.tasks for split in SPLITS]
     if transpose:  # the paper's orientation: environments as rows, methods as columns
-        return table.tasks, table.groups, lambda r, c: table.cells.get((c, r))
-    return table.groups, table.tasks, lambda r, c: table.cells.get((r, c))
+        return tasks, table.groups, lambda r, c: table.view(r[1]).get((c, r[0]))
+    return table.groups, tasks, lambda r, c: table.view(c[1]).get((r, c[0]))
 
 
-def _row_label(table: Table, key: str, transpose: bool) -> str:
-    return TASK_LABELS.get(key, key) if transpose else label(table.by, key)
+def _task_label(table: Table, key: tuple[str, str]) -> str:
+    task, split = key
+    n = table.robots(task, split)
+    what = "all" if split == ALL else "distinct unseen"
+    return f"{TASK_LABELS.get(task, task)} ({what}{' ' + n if n else ''})"
 
 
-def _col_label(table: Table, key: str, transpose: bool) -> str:
-    return label(table.by, key) if transpose else TASK_LABELS.get(key, key)
+def _row_label(table: Table, key, transpose: bool) -> str:
+    return _task_label(table, key) if transpose else label(table.by, key)
+
+
+def _col_label(table: Table, key, transpose: bool) -> str:
+    return label(table.by, key) if transpose else _task_label(table, key)
 
 
 def _number(cell: Cell, decimals: int, pm: str) -> str:
@@ -315,6 +419,13 @@ def _number(cell: Cell, decimals: int, pm: str) -> str:
     if len(cell.scores) == 1:
         return f"{cell.mean:.{decimals}f}"
     return f"{cell.mean:.{decimals}f}{pm}{cell.std:.{decimals}f}"
+
+
+def _missing(table: Table, r, c, transpose: bool, dash: str) -> str:
+    """A dash where the group has no run of the task; n/a where its runs have no
+    distinct-unseen mean."""
+    group, (task, _) = (c, r) if transpose else (r, c)
+    return "n/a" if (group, task) in table.cells else dash
 
 
 def to_markdown(table: Table, decimals: int | None = None, transpose: bool = False) -> str:
@@ -330,7 +441,7 @@ def to_markdown(table: Table, decimals: int | None = None, transpose: bool = Fal
         for c in cols:
             cell = get(r, c)
             if cell is None:
-                out.append("–")
+                out.append(_missing(table, r, c, transpose, "–"))
                 continue
             text = _number(cell, d, " ± ")
             out.append(f"**{text}**" if cell.best else f"{text} †" if cell.not_different else text)
@@ -369,7 +480,7 @@ def to_latex(table: Table, decimals: int | None = None, transpose: bool = False)
         for c in cols:
             cell = get(r, c)
             if cell is None:
-                out.append("--")
+                out.append(_missing(table, r, c, transpose, "--"))
                 continue
             text = _number(cell, d, r"\pm")
             if cell.best:
@@ -387,7 +498,10 @@ def to_latex(table: Table, decimals: int | None = None, transpose: bool = False)
 
 
 CSV_COLUMNS = ("task", "mean", "std", "n_seeds", "seeds", "values", "best",
-               "not_significantly_different", "p_value_vs_best", "test", "runs", "evaluations")  # fmt: skip
+               "not_significantly_different", "p_value_vs_best", "test", "runs", "evaluations",
+               "n_robots", "unseen_mean", "unseen_std", "unseen_values", "unseen_best",
+               "unseen_not_significantly_different", "unseen_p_value_vs_best",
+               "n_distinct_unseen")  # fmt: skip
 
 
 def to_csv(table: Table) -> str:
@@ -413,8 +527,18 @@ def to_csv(table: Table) -> str:
                 "" if cell.p_value is None else repr(cell.p_value), test,
                 ";".join(str(s.run) for s in cell.scores),
                 ";".join(s.evaluation for s in cell.scores),
+                table.robots(t, ALL), *_unseen_columns(table, g, t),
             ])  # fmt: skip
     return buf.getvalue()
+
+
+def _unseen_columns(table: Table, group: str, task: str) -> list[str]:
+    cell = table.unseen.get((group, task))
+    if cell is None:
+        return ["", "", "", "", "", "", table.robots(task, UNSEEN)]
+    return [repr(cell.mean), repr(cell.std), ";".join(repr(v) for v in cell.values),
+            str(cell.best).lower(), str(cell.not_different).lower(),
+            "" if cell.p_value is None else repr(cell.p_value), table.robots(task, UNSEEN)]  # fmt: skip
 
 
 def compare_runs(run_dirs: Sequence[str | Path], by: str = "method", evaluation: str | None = None,
