@@ -92,3 +92,81 @@ def test_evaluate_variants_end_to_end(tmp_path, capsys):
     assert main([*args, "--robots", str(other)]) == 2
     err = capsys.readouterr().err.strip()
     assert len(err.splitlines()) == 1 and "has no robot gen-2-0" in err
+
+
+# -- the per-parameter table over runs ---------------------------------------------------------
+# gear: modumorph best, fa tied (p > 0.05), metamorph-star far; damping: metamorph-star best.
+GEAR = {"modumorph": [300.0, 320.0, 340.0], "metamorph-star": [100.0, 110.0, 120.0],
+        "fa": [290.0, 330.0, 270.0]}  # fmt: skip
+DAMPING = {"modumorph": [50.0, 60.0, 70.0], "metamorph-star": [200.0, 210.0, 190.0],
+           "fa": [10.0, 20.0, 30.0]}  # fmt: skip
+
+
+def _variant_run(root, method, i, seed, name="study_variants", complete=True):
+    folder = root / f"{method}-{seed}" / "evaluation" / name
+    folder.mkdir(parents=True)
+    params = {p: {"score": table[method][i], "ratio": table[method][i] / 1000.0}
+              for p, table in (("damping", DAMPING), ("gear", GEAR))}  # fmt: skip
+    data = {"format": "modumorph-variants/1", "complete": complete, "parameters": params}
+    (folder / VARIANTS_JSON).write_text(json.dumps(data))
+    return root / f"{method}-{seed}"
+
+
+def test_variant_table_marks_and_compares_over_seeds(tmp_path):
+    import numpy as np
+    from scipy import stats as sps
+
+    from modumorph.evaluation.variants import (
+        VariantRun,
+        plot_variant_table,
+        table_latex,
+        table_markdown,
+        variant_table,
+    )
+
+    runs = [(m, seed, _variant_run(tmp_path, m, i, seed))
+            for m in ("fa", "metamorph-star", "modumorph")
+            for i, seed in enumerate((1409, 1410, 1411))]  # fmt: skip
+    table = variant_table(runs)
+    assert table.methods == ["modumorph", "metamorph-star", "fa"]  # the paper's pair first
+    assert table.parameters == ["damping", "gear"]  # PARAMETERS order, only those present
+    gear = {m: table.cells[(m, "gear")] for m in table.methods}
+    assert gear["modumorph"].best and gear["fa"].not_different
+    assert not gear["metamorph-star"].not_different
+    assert (gear["fa"].mean, gear["fa"].std) == (np.mean(GEAR["fa"]), np.std(GEAR["fa"]))
+    assert gear["fa"].seeds == [1409, 1410, 1411] and gear["fa"].values == GEAR["fa"]
+    assert gear["fa"].p_vs_best == sps.ttest_ind(GEAR["fa"], GEAR["modumorph"],
+                                                 equal_var=False).pvalue  # fmt: skip
+    assert table.cells[("metamorph-star", "damping")].best
+    for p, data in (("gear", GEAR), ("damping", DAMPING)):
+        expect = sps.ttest_ind(data["modumorph"], data["metamorph-star"], equal_var=False)
+        assert table.modumorph_vs_star[p].p == pytest.approx(expect.pvalue, rel=1e-12)
+    md = table_markdown(table).splitlines()
+    assert md[0] == "| Method | damping | gear |"
+    assert md[2] == "| ModuMorph (FA+HN) | 60.0 ± 8.2 | **320.0 ± 16.3** |"
+    assert md[4] == "| FA | 20.0 ± 8.2 | <u>296.7 ± 24.9</u> |"
+    assert md[5].startswith("| p (ModuMorph vs MetaMorph*) | ")
+    tex = table_latex(table)
+    assert r"$\bf{320.0\pm16.3}$" in tex and r"$\underline{296.7\pm24.9}$" in tex
+    ratio = variant_table([VariantRun(*r) for r in runs], value="ratio")
+    assert ratio.cells[("fa", "gear")].values == [v / 1000.0 for v in GEAR["fa"]]
+    paths = plot_variant_table(table, tmp_path / "fig" / "variants")
+    assert paths.png.stat().st_size > 0 and paths.pdf.is_file() and paths.panels == 2
+
+
+def test_variant_table_refuses_what_it_cannot_compare(tmp_path):
+    from modumorph.evaluation.variants import variant_table
+
+    run = _variant_run(tmp_path, "fa", 0, 1409)
+    with pytest.raises(ModumorphError, match="both fa with seed 1409"):
+        variant_table([("fa", 1409, run), ("fa", 1409, run)])
+    with pytest.raises(ModumorphError, match="0 variants evaluations"):
+        variant_table([("fa", 1410, tmp_path / "nothing")])
+    _variant_run(tmp_path / "more", "fa", 0, 1409)
+    _variant_run(tmp_path / "more", "fa", 0, 1409, name="other")
+    with pytest.raises(ModumorphError, match=r"2 variants evaluations \(other, study_variants\)"):
+        variant_table([("fa", 1409, tmp_path / "more" / "fa-1409")])
+    assert variant_table([("fa", 1409, tmp_path / "more" / "fa-1409", "other")]).methods == ["fa"]
+    late = _variant_run(tmp_path / "late", "fa", 0, 1409, complete=False)
+    with pytest.raises(ModumorphError, match="incomplete variants evaluation"):
+        variant_table([("fa", 1409, late)])

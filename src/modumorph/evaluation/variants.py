@@ -7,6 +7,10 @@ benchmark's own files) holds ``kinematics/`` and ``dynamics/`` suites of robots 
 ``RUN_DIR/evaluation/<name>/kinematics`` and ``.../dynamics``), and so are the unvaried
 originals (``.../originals``), so that every score also comes as a ratio to the same robots
 unvaried: how much of its performance a policy keeps under the variation.
+
+Across runs, :func:`variant_table` builds the paper's per-parameter comparison (mean ± std over
+seeds per method, best and Welch's-test ties, ModuMorph against MetaMorph*), rendered by
+:func:`table_markdown` / :func:`table_latex` and drawn by :func:`plot_variant_table`.
 """
 
 from __future__ import annotations
@@ -15,8 +19,11 @@ import csv
 import io
 import json
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
+
+import numpy as np
 
 from modumorph.errors import ModumorphError
 from modumorph.evaluation.evaluate import (
@@ -25,7 +32,14 @@ from modumorph.evaluation.evaluate import (
     evaluate_run,
     suite_robot_meta,
 )
-from modumorph.evaluation.stats import ParameterScore, variant_scores
+from modumorph.evaluation.stats import (
+    ParameterScore,
+    WelchResult,
+    mark_best,
+    mean_std,
+    variant_scores,
+    welch,
+)
 from modumorph.evaluation.zero_shot import EvalProtocol, check_tokens
 from modumorph.fileio import write_text_atomic
 from modumorph.robots.suites import Suite, benchmark_variants_dir, open_suite, resolve_suite
@@ -161,7 +175,7 @@ def evaluate_variants(
     for group, suite, meta in jobs:
         evaluations[group] = evaluate_run(
             loaded, suite, protocol, workers, name=f"{name}/{group}", robot_meta=meta,
-            progress=progress,
+            progress=progress, identity=False,  # variants and originals: training robots by design
         )  # fmt: skip
     means: dict[str, float] = {}
     for group in GROUPS:
@@ -220,3 +234,246 @@ def format_report(report: VariantReport) -> str:
         f"files: {report.path / VARIANTS_JSON}"
     )
     return "\n".join(rows)
+
+
+# -- several runs: the per-parameter table and figure -------------------------------------------
+# ModuMorph and MetaMorph* first (the paper's comparison), then the other methods.
+TABLE_METHOD_ORDER = ("modumorph", "metamorph-star", "metamorph", "fa", "hn", "mlp")
+
+
+@dataclass(frozen=True)
+class VariantRun:
+    """One run evaluated on a variant suite: its method, training seed and run directory;
+    ``evaluation`` names the folder under ``RUN_DIR/evaluation`` (None: its only one)."""
+
+    method: str
+    seed: int
+    run_dir: Path
+    evaluation: str | None = None
+
+
+@dataclass
+class ParameterCell:
+    """One (method, parameter) entry: the per-seed values and how they compare with the best."""
+
+    method: str
+    parameter: str
+    seeds: list[int]
+    values: list[float]
+    mean: float = 0.0
+    std: float = 0.0
+    best: bool = False
+    not_different: bool = False  # Welch's test against the best, p >= alpha
+    p_vs_best: float | None = None
+
+
+@dataclass
+class VariantTable:
+    """Per parameter, mean ± std over seeds per method, the best and its ties, and ModuMorph
+    against MetaMorph* (Welch's test over seeds)."""
+
+    methods: list[str]
+    parameters: list[str]
+    cells: dict[tuple[str, str], ParameterCell]
+    modumorph_vs_star: dict[str, WelchResult]
+    value: str
+    alpha: float
+    ddof: int
+    sources: dict[tuple[str, int], Path]  # (method, seed) -> the variants.json read
+
+
+def variant_table(
+    runs: Sequence[VariantRun | tuple],
+    value: str = "score",
+    alpha: float = 0.05,
+    ddof: int = 0,
+) -> VariantTable:
+    """The per-parameter table of ``runs`` (``VariantRun`` or (method, seed, run_dir[, name])).
+
+    ``value``: ``score`` (mean return over the variant robots, the paper's figure) or ``ratio``
+    (that score over the same robots unvaried). The best per parameter is the highest mean;
+    entries not significantly different from it are Welch's-test ties at ``alpha``
+    (:func:`~modumorph.evaluation.stats.mark_best`). A run with no complete variants
+    evaluation, or two runs of one (method, seed), is a one-line error.
+    """
+    if value not in ("score", "ratio"):
+        raise ModumorphError(f"variant table: value must be 'score' or 'ratio', got {value!r}")
+    runs = [r if isinstance(r, VariantRun) else VariantRun(r[0], int(r[1]), Path(r[2]), *r[3:])
+            for r in runs]  # fmt: skip
+    if not runs:
+        raise ModumorphError("variant table: no runs")
+    per_run: dict[tuple[str, int], dict[str, float]] = {}
+    sources: dict[tuple[str, int], Path] = {}
+    for run in runs:
+        key = (run.method, run.seed)
+        if key in per_run:
+            raise ModumorphError(f"variant table: {sources[key].parents[3]} and {run.run_dir} "
+                                 f"are both {run.method} with seed {run.seed}")  # fmt: skip
+        sources[key] = _variants_json(run)
+        per_run[key] = _parameter_values(sources[key], value)
+    methods = [m for m in TABLE_METHOD_ORDER if any(k[0] == m for k in per_run)]
+    methods += sorted({k[0] for k in per_run} - set(methods))
+    found = {p for values in per_run.values() for p in values}
+    parameters = [p for p in PARAMETERS if p in found] + sorted(found - set(PARAMETERS))
+    cells: dict[tuple[str, str], ParameterCell] = {}
+    for (method, seed), values in sorted(per_run.items()):
+        for parameter, v in values.items():
+            cell = cells.setdefault((method, parameter), ParameterCell(method, parameter, [], []))
+            cell.seeds.append(seed)
+            cell.values.append(v)
+    for cell in cells.values():
+        cell.mean, cell.std = mean_std(cell.values, ddof=ddof)
+    star: dict[str, WelchResult] = {}
+    for parameter in parameters:
+        column = {m: cells[(m, parameter)].values for m in methods if (m, parameter) in cells}
+        marks = mark_best(column, alpha)
+        for m in column:
+            cell = cells[(m, parameter)]
+            cell.best = m == marks.best
+            cell.not_different = marks.not_different(m)
+            test = marks.tests.get(m)
+            cell.p_vs_best = None if test is None else test.p
+        if "modumorph" in column and "metamorph-star" in column:
+            star[parameter] = welch(column["modumorph"], column["metamorph-star"])
+    return VariantTable(methods, parameters, cells, star, value, alpha, ddof, sources)
+
+
+def _variants_json(run: VariantRun) -> Path:
+    root = Path(run.run_dir) / "evaluation"
+    if run.evaluation is not None:
+        path = root / run.evaluation / VARIANTS_JSON
+        if not path.is_file():
+            raise ModumorphError(f"{run.run_dir}: no variants evaluation named "
+                                 f"{run.evaluation!r} ({path} missing)")  # fmt: skip
+        return path
+    found = sorted(root.rglob(VARIANTS_JSON)) if root.is_dir() else []
+    if len(found) != 1:
+        names = ", ".join(str(p.parent.relative_to(root)) for p in found) or "none"
+        raise ModumorphError(f"{run.run_dir}: {len(found)} variants evaluations ({names}); "
+                             "name one (VariantRun.evaluation)")  # fmt: skip
+    return found[0]
+
+
+def _parameter_values(path: Path, value: str) -> dict[str, float]:
+    try:
+        data = json.loads(path.read_text(encoding="utf-8"))
+        params = data["parameters"] if data.get("format") == FORMAT else None
+    except (OSError, ValueError, KeyError, TypeError, AttributeError) as exc:
+        raise ModumorphError(f"{path}: unreadable variants evaluation ({exc})") from None
+    if not isinstance(params, dict):
+        raise ModumorphError(f"{path}: not a variants evaluation (format {FORMAT} expected)")
+    if not data.get("complete", False):
+        raise ModumorphError(f"{path}: incomplete variants evaluation; rerun the same "
+                             "modumorph evaluate --variants command to finish it")  # fmt: skip
+    out = {}
+    for parameter, rec in params.items():
+        v = rec.get(value) if isinstance(rec, dict) else None
+        if isinstance(v, int | float) and math.isfinite(v):
+            out[parameter] = float(v)
+    return out
+
+
+def table_markdown(table: VariantTable, decimals: int = 1) -> str:
+    """Methods as rows, parameters as columns; **best**, _underlined_ (Markdown ``<u>``) ties,
+    and a last row of ModuMorph vs MetaMorph* p-values."""
+    head = ["Method", *table.parameters]
+    lines = ["| " + " | ".join(head) + " |", "|---" + "|---:" * len(table.parameters) + "|"]
+    for m in table.methods:
+        row = [method_label(m)]
+        for p in table.parameters:
+            row.append(_cell_text(table.cells.get((m, p)), decimals, " ± ", "**{}**", "<u>{}</u>"))
+        lines.append("| " + " | ".join(row) + " |")
+    if table.modumorph_vs_star:
+        row = ["p (ModuMorph vs MetaMorph*)"]
+        row += [_p_text(table.modumorph_vs_star.get(p)) for p in table.parameters]
+        lines.append("| " + " | ".join(row) + " |")
+    lines += ["", _table_note(table)]
+    return "\n".join(lines) + "\n"
+
+
+def table_latex(table: VariantTable, decimals: int = 1) -> str:
+    """The same table in LaTeX (booktabs): ``\\bf`` best, ``\\underline`` ties."""
+    lines = [f"% {_table_note(table)}", r"\begin{tabular}{l" + "c" * len(table.parameters) + "}",
+             r"\toprule", " & ".join(["Method", *(p.replace("_", r"\_") for p in
+                                                  table.parameters)]) + r" \\", r"\midrule"]  # fmt: skip
+    for m in table.methods:
+        row = [method_label(m).replace("*", "$^*$")]
+        for p in table.parameters:
+            text = _cell_text(table.cells.get((m, p)), decimals, r"\pm", r"\bf{{{}}}",
+                              r"\underline{{{}}}")  # fmt: skip
+            row.append(text if text == "--" else f"${text}$")
+        lines.append(" & ".join(row) + r" \\")
+    if table.modumorph_vs_star:
+        lines.append(r"\midrule")
+        cells = [_p_text(table.modumorph_vs_star.get(p)) for p in table.parameters]
+        lines.append(" & ".join(["$p$ (ModuMorph vs MetaMorph$^*$)", *cells]) + r" \\")
+    lines += [r"\bottomrule", r"\end{tabular}"]
+    return "\n".join(lines) + "\n"
+
+
+def method_label(method: str) -> str:
+    from modumorph.evaluation.figures import method_label as label  # matplotlib, only here
+
+    return label(method)
+
+
+def _cell_text(cell: ParameterCell | None, d: int, pm: str, bold: str, under: str) -> str:
+    if cell is None:
+        return "--"
+    text = f"{cell.mean:.{d}f}" if len(cell.values) == 1 else \
+        f"{cell.mean:.{d}f}{pm}{cell.std:.{d}f}"  # fmt: skip
+    return bold.format(text) if cell.best else under.format(text) if cell.not_different else text
+
+
+def _p_text(test: WelchResult | None) -> str:
+    if test is None or not test.testable:
+        return "n/a"
+    return f"{test.p:.3f}" if test.p >= 0.001 else f"{test.p:.1e}"
+
+
+def _table_note(table: VariantTable) -> str:
+    counts = sorted({len(c.values) for c in table.cells.values()})
+    what = "mean return over the variant robots" if table.value == "score" else \
+        "score over the same robots unvaried"  # fmt: skip
+    return (f"Mean ± std (ddof={table.ddof}) over {'/'.join(map(str, counts))} training "
+            f"seed(s) of each run's {what}; bold: best per parameter; underlined: not "
+            f"significantly different from the best (Welch's t-test, p >= {table.alpha:g}); "
+            "p: Welch's t-test of ModuMorph against MetaMorph* over seeds.")  # fmt: skip
+
+
+def plot_variant_table(table: VariantTable, stem: str | Path, title: str | None = None):
+    """The paper's ``fig:eval_variation`` layout for one task: one panel per parameter, a bar
+    per method (ModuMorph and MetaMorph* first) at the mean over seeds with its std and a dot
+    per seed; each panel's title carries the ModuMorph vs MetaMorph* p-value. Writes
+    ``stem.png`` and ``stem.pdf``."""
+    from matplotlib.figure import Figure
+
+    from modumorph.evaluation.figures import method_color, save_figure
+
+    n = len(table.parameters)
+    fig = Figure(figsize=(2.3 * n + 1.0, 3.2), layout="constrained")
+    axes = fig.subplots(1, n, squeeze=False)[0]
+    handles = {}
+    for ax, parameter in zip(axes, table.parameters, strict=True):
+        for i, method in enumerate(table.methods):
+            cell = table.cells.get((method, parameter))
+            if cell is None:
+                continue
+            v = np.asarray(cell.values)
+            bar = ax.bar(i, cell.mean, yerr=cell.std if v.size > 1 else None, capsize=3,
+                         color=method_color(method, i), alpha=0.85, width=0.8,
+                         edgecolor="black" if cell.best else "none")  # fmt: skip
+            ax.scatter(np.full(v.size, i), v, s=8, color="black", zorder=3)
+            handles.setdefault(method, bar)
+        test = table.modumorph_vs_star.get(parameter)
+        ax.set_title(parameter if test is None else f"{parameter}\np = {_p_text(test)}",
+                     fontsize=9)  # fmt: skip
+        ax.set_xticks([])
+        ax.grid(axis="y", alpha=0.3)
+    axes[0].set_ylabel("return" if table.value == "score" else "return / unvaried")
+    fig.legend([handles[m] for m in table.methods if m in handles],
+               [method_label(m) for m in table.methods if m in handles],
+               loc="outside lower center", ncol=min(6, len(handles)), fontsize=8)  # fmt: skip
+    if title:
+        fig.suptitle(title)
+    return save_figure(fig, stem, panels=n)
