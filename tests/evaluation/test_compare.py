@@ -32,13 +32,16 @@ FT_UNSEEN = {"modumorph": [700.0, 650.0, 750.0], "fa": [800.0, 790.0, 810.0],
              "metamorph-star": [600.0, 610.0, 620.0]}  # fmt: skip
 
 
+def _score(task: str, method: str, seed: int, value: float, unseen: float | None) -> RunScore:
+    return RunScore(Path(f"/runs/{task}/{method}/{seed}"), method, task, seed, "test_paper",
+                    value, "same", unseen, 102, None if unseen is None else 86)  # fmt: skip
+
+
 def _scores(table: dict[str, dict[str, list[float]]],
             unseen: dict[str, dict[str, list[float]]] | None = None) -> list[RunScore]:  # fmt: skip
     unseen = unseen or {}
     return [
-        RunScore(Path(f"/runs/{task}/{m}/{seed}"), m, task, seed, "test_paper", v, "same",
-                 unseen[task][m][i] if task in unseen else None, 102,
-                 86 if task in unseen else None)  # fmt: skip
+        _score(task, m, seed, v, unseen[task][m][i] if task in unseen else None)
         for task, cells in table.items()
         for m, values in cells.items()
         for i, (seed, v) in enumerate(zip((1409, 1410, 1411), values, strict=False))
@@ -74,9 +77,10 @@ def test_table_marks_and_the_three_formats():
     unseen = {g: table.unseen[(g, "ft")] for g in table.groups}
     assert unseen["fa"].best and unseen["modumorph"].not_different  # marked on its own
     assert unseen["fa"].values == FT_UNSEEN["fa"] and ("fa", "vt") not in table.unseen
-    assert unseen["modumorph"].p_value == sps.ttest_ind(
-        FT_UNSEEN["modumorph"], FT_UNSEEN["fa"], equal_var=False
-    ).pvalue
+    assert (
+        unseen["modumorph"].p_value
+        == sps.ttest_ind(FT_UNSEEN["modumorph"], FT_UNSEEN["fa"], equal_var=False).pvalue
+    )
 
     md = to_markdown(table)
     lines = md.splitlines()

@@ -26,8 +26,10 @@ OTHERS = {
     "density": TINY_XML.replace('size="0.1" density="800"', 'size="0.1" density="801"'),
     "range": TINY_XML.replace('range="-45 45"', 'range="-45 46"'),
     "limb name": TINY_XML.replace('"limb/3"', '"limb/7"'),
-    "touch site": TINY_XML.replace('name="torso/touch/0" class="touch_site" size="0.11"',
-                                   'name="torso/touch/0" class="touch_site" size="0.12"'),  # fmt: skip
+    "touch site": TINY_XML.replace(
+        'name="torso/touch/0" class="touch_site" size="0.11"',
+        'name="torso/touch/0" class="touch_site" size="0.12"',
+    ),
 }
 
 
