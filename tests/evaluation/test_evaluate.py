@@ -458,7 +458,7 @@ def test_training_robots_and_duplicates_are_recorded_and_scored_apart(tmp_path, 
                                                       "num_distinct_unseen")}  # fmt: skip
     old["robots"] = {n: {k: v for k, v in r.items() if k not in ("duplicate_of", "in_training")}
                      for n, r in robots.items()}  # fmt: skip
-    again = zero_shot_means(old, str(train))
+    again = zero_shot_means(old, training_suite=str(train))
     assert again["distinct_unseen"] == pytest.approx(unseen) and again["n_in_training"] == 1
     with pytest.raises(ModumorphError, match="pass the run's training suite"):
         zero_shot_means(old)

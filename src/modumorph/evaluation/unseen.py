@@ -92,23 +92,24 @@ def overlap_warning(identity: SuiteIdentity) -> str | None:
 
 
 def zero_shot_means(
-    returns_json: str | Path | Mapping[str, Any], training: str | Path | Suite | None = None
+    returns_json: str | Path | Mapping[str, Any],
+    training_suite: str | Path | Suite | None = None,
 ) -> dict[str, Any]:
     """Both suite means of an evaluation: the published split (all files) and the distinct
     unseen robots, e.g. ``{"all": 31.2, "distinct_unseen": 24.0, "n_all": 102,
     "n_distinct_unseen": 86, ...}`` (see :func:`split_means`).
 
     ``returns_json``: an evaluation's ``returns.json`` (its path, its folder, or its content).
-    ``training``: the run's training suite. Without it, the per-robot ``duplicate_of`` and
+    ``training_suite``: the run's training suite. Without it, the per-robot ``duplicate_of`` and
     ``in_training`` recorded in the file are used; a file written without them needs it, and
     the identity is then computed from the robot files of the suite named in its header.
     """
     data = _read(returns_json)
     means = {name: float(r["mean"]) for name, r in data.get("robots", {}).items()}
     recorded = recorded_identity(data)
-    if training is None and recorded is not None:
+    if training_suite is None and recorded is not None:
         return split_means(means, recorded)
-    if training is None:
+    if training_suite is None:
         raise ModumorphError(
             f"{_where(returns_json)}: records no identity of its robots; pass the run's "
             "training suite"
@@ -119,8 +120,9 @@ def zero_shot_means(
                              "its robots cannot be compared by content")  # fmt: skip
     suite = open_suite(suite_dir)
     names = tuple(n for n in suite.names if n in means) or suite.names
-    train = training if isinstance(training, Suite) else resolve_suite(training)
-    label = str(train.root) if isinstance(training, Suite) else str(training)
+    train = (training_suite if isinstance(training_suite, Suite)
+             else resolve_suite(training_suite))  # fmt: skip
+    label = str(train.root) if isinstance(training_suite, Suite) else str(training_suite)
     return split_means(means, evaluation_identity(Suite(suite.root, names), train, label))
 
 
