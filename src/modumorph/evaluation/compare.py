@@ -14,7 +14,7 @@ Every task gets two columns side by side: the suite mean over **all** files (the
 split, comparable with the paper's numbers) and over the **distinct unseen** robots (files of
 one robot averaged, the run's training robots left out; :mod:`modumorph.evaluation.unseen`),
 each with its own best and ties. The published Unimal-100 test split holds 102 files of 90
-robots, 5 of them training robots, so the two differ there (``docs/unimal100.md``).
+robots, and 5 of the files are training robots, so the two differ there (``docs/unimal100.md``).
 """
 
 from __future__ import annotations
