@@ -91,7 +91,9 @@ def run_summary(plan: Plan, places: Places, r: StudyRun) -> dict[str, Any]:
         "train_length_final": figures.last_fraction_mean(curve.training_length),
         "train_fall_fraction_final": figures.last_fraction_mean(curve.training_falls),
         "zero_shot_mean": ev["suite_mean"], "zero_shot_robots": ev["num_robots"],
-        "zero_shot_distinct_unseen": distinct_unseen_mean(ev, plan),
+        "zero_shot_distinct_unseen": distinct_unseen_mean(
+            rec / "evaluation" / ZERO_SHOT / "returns.json", plan
+        ),
         "episodes_per_robot": plan.episodes,
         "kl_threshold": (cfg.get("ppo") or {}).get("kl_threshold"),
         "kl_early_stops": int(np.sum(np.isfinite(stops) & (stops >= 0))),
@@ -103,21 +105,19 @@ def run_summary(plan: Plan, places: Places, r: StudyRun) -> dict[str, Any]:
     }  # fmt: skip
 
 
-def distinct_unseen_mean(ev: dict[str, Any], plan: Plan) -> float | None:
+def distinct_unseen_mean(returns_json: Path, plan: Plan) -> float | None:
     """Suite mean over the distinct test robots that no training robot duplicates (files of
-    one body averaged first), when the evaluation recorded which those are."""
-    robots = ev.get("robots") or {}
-    groups: dict[str, list[float]] = {}
-    for name, entry in robots.items():
-        if not isinstance(entry, dict) or "in_training" not in entry:
-            return None
-        if entry["in_training"]:
+    one body averaged first): from the identity the evaluation recorded, else by comparing
+    the robot files (when the suites are on this machine); None when neither is possible."""
+    from modumorph.errors import ModumorphError
+    from modumorph.evaluation.unseen import zero_shot_means
+
+    for training in (None, plan.robots):
+        try:
+            return float(zero_shot_means(returns_json, training)["distinct_unseen"])
+        except ModumorphError:
             continue
-        body = entry.get("duplicate_of") or name
-        groups.setdefault(body, []).append(float(np.mean(entry["returns"])))
-    if not groups:
-        return None
-    return float(np.mean([np.mean(v) for v in groups.values()]))
+    return None
 
 
 def _fmt(x: float | None, decimals: int = 0) -> str:
