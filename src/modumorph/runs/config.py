@@ -136,7 +136,7 @@ class TrainConfig:
     torch_threads: int = 0  # 0 = torch's default (distributed: the node's cores / local ranks)
     # CPU learner: glibc's malloc keeps freed memory for the next minibatch instead of
     # returning it and faulting it in again (runs/allocator.py). Faster, but the process keeps
-    # its peak and glibc's heap adds slack (paper size: 8.0 -> 13.7 GiB), so only the cpu
+    # its peak and glibc's heap adds slack (much more memory at paper size), so only the cpu
     # preset turns it on; elsewhere it is opt-in.
     keep_freed_memory: bool = False
     device: str = "auto"  # learner and inference: auto (this rank's GPU if any), cpu, cuda[:N]
@@ -237,9 +237,9 @@ RESUME_OVERRIDES = ("device", "workers", "torch_threads", "keep_freed_memory", "
 def cpu_supports_bf16() -> bool:
     """True when the CPU has native bfloat16 arithmetic (AVX512-BF16 or AMX), on Linux.
 
-    The learning benchmark (docs/learning) shows bf16 autocast learns as well as fp32; on such
-    CPUs the update is about 1.5-2x faster for the cpu preset and 3x at paper size (docs/
-    training.md). Elsewhere bf16 is emulated and slower, so fp32 stays.
+    The learning benchmark (docs/learning) shows bf16 autocast learns as well as fp32, and on
+    such CPUs the update is faster (docs/training.md links the records). Elsewhere bf16 is
+    emulated and slower, so fp32 stays.
     """
     try:
         flags = Path("/proc/cpuinfo").read_text()

@@ -60,8 +60,8 @@ class UpdateStats:
 
 
 def _fused(device: torch.device) -> bool:
-    """Adam's fused kernel (one pass over all parameters, 3x faster than the per-tensor loop
-    on CPU for the small model: about 4 % of an update step) where PyTorch has it."""
+    """Adam's fused kernel (one pass over all parameters instead of a loop over the tensors)
+    where PyTorch has it."""
     return device.type in ("cpu", "cuda")
 
 
