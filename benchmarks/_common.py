@@ -23,7 +23,6 @@ import os
 import platform
 import re
 import shlex
-import subprocess
 import sys
 from pathlib import Path
 
@@ -63,15 +62,9 @@ def cpu_flags() -> list[str]:
 
 def git_commit(repo: Path = ROOT) -> str | None:
     """HEAD of the checkout the script runs from, ``+dirty`` with uncommitted tracked files."""
-    try:
-        git = ["git", "-C", str(repo)]
-        head = subprocess.run([*git, "rev-parse", "HEAD"], check=True, capture_output=True,
-                              text=True).stdout.strip()  # fmt: skip
-        dirty = subprocess.run([*git, "status", "--porcelain", "--untracked-files=no"],
-                               check=True, capture_output=True, text=True).stdout.strip()  # fmt: skip
-    except (OSError, subprocess.CalledProcessError):
-        return None
-    return f"{head}+dirty" if dirty else head
+    from modumorph.runs.pretrained import source_commit
+
+    return source_commit(repo)
 
 
 def machine() -> dict:

@@ -178,13 +178,13 @@ def pack_pretrained(
     return Packed(target, (target / CHECKPOINT).stat().st_size, card)
 
 
-def source_commit() -> str | None:
+def source_commit(repo: Path | None = None) -> str | None:
     """The commit of the source tree this package is imported from (``+dirty`` when tracked
     files changed), or None when it is not a git checkout (an installed wheel). Runs do not
     record the commit that trained them, so packing defaults to the code at hand."""
     import subprocess
 
-    repo = Path(__file__).resolve().parents[3]
+    repo = Path(__file__).resolve().parents[3] if repo is None else repo
     try:
         git = ["git", "-C", str(repo)]
         head = subprocess.run([*git, "rev-parse", "HEAD"], check=True, capture_output=True,
