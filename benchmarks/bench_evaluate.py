@@ -4,7 +4,7 @@ PYTHONPATH=src python benchmarks/bench_evaluate.py [--policy pretrained:ft-cpu]
     [--robots /work/shared/unimals_100/train] [--count N] [--episodes 1 2] [--batch B]
     [--workers 2] [--episode-steps 1000] [--repeats 1] [--out FILE | --no-record]
 
-For each episode count, runs ``rollout_robots`` with ``batch=1`` (the robot-by-robot
+For each episode count, runs ``evaluate_robots`` with ``batch=1`` (the robot-by-robot
 engine, the baseline) and with ``--batch`` robots at once (default: ``default_batch``) on the
 same robots, alternating (the order flips from one episode count and repeat to the next),
 each run timed end to end (vector env start-up included). Prints env steps per second
@@ -41,10 +41,10 @@ def cpu_info() -> tuple[str, list[str]]:
 
 
 def run_once(loaded, make_env, names, protocol, workers: int, batch: int) -> dict:
-    from modumorph.evaluation.zero_shot import rollout_robots
+    from modumorph.evaluation.zero_shot import evaluate_robots
 
     start = time.perf_counter()
-    results = rollout_robots(loaded.policy, loaded.obs_norm, make_env, names, protocol,
+    results = evaluate_robots(loaded.policy, loaded.obs_norm, make_env, names, protocol,
                              workers=workers, batch=batch)  # fmt: skip
     seconds = time.perf_counter() - start
     steps = int(sum(sum(r.lengths) for r in results))
@@ -139,7 +139,7 @@ def main(argv: list[str] | None = None) -> int:
         "mujoco": mujoco.__version__,
         "date": datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds"),
         "numbers": numbers,
-        "baseline": "rollout_robots(batch=1), robot by robot",
+        "baseline": "evaluate_robots(batch=1), robot by robot",
         "ratio": {str(n["episodes_per_robot"]): n["ratio"] for n in numbers},
         "load_average_1min": [round(load_before, 2), round(os.getloadavg()[0], 2)],
         "cpus": os.cpu_count(),

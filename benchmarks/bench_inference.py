@@ -57,7 +57,7 @@ def _config(method: str, robots: str = "default"):
 def bench_policy(args) -> dict:
     from modumorph.policies import random_robots
     from modumorph.policies.actor_critic import ActorCritic
-    from modumorph.policies.rollout import RolloutStepper
+    from modumorph.policies.stepper import RolloutStepper
 
     torch.set_num_threads(1)  # as the trainer's rollout
     g = torch.Generator().manual_seed(args.seed)

@@ -70,25 +70,16 @@ class ScriptedPolicy:
     def __init__(self, mean: float = 0.0, std: float = 0.5):
         self.mean = mean
         self.log_std = torch.full((S, 2), float(np.log(std)))
-        self.calls = 0
 
     def eval(self):
         return self
 
-    def clear_cache(self) -> None:
-        pass
-
-    def prepare(self, obs, robot_ids=None):
-        return obs
-
-    def sample_action(self, inp, deterministic=False, generator=None):
-        """ActorCritic.sample_action with a constant mean (noise drawn in both modes)."""
-        self.calls += 1
-        mean = torch.full((inp["proprioceptive"].shape[0], S, 2), self.mean)
-        noise = torch.randn(mean.shape, generator=generator)
-        action = mean if deterministic else mean + torch.exp(self.log_std) * noise
-        mask = inp["action_mask"] != 0
-        return torch.where(mask, action, torch.zeros_like(action)), mean
+    def act(self, obs, robot_ids=None, deterministic=False, *, with_value=True, record=None):
+        """ActorCritic.act with a constant mean: the evaluation takes the mean, masked."""
+        assert deterministic and not with_value and record is None
+        mean = torch.full((obs["proprioceptive"].shape[0], S, 2), self.mean)
+        mask = obs["action_mask"] != 0
+        return torch.where(mask, mean, torch.zeros_like(mean)), torch.zeros(len(mean)), None
 
 
 def identity_normalizer():

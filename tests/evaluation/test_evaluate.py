@@ -203,9 +203,9 @@ def test_json_prints_one_object_with_the_summary(trained, capsys):
     assert "suite mean" in captured.err  # the table went to stderr
 
 
-def test_the_rollout_fast_path_evaluates_like_the_plain_path(trained):
-    """Evaluation steps through ``RolloutStepper`` when the policy has it; a policy without
-    it (exported, scripted) takes ``prepare``. Both give the same episodes up to float32
+def test_the_stepper_evaluates_like_the_plain_path(trained):
+    """Evaluation steps through ``RolloutStepper`` when the policy is an ``ActorCritic``; any
+    other policy (exported, scripted) acts through its own ``act``. Both give the same episodes up to float32
     rounding: the two paths do the same arithmetic in other matrix shapes, whose last bits
     may differ on another CPU or library build (and then so do the sampled actions)."""
     from modumorph.evaluation.zero_shot import suite_factory
@@ -218,12 +218,11 @@ def test_the_rollout_fast_path_evaluates_like_the_plain_path(trained):
 
     class Plain:  # the same policy without the fast path
         log_std = loaded.policy.log_std
-        prepare = loaded.policy.prepare
-        sample_action = loaded.policy.sample_action
+        act = loaded.policy.act
         eval = loaded.policy.eval
 
-    fast = zero_shot.rollout_robots(loaded.policy, loaded.obs_norm, make_env, names, protocol)
-    plain = zero_shot.rollout_robots(Plain(), loaded.obs_norm, make_env, names, protocol)
+    fast = zero_shot.evaluate_robots(loaded.policy, loaded.obs_norm, make_env, names, protocol)
+    plain = zero_shot.evaluate_robots(Plain(), loaded.obs_norm, make_env, names, protocol)
     assert [r.name for r in fast] == [r.name for r in plain] == list(names)
     for f, p in zip(fast, plain, strict=True):
         np.testing.assert_allclose(f.returns, p.returns, rtol=1e-5, atol=1e-6, err_msg=f.name)

@@ -178,7 +178,7 @@ def test_fa_attention_maps_rows_sum_to_one_over_real_tokens(tmp_path, fa_run, su
     from modumorph.robots.morphology import load_morphology
 
     morph = load_morphology(suite[1])
-    ro = analysis.run_rollout(fa_run, suite[1], steps=3, seed=0)
+    ro = analysis.record_trajectory(fa_run, suite[1], steps=3, seed=0)
     maps = analysis.attention_maps(ro)
     n = morph.num_tokens
     assert maps.fixed and maps.weights.shape == (2, 2, n, n)
@@ -191,8 +191,8 @@ def test_fa_attention_maps_rows_sum_to_one_over_real_tokens(tmp_path, fa_run, su
 
 
 def test_fa_attention_does_not_depend_on_the_state(fa_run, suite):
-    a = analysis.run_rollout(fa_run, suite[1], steps=1, seed=0).attention
-    b = analysis.run_rollout(fa_run, suite[1], steps=1, seed=7).attention
+    a = analysis.record_trajectory(fa_run, suite[1], steps=1, seed=0).attention
+    b = analysis.record_trajectory(fa_run, suite[1], steps=1, seed=7).attention
     np.testing.assert_allclose(a, b, atol=1e-6)
 
 
@@ -200,7 +200,7 @@ def test_non_fa_attention_is_the_first_observation_and_mlp_has_none(tmp_path, su
     mm = analysis.load_run(
         make_run(tmp_path / "mm", suite[0].parent.parent, method="metamorph-star")
     )
-    ro = analysis.run_rollout(mm, suite[0], steps=2)
+    ro = analysis.record_trajectory(mm, suite[0], steps=2)
     maps = analysis.attention_maps(ro)
     assert not maps.fixed
     np.testing.assert_allclose(maps.weights.sum(-1), 1.0, atol=1e-5)
@@ -208,7 +208,7 @@ def test_non_fa_attention_is_the_first_observation_and_mlp_has_none(tmp_path, su
     assert fig.panels == 1 * 2
     check_figure(fig)
     mlp = analysis.load_run(make_run(tmp_path / "mlp", suite[0], method="mlp"))
-    ro = analysis.run_rollout(mlp, suite[0], steps=2)
+    ro = analysis.record_trajectory(mlp, suite[0], steps=2)
     with pytest.raises(ModumorphError, match="no attention"):
         analysis.attention_maps(ro)
 
@@ -217,7 +217,7 @@ def test_non_fa_attention_is_the_first_observation_and_mlp_has_none(tmp_path, su
 def test_action_correlation_matrix_and_synergy(tmp_path, fa_run, suite):
     from modumorph.robots.morphology import load_morphology
 
-    ro = analysis.run_rollout(fa_run, suite[1], steps=STEPS * 3, seed=1)
+    ro = analysis.record_trajectory(fa_run, suite[1], steps=STEPS * 3, seed=1)
     corr = analysis.action_correlation(ro)
     dof = load_morphology(suite[1]).dof
     assert corr.matrix.shape == (dof, dof) and len(corr.joint_names) == dof
@@ -248,7 +248,7 @@ def test_correlation_edge_cases():
 def test_correlation_on_a_real_unimal_robot(fa_run, f1_path):
     from modumorph.robots.morphology import load_morphology
 
-    ro = analysis.run_rollout(fa_run, f1_path, steps=STEPS)
+    ro = analysis.record_trajectory(fa_run, f1_path, steps=STEPS)
     corr = analysis.action_correlation(ro)
     assert corr.matrix.shape == (load_morphology(f1_path).dof,) * 2 == (10, 10)
     assert 0.0 <= corr.synergy <= 1.0

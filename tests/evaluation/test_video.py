@@ -30,13 +30,13 @@ def _frames(n: int) -> list[np.ndarray]:
     return [rng.integers(0, 255, (H, W, 3), dtype=np.uint8) for _ in range(n)]
 
 
-def test_gif_video_and_filmstrip_of_a_rollout(tmp_path, setup):
+def test_gif_video_and_filmstrip_of_a_trajectory(tmp_path, setup):
     run, robot, _ = setup
     res = video.render(
         run, robot, video=tmp_path / "v.gif", filmstrip=tmp_path / "strip.png",
         filmstrip_frames=4, steps=STEPS, width=W, height=H,
     )  # fmt: skip
-    assert res.frames == STEPS and res.rollout.steps == STEPS
+    assert res.frames == STEPS and res.trajectory.steps == STEPS
     assert video.count_frames(res.video) == STEPS
     with Image.open(res.video) as im:
         assert im.size == (W, H)
@@ -49,7 +49,7 @@ def test_filmstrip_alone_renders_only_its_frames(tmp_path, setup):
     run, robot, _ = setup
     res = video.render(run, robot, filmstrip=tmp_path / "s.png", filmstrip_frames=3,
                        steps=STEPS, width=W, height=H)  # fmt: skip
-    assert res.video is None and res.rollout.frame_steps == [0, 4, 9] == analysis.evenly_spaced(
+    assert res.video is None and res.trajectory.frame_steps == [0, 4, 9] == analysis.evenly_spaced(
         STEPS, 3
     )
     with Image.open(res.filmstrip) as im:

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from modumorph.errors import ConfigError, ModumorphError
-from modumorph.evaluation.zero_shot import EvalProtocol, rollout_robots
+from modumorph.evaluation.zero_shot import EvalProtocol, evaluate_robots
 from tests.evaluation import DummyEnv, ScriptedPolicy, identity_normalizer
 
 NAMES = ("r0", "r1", "r2", "r3", "r4")
@@ -57,7 +57,7 @@ PROTOCOL = EvalProtocol(episodes=5, envs_per_robot=2, episode_steps=12, seed=5)
 @pytest.mark.parametrize("deterministic", [False, True])
 def test_batched_equals_robot_by_robot_with_uneven_episodes(batch, deterministic):
     protocol = EvalProtocol(**{**PROTOCOL.__dict__, "deterministic": deterministic})
-    run = functools.partial(rollout_robots, ScriptedPolicy(0.25), identity_normalizer(),
+    run = functools.partial(evaluate_robots, ScriptedPolicy(0.25), identity_normalizer(),
                             make_varied, NAMES, protocol)  # fmt: skip
     expected = run(batch=1)
     assert len({length for r in expected for length in r.lengths}) > 3  # uneven indeed
@@ -66,14 +66,14 @@ def test_batched_equals_robot_by_robot_with_uneven_episodes(batch, deterministic
 
 @pytest.mark.numerics
 def test_batched_in_workers_equals_robot_by_robot_in_process():
-    run = functools.partial(rollout_robots, ScriptedPolicy(0.25), identity_normalizer(),
+    run = functools.partial(evaluate_robots, ScriptedPolicy(0.25), identity_normalizer(),
                             make_varied, NAMES, PROTOCOL)  # fmt: skip
     _assert_same(run(batch=3, workers=2), run(batch=1))
 
 
 @pytest.mark.numerics
 def test_a_robots_returns_do_not_depend_on_the_order_or_the_other_robots():
-    run = functools.partial(rollout_robots, ScriptedPolicy(0.25), identity_normalizer(),
+    run = functools.partial(evaluate_robots, ScriptedPolicy(0.25), identity_normalizer(),
                             make_varied, NAMES, PROTOCOL, batch=3)  # fmt: skip
     everyone = {r.name: r for r in run()}
     for todo in ([4, 2, 0], [3], [1, 0, 4, 3, 2]):
@@ -85,7 +85,7 @@ def test_results_come_in_order_when_later_robots_end_first():
     """Robot 0's episodes last 11 steps, the others' at most 9: the later robots end first,
     yet every robot is handed on in order, each once, and only after it ended."""
     seen = []
-    results = rollout_robots(ScriptedPolicy(), identity_normalizer(),
+    results = evaluate_robots(ScriptedPolicy(), identity_normalizer(),
                              functools.partial(make_varied, long=11), NAMES, PROTOCOL,
                              on_result=seen.append, batch=5)  # fmt: skip
     assert [r.name for r in seen] == [r.name for r in results] == list(NAMES)
@@ -97,7 +97,7 @@ def test_results_come_in_order_when_later_robots_end_first():
 def test_an_episode_that_does_not_end_is_a_one_line_error(batch):
     seen = []
     with pytest.raises(ModumorphError, match=r"^robot r1: an episode did not end within 12 "):
-        rollout_robots(ScriptedPolicy(), identity_normalizer(),
+        evaluate_robots(ScriptedPolicy(), identity_normalizer(),
                        functools.partial(make_varied, endless=True), NAMES, PROTOCOL,
                        on_result=seen.append, batch=batch)  # fmt: skip
     assert [r.name for r in seen] == ["r0"][: len(seen)]  # nothing after the failing robot
@@ -106,7 +106,7 @@ def test_an_episode_that_does_not_end_is_a_one_line_error(batch):
 def test_a_bad_batch_is_a_one_line_error():
     for bad in (0, -1, 1.5, True):
         with pytest.raises(ConfigError, match="evaluation batch: expected a positive integer"):
-            rollout_robots(ScriptedPolicy(), identity_normalizer(), make_varied, NAMES,
+            evaluate_robots(ScriptedPolicy(), identity_normalizer(), make_varied, NAMES,
                            PROTOCOL, batch=bad)  # fmt: skip
 
 
@@ -126,7 +126,7 @@ def test_the_real_controller_on_real_robots_gives_the_same_returns_batched():
     protocol = EvalProtocol(episodes=3, envs_per_robot=2, episode_steps=40, seed=3,
                             terminate_on_fall=True)  # fmt: skip
     make_env, _ = suite_factory(Suite(suite.root, names), "ft", protocol, 12)
-    run = functools.partial(rollout_robots, loaded.policy, loaded.obs_norm, make_env, names,
+    run = functools.partial(evaluate_robots, loaded.policy, loaded.obs_norm, make_env, names,
                             protocol)  # fmt: skip
     expected = run(batch=1)
     _assert_same(run(batch=2), expected)

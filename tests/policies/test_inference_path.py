@@ -8,7 +8,7 @@ from pathlib import Path
 import torch
 
 from modumorph.policies import make_policy
-from modumorph.policies.rollout import RolloutStepper
+from modumorph.policies.stepper import RolloutStepper
 
 
 def test_no_hidden_per_robot_store_and_no_cache_flag(robots, obs_of):
@@ -26,19 +26,20 @@ def test_no_hidden_per_robot_store_and_no_cache_flag(robots, obs_of):
         assert "cache" not in inspect.signature(getattr(policy, name)).parameters, name
 
 
-def test_no_import_circle_between_the_model_and_the_rollout_path():
-    """actor_critic.py imports nothing of rollout.py (which builds on it), not even lazily."""
+def test_no_import_circle_between_the_model_and_the_stepper():
+    """actor_critic.py imports nothing of stepper.py (which builds on it), not even lazily."""
     import modumorph.policies.actor_critic as ac
 
     tree = ast.parse(Path(ac.__file__).read_text())
     names = [n.module or "" for n in ast.walk(tree) if isinstance(n, ast.ImportFrom)]
     names += [a.name for n in ast.walk(tree) if isinstance(n, ast.Import) for a in n.names]
-    assert not [n for n in names if n.endswith("rollout")]
+    assert not [n for n in names if n.endswith("stepper")]
 
 
 def test_act_with_a_generator_draws_in_both_modes(robots, obs_of):
     """Seeded sampling: the noise comes from the generator, drawn even for the mean, so both
-    modes leave the generator in the same state (evaluation relies on it)."""
+    modes leave the generator in the same state; the sample is the masked mean plus
+    ``exp(log_std) * noise``, the sum the evaluation's episode loop forms with its own noise."""
     policy = make_policy("modumorph", size="small").eval()
     ids = torch.tensor([0, 3])
     obs = obs_of(ids)

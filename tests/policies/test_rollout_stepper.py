@@ -10,7 +10,7 @@ import torch
 from modumorph.errors import ModumorphError
 from modumorph.policies import make_policy
 from modumorph.policies.grouping import TokenLayout
-from modumorph.policies.rollout import RolloutStepper
+from modumorph.policies.stepper import RolloutStepper
 from tests.policies import per_sample
 
 ATOL = 1e-5

@@ -17,9 +17,9 @@ from modumorph.fileio import os_error_text
 
 
 def _rollout(args) -> int:
-    from modumorph.commands.rollout import run_rollout
+    from modumorph.commands.random_rollout import run_random_rollout
 
-    return run_rollout(args)
+    return run_random_rollout(args)
 
 
 def _train(args) -> int:

@@ -30,7 +30,7 @@ def _render(args) -> int:
         steps=args.steps, task=args.task, seed=args.seed, deterministic=args.deterministic,
         width=args.width, height=args.height, fps=args.fps,
     )  # fmt: skip
-    ro = result.rollout
+    ro = result.trajectory
     mode = "mean" if args.deterministic else "sampled"
     print(f"{ro.robot} ({run.method} on {ro.task}): {ro.steps} steps, {mode} actions, "
           f"return {ro.rewards.sum():.1f}")  # fmt: skip

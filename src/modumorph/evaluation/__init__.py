@@ -1,7 +1,8 @@
 """modumorph.evaluation: zero-shot evaluation of trained runs and comparison across seeds.
 
 - :mod:`.loading`: ``load_run_policy(run_dir)`` -> policy, frozen normaliser, config.
-- :mod:`.zero_shot`: the rollout engine (``EvalProtocol``, ``rollout_robots``).
+- :mod:`.zero_shot`: zero-shot evaluation (``EvalProtocol``, ``evaluate_robots``); its engines
+  in :mod:`.zero_shot_engines`, all stepping through :mod:`.episode_loop`.
 - :mod:`.evaluate`: an evaluation of a run on a suite, resumable, with its files.
 - :mod:`.unseen`: which evaluation robots are distinct and unseen in training, and
   ``zero_shot_means`` (the published split and the distinct unseen robots).

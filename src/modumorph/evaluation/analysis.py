@@ -1,12 +1,13 @@
-"""Rollouts of a trained run for analysis: attention maps, action correlation, synergy.
+"""Trajectories of a trained run for analysis: attention maps, action correlation, synergy.
 
-A figure of a robot is only as honest as the rollout behind it, so everything here starts from
-one function, :func:`run_rollout`, which replays the trained policy on one robot exactly as the
-trainer saw it (frozen observation normaliser, the run's token count, mean or sampled actions)
-and records what the analyses need: the applied actuator controls, the attention of the first
-observation and, on request, rendered frames. Videos (:mod:`.video`) and the run report
-(:mod:`.report`) reuse the same rollout, so a filmstrip and the correlation matrix next to it
-come from the same trajectory.
+A figure of a robot is only as honest as the trajectory behind it, so everything here starts
+from one function, :func:`record_trajectory`, which replays the trained policy on one robot
+exactly as the trainer saw it (frozen observation normaliser, the run's token count, mean or
+sampled actions) through the evaluation's one episode loop (:mod:`.episode_loop`) and records
+what the analyses need: the applied actuator controls, the attention of the first observation
+and, on request, rendered frames. Videos (:mod:`.video`) and the run report (:mod:`.report`)
+reuse the same trajectory, so a filmstrip and the correlation matrix next to it come from the
+same steps.
 
 Runs are opened with :func:`modumorph.evaluation.loading.load_run_policy` (re-exported here as
 ``load_run``), so a bad run directory gives the same one-line error everywhere.
@@ -64,10 +65,10 @@ def training_robot_paths(run: LoadedRun) -> list[Path]:
     )
 
 
-# -- one rollout ------------------------------------------------------------------------------
+# -- one trajectory ---------------------------------------------------------------------------
 @dataclass
-class Rollout:
-    """What one rollout of a policy on one robot recorded.
+class Trajectory:
+    """What :func:`record_trajectory` recorded of a policy on one robot.
 
     ``controls`` are the actuator controls actually applied (clipped to each motor's
     ``ctrlrange``), one row per step, columns in actuator order (``joint_names``).
@@ -101,7 +102,7 @@ def evenly_spaced(steps: int, count: int) -> list[int]:
     return sorted({int(round(i)) for i in np.linspace(0, steps - 1, count)})
 
 
-def run_rollout(
+def record_trajectory(
     run: LoadedRun,
     robot: str | Path,
     *,
@@ -112,20 +113,19 @@ def run_rollout(
     render: bool | Iterable[int] = False,
     width: int = 320,
     height: int = 240,
-) -> Rollout:
-    """Roll the run's policy out for ``steps`` env steps on ``robot``.
+) -> Trajectory:
+    """The run's policy for ``steps`` env steps on ``robot``.
 
     ``render``: False (no frames), True (a frame after every step) or step indices (a frame
     after just those steps, so a filmstrip does not pay for a whole video). Falls do not end
     the episode (as in the paper's videos); an episode that ends by truncation or instability
-    is reset and the rollout goes on. Actions are sampled with the policy's std from a
+    is reset and the recording goes on. Actions are sampled with the policy's std from a
     generator seeded by ``seed`` unless ``deterministic`` (the mean).
     """
-    import torch
-
     from modumorph.envs.unimal_env import EnvConfig, UnimalEnv
-    from modumorph.policies.threads import inference_threads
     from modumorph.robots.morphology import load_morphology
+
+    from .episode_loop import EpisodeLoop
 
     if steps < 1:
         raise ModumorphError(f"steps must be at least 1, got {steps}")
@@ -150,62 +150,99 @@ def run_rollout(
         render_height=height,
     )
     env = UnimalEnv(morph, task_name, render_mode="rgb_array" if wanted else None, config=env_cfg)
-    b = env.obs_builder
-    lo = env.model.actuator_ctrlrange[b.ctrl_ids, 0]
-    hi = env.model.actuator_ctrlrange[b.ctrl_ids, 1]
-    policy = run.policy
-    policy.eval()
-    gen = torch.Generator().manual_seed(seed)
-    ids = torch.zeros(1, dtype=torch.long)
-    controls = np.zeros((steps, morph.dof), dtype=np.float64)
-    rewards = np.zeros(steps, dtype=np.float64)
-    returns: list[float] = []
-    attention: np.ndarray | None = None
-    frames: list[np.ndarray] = []
-    frame_steps: list[int] = []
-    n = morph.num_tokens
-    episode = 0.0
-    # One sample per step: torch's intra-op threads only add hand-off overhead at B = 1.
+    recorder = _Recorder(env, morph, steps, seed, deterministic, wanted)
     try:
-        with inference_threads(1):
-            obs, _ = env.reset(seed=seed)
-            for t in range(steps):
-                tobs = _torch_obs(run, obs)
-                record: list | None = [] if t == 0 else None
-                with torch.no_grad():
-                    action, _, _ = policy.act(
-                        tobs, ids, deterministic, generator=gen, with_value=False, record=record
-                    )
-                if record:
-                    attention = np.stack([a[0, :, :n, :n].float().numpy() for a in record])
-                act = action[0].numpy()
-                controls[t] = np.clip(act[b.ctrl_token, b.ctrl_slot], lo, hi)
-                obs, reward, terminated, truncated, _ = env.step(act)
-                rewards[t] = reward
-                episode += float(reward)
-                if t in wanted:
-                    frames.append(_render(env))
-                    frame_steps.append(t)
-                if terminated or truncated:
-                    returns.append(episode)
-                    episode = 0.0
-                    obs, _ = env.reset(seed=seed + len(returns))
+        EpisodeLoop(run.policy, run.policy.obs_norm).run(_BatchOfOne(env), recorder)
     finally:
         env.close()
-    return Rollout(
+    return Trajectory(
         robot=morph.name,
         method=run.method,
         task=task_name,
         limb_names=[limb.name for limb in morph.limbs],
         joint_names=[j.name for j in morph.joints],
-        controls=controls,
-        rewards=rewards,
-        episode_returns=returns,
-        attention=attention,
+        controls=recorder.controls,
+        rewards=recorder.rewards,
+        episode_returns=recorder.returns,
+        attention=recorder.attention,
         attention_fixed=uses_fixed_attention(run),
-        frames=frames,
-        frame_steps=frame_steps,
+        frames=recorder.frames,
+        frame_steps=recorder.frame_steps,
     )
+
+
+class _BatchOfOne:
+    """One env as a batch of one for the episode loop (observations gain a leading axis,
+    the action loses it)."""
+
+    def __init__(self, env):
+        self.env = env
+
+    def reset(self, seed: int):
+        obs, info = self.env.reset(seed=seed)
+        return {k: v[None] for k, v in obs.items()}, info
+
+    def step(self, action: np.ndarray):
+        obs, reward, terminated, truncated, info = self.env.step(action[0])
+        return {k: v[None] for k, v in obs.items()}, reward, terminated, truncated, info
+
+
+class _Recorder:
+    """The episode loop's observer for :func:`record_trajectory`: ``steps`` steps of one
+    robot, its controls, rewards, returns, the first observation's attention and the frames
+    of the steps ``wanted``; an episode that ends is reset (from ``seed`` + episodes so far)
+    and the recording goes on."""
+
+    def __init__(self, env, morph, steps: int, seed: int, deterministic: bool, wanted: set[int]):
+        import torch
+
+        self.env, self.steps, self.seed, self.wanted = env, steps, seed, wanted
+        self.tokens = morph.num_tokens  # the real limb tokens
+        self.gen = None if deterministic else torch.Generator().manual_seed(seed)
+        self.ids = torch.zeros(1, dtype=torch.long)  # the single robot
+        b = env.obs_builder
+        self.ctrl = (b.ctrl_token, b.ctrl_slot)
+        self.lo = env.model.actuator_ctrlrange[b.ctrl_ids, 0]
+        self.hi = env.model.actuator_ctrlrange[b.ctrl_ids, 1]
+        self.controls = np.zeros((steps, morph.dof), dtype=np.float64)
+        self.rewards = np.zeros(steps, dtype=np.float64)
+        self.returns: list[float] = []
+        self.attention: np.ndarray | None = None
+        self.frames: list[np.ndarray] = []
+        self.frame_steps: list[int] = []
+        self.t, self.episode = 0, 0.0
+        self._record: list | None = None
+
+    def start(self, env):
+        obs, _ = env.reset(seed=self.seed)
+        return obs, self.ids
+
+    def noise(self, shape):
+        import torch
+
+        return None if self.gen is None else torch.randn(shape, generator=self.gen)
+
+    def record(self):
+        self._record = [] if self.t == 0 else None
+        return self._record
+
+    def stepped(self, env, action, obs, reward, terminated, truncated, info):
+        t = self.t
+        if self._record:
+            n = self.tokens
+            self.attention = np.stack([a[0, :, :n, :n].float().numpy() for a in self._record])
+        self.controls[t] = np.clip(action[0][self.ctrl], self.lo, self.hi)
+        self.rewards[t] = reward
+        self.episode += float(reward)
+        if t in self.wanted:
+            self.frames.append(_render(self.env))
+            self.frame_steps.append(t)
+        if terminated or truncated:
+            self.returns.append(self.episode)
+            self.episode = 0.0
+            obs, _ = env.reset(seed=self.seed + len(self.returns))
+        self.t += 1
+        return None if self.t == self.steps else (obs, self.ids)
 
 
 def _render(env) -> np.ndarray:
@@ -223,13 +260,6 @@ def _render(env) -> np.ndarray:
             f"rendering failed with MUJOCO_GL={gl} ({first}); set MUJOCO_GL=egl before "
             "mujoco is imported and install libegl1 libegl-mesa0 libgl1"
         ) from None
-
-
-def _torch_obs(run: LoadedRun, obs: dict[str, np.ndarray]) -> dict:
-    """One env observation as a batch of one, normalised by the run's policy."""
-    from modumorph.policies.inputs import torch_observation
-
-    return torch_observation({k: v[None] for k, v in obs.items()}, run.policy.obs_norm)
 
 
 # -- attention ----------------------------------------------------------------------------------
@@ -252,23 +282,23 @@ class AttentionMaps:
         return int(self.weights.shape[1])
 
 
-def attention_maps(rollout: Rollout) -> AttentionMaps:
-    """The attention recorded by ``rollout``; an MLP has none (one-line error)."""
-    if rollout.attention is None or rollout.attention.size == 0:
-        raise ModumorphError(f"{rollout.method}: this controller has no attention to show")
+def attention_maps(trajectory: Trajectory) -> AttentionMaps:
+    """The attention recorded by ``trajectory``; an MLP has none (one-line error)."""
+    if trajectory.attention is None or trajectory.attention.size == 0:
+        raise ModumorphError(f"{trajectory.method}: this controller has no attention to show")
     return AttentionMaps(
-        robot=rollout.robot,
-        method=rollout.method,
-        limb_names=list(rollout.limb_names),
-        weights=rollout.attention,
-        fixed=rollout.attention_fixed,
+        robot=trajectory.robot,
+        method=trajectory.method,
+        limb_names=list(trajectory.limb_names),
+        weights=trajectory.attention,
+        fixed=trajectory.attention_fixed,
     )
 
 
 # -- action correlation -----------------------------------------------------------------------
 @dataclass(frozen=True)
 class ActionCorrelation:
-    """Pearson correlation of a robot's actuator controls over a rollout (dof x dof)."""
+    """Pearson correlation of a robot's actuator controls over a trajectory (dof x dof)."""
 
     robot: str
     method: str
@@ -300,13 +330,13 @@ def correlation_matrix(controls: np.ndarray) -> np.ndarray:
     return corr
 
 
-def action_correlation(rollout: Rollout) -> ActionCorrelation:
+def action_correlation(trajectory: Trajectory) -> ActionCorrelation:
     return ActionCorrelation(
-        robot=rollout.robot,
-        method=rollout.method,
-        joint_names=list(rollout.joint_names),
-        matrix=correlation_matrix(rollout.controls),
-        steps=rollout.steps,
+        robot=trajectory.robot,
+        method=trajectory.method,
+        joint_names=list(trajectory.joint_names),
+        matrix=correlation_matrix(trajectory.controls),
+        steps=trajectory.steps,
     )
 
 
@@ -341,10 +371,12 @@ def suite_synergy(
     deterministic: bool = False,
 ) -> SuiteSynergy:
     """The paper's synergy number of a policy over a suite: the mean over robots of each
-    robot's mean absolute off-diagonal action correlation over one rollout."""
+    robot's mean absolute off-diagonal action correlation over one trajectory."""
     per_robot: dict[str, float] = {}
     for path in robots:
-        ro = run_rollout(run, path, task=task, steps=steps, seed=seed, deterministic=deterministic)
+        ro = record_trajectory(
+            run, path, task=task, steps=steps, seed=seed, deterministic=deterministic
+        )
         per_robot[ro.robot] = synergy(correlation_matrix(ro.controls))
     return SuiteSynergy(per_robot, mean_synergy(per_robot.values()))
 

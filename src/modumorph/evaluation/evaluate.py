@@ -38,7 +38,7 @@ from modumorph.evaluation.zero_shot import (
     EvalProtocol,
     RobotResult,
     check_tokens,
-    rollout_robots,
+    evaluate_robots,
     suite_factory,
 )
 from modumorph.fileio import write_text_atomic
@@ -274,7 +274,7 @@ def evaluate_to(
             progress.robot(count, len(names), result)
 
     try:
-        rollout_robots(policy, obs_norm, make_env, env_names, protocol, workers, todo, record)
+        evaluate_robots(policy, obs_norm, make_env, env_names, protocol, workers, todo, record)
     except Exception:
         if fresh and not ev.results:  # nothing to continue: leave no incomplete folder
             shutil.rmtree(directory, ignore_errors=True)

@@ -41,7 +41,7 @@ from .analysis import (
     has_attention,
     load_run,
     mean_synergy,
-    run_rollout,
+    record_trajectory,
     suite_synergy,
     training_robot_paths,
 )
@@ -326,7 +326,7 @@ def _robot_section(
     run: LoadedRun, robot: Path, opts: ReportOptions, out: Path, root: Path
 ) -> tuple[str, float]:
     strip_steps = evenly_spaced(opts.steps, opts.frames)
-    ro = run_rollout(
+    ro = record_trajectory(
         run, robot, steps=opts.steps, seed=opts.seed, deterministic=opts.deterministic,
         render=True if opts.gif else strip_steps, width=opts.width, height=opts.height,
     )  # fmt: skip

@@ -1,6 +1,6 @@
 """Videos and filmstrips of a trained policy, rendered headless on the CPU.
 
-Frames come from :func:`.analysis.run_rollout` with the env's tracking camera (MuJoCo's
+Frames come from :func:`.analysis.record_trajectory` (the evaluation's one episode loop) with the env's tracking camera (MuJoCo's
 offscreen renderer; on a machine without a display set ``MUJOCO_GL=egl`` before mujoco is
 imported and install Debian's ``libegl1 libegl-mesa0 libgl1``: Mesa's llvmpipe renders on
 the CPU).
@@ -29,7 +29,7 @@ import numpy as np
 
 from modumorph.errors import ModumorphError
 
-from .analysis import LoadedRun, Rollout, evenly_spaced, load_run, run_rollout
+from .analysis import LoadedRun, Trajectory, evenly_spaced, load_run, record_trajectory
 
 VIDEO_SUFFIXES = (".gif", ".mp4")
 
@@ -155,9 +155,9 @@ def write_filmstrip(
 
 @dataclass
 class RenderResult:
-    """What :func:`render` wrote, and the rollout it came from."""
+    """What :func:`render` wrote, and the trajectory it came from."""
 
-    rollout: Rollout
+    trajectory: Trajectory
     video: Path | None = None
     filmstrip: Path | None = None
     frames: int = 0  # frames written to the video
@@ -178,7 +178,7 @@ def render(
     height: int = 240,
     fps: float | None = None,
 ) -> RenderResult:
-    """Roll the run's policy out on ``robot`` and write a video and/or a filmstrip.
+    """Record the run's policy on ``robot`` and write a video and/or a filmstrip.
 
     A video holds one frame after each of the ``steps`` steps; with only a filmstrip asked for,
     just its ``filmstrip_frames`` frames are rendered. ``fps`` defaults to real time (the
@@ -200,11 +200,11 @@ def render(
     loaded = run if isinstance(run, LoadedRun) else load_run(run)
     strip_steps = evenly_spaced(steps, filmstrip_frames)
     frames_at: bool | list[int] = True if video is not None else strip_steps
-    ro = run_rollout(
+    ro = record_trajectory(
         loaded, robot, task=task, steps=steps, seed=seed, deterministic=deterministic,
         render=frames_at, width=width, height=height,
     )  # fmt: skip
-    result = RenderResult(rollout=ro)
+    result = RenderResult(trajectory=ro)
     if fps is None:
         from modumorph.envs.unimal_env import EnvConfig
 

@@ -9,7 +9,8 @@ on which other robots are evaluated, in which order, with how many workers or ho
 robots step together. That is what makes an evaluation both reproducible and resumable
 robot by robot.
 
-How the episodes are stepped is :mod:`.rollouts`: by default the blocks of several robots
+How the episodes are scheduled is :mod:`.zero_shot_engines` (both engines step through the
+one episode loop, :mod:`.episode_loop`): by default the blocks of several robots
 side by side in one vector env (``batch``), one policy call per step for all of them, each
 finished env slot refilled with the next episode; ``batch=1`` runs one robot's block at a
 time. This module holds the protocol, the entry point and the suite helpers.
@@ -28,17 +29,16 @@ from modumorph.envs.tasks import TASKS
 from modumorph.envs.unimal_env import EnvConfig
 from modumorph.envs.vector import MultiRobotVectorEnv
 from modumorph.errors import ConfigError, ModumorphError
-from modumorph.evaluation.rollouts import (
+from modumorph.evaluation.episode_loop import EpisodeLoop
+from modumorph.evaluation.zero_shot_engines import (
     EpisodeQueue,
     EvalSampler,
     RobotResult,
     run_batched,
     run_per_robot,
 )
-from modumorph.evaluation.rollouts import block_seeds as block_seeds
-from modumorph.policies.actor_critic import ActorCritic
+from modumorph.evaluation.zero_shot_engines import block_seeds as block_seeds
 from modumorph.policies.normalize import ObsNormalizer
-from modumorph.policies.rollout import RolloutStepper
 from modumorph.robots.suites import Suite
 
 PROTOCOL_EPISODES = {"paper": 64, "published": 32}
@@ -179,19 +179,21 @@ def make_protocol(
 
 
 class Actor(Protocol):
-    """What the evaluator needs of a policy (``ActorCritic`` has it; tests script it).
-
-    The batched rollout takes the masked mean and the mean from
-    ``sample_action(inp, True)`` and adds ``exp(log_std) * noise`` to the mean itself,
-    the way ``sample_action`` does, with each episode's own noise rows."""
+    """What the evaluator needs of a policy (``ActorCritic`` has it; tests script it): its
+    one acting call, whose mean (``deterministic=True``) the episode loop takes and adds
+    ``exp(log_std) * noise`` to, with each episode's own noise rows."""
 
     log_std: torch.Tensor
 
-    def prepare(self, obs: dict[str, torch.Tensor], robot_ids: torch.Tensor | None = None): ...
-
-    def sample_action(
-        self, inp, deterministic: bool = False, generator: torch.Generator | None = None
-    ) -> tuple[torch.Tensor, torch.Tensor]: ...
+    def act(
+        self,
+        obs: dict[str, torch.Tensor],
+        robot_ids: torch.Tensor | None = None,
+        deterministic: bool = False,
+        *,
+        with_value: bool = True,
+        record: list[torch.Tensor] | None = None,
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]: ...
 
     def eval(self): ...
 
@@ -202,7 +204,7 @@ def default_batch(protocol: EvalProtocol) -> int:
     return max(1, protocol.envs_per_robot // protocol.block)
 
 
-def rollout_robots(
+def evaluate_robots(
     policy: Actor,
     obs_norm: ObsNormalizer,
     make_env: Callable,
@@ -217,7 +219,8 @@ def rollout_robots(
 
     ``make_env(robot_id) -> env`` must be picklable when ``workers > 0``. ``batch``: the
     robots whose blocks step side by side (default :func:`default_batch`); 1 runs the
-    robots one after the other (:mod:`.rollouts`). The returns are the same either way.
+    robots one after the other (:mod:`.zero_shot_engines`). The returns are the same either
+    way.
     ``on_result`` is called after each robot, in ``todo`` order (the evaluator writes it to
     disk there). Returns the results in order.
     """
@@ -227,6 +230,7 @@ def rollout_robots(
         raise ConfigError(f"evaluation batch: expected a positive integer, got {batch!r}")
     if not todo:
         return []
+    loop = EpisodeLoop(policy, obs_norm)  # one per evaluation: its per-slot cache serves all
     queue = None if batch == 1 else EpisodeQueue(names, protocol, todo)
     sampler = EvalSampler(len(names), None if queue is None else queue.upcoming)
     slots = protocol.block if queue is None else min(batch * protocol.block, len(queue))
@@ -235,20 +239,11 @@ def rollout_robots(
         make_env, len(names), slots, sampler, num_workers=workers, seed=protocol.seed,
         max_cached_envs=2 * per_worker, auto_update_sampler=queue is not None,
     )  # fmt: skip
-    policy.eval()
-    # The rollout fast path (per-env-slot per-robot work) for a real policy; the policy does
-    # not change during an evaluation, so one stepper serves every robot.
-    prepare = RolloutStepper(policy).prepare if isinstance(policy, ActorCritic) else policy.prepare
-    threads = torch.get_num_threads()
-    # Batches are at most a few hundred token rows: one thread is fastest (several threads
-    # on small matrices mostly wait for each other) and leaves the cores to the simulators.
-    torch.set_num_threads(1)
     try:
         if queue is None:
-            return run_per_robot(policy, prepare, obs_norm, envs, names, protocol, todo, on_result)
-        return run_batched(policy, prepare, obs_norm, envs, queue, on_result)
+            return run_per_robot(loop, envs, names, protocol, todo, on_result)
+        return run_batched(loop, envs, queue, on_result)
     finally:
-        torch.set_num_threads(threads)
         envs.close()
 
 

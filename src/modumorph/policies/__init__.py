@@ -33,7 +33,7 @@ from .presets import (
     resolve_method,
     resolve_task,
 )
-from .rollout import RolloutStepper
+from .stepper import RolloutStepper
 from .synthetic import SyntheticRobots, random_robots
 
 __all__ = [

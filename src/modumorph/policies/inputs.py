@@ -5,7 +5,7 @@ converted and grouped by robot.
 leading batch axis) to the policy's tensors, normalised by the policy's own normaliser: the
 trainer (which also updates the statistics), the evaluator and the analysis all go through it.
 :class:`PolicyInput` is built once per call (by :meth:`ActorCritic.prepare` for the plain
-forward, by :class:`~modumorph.policies.rollout.RolloutStepper` for rollouts) and read by both
+forward, by :class:`~modumorph.policies.stepper.RolloutStepper` for rollouts) and read by both
 networks, so that the actor and the critic never check, convert or group the batch twice.
 """
 

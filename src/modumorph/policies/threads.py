@@ -2,8 +2,9 @@
 
 Rollout batches are tiny (at most a few envs x tokens rows): one intra-op thread is faster
 than several, whose hand-off dominates small matrices, and leaves the other cores to the
-simulators. Every loop that acts (training, zero-shot evaluation, analysis and rendering)
-runs its inference under :func:`inference_threads`, which puts the caller's count back.
+simulators. Both loops that act, training's collector and evaluation's episode loop (which
+zero-shot evaluation, analysis and rendering step through), run their inference under
+:func:`inference_threads`, which puts the caller's count back.
 """
 
 from __future__ import annotations

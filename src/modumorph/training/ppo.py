@@ -15,7 +15,7 @@ import numpy as np
 import torch
 
 from modumorph.policies.actor_critic import ActorCritic
-from modumorph.policies.rollout import RolloutStepper
+from modumorph.policies.stepper import RolloutStepper
 from modumorph.runs.config import PPOConfig
 from modumorph.training.distributed import DistContext
 from modumorph.training.reward_scale import RewardScaler, sync_statistics

@@ -36,7 +36,7 @@ import torch
 
 from modumorph.policies import METHODS, export_policy, make_policy, random_robots
 from modumorph.policies.actor_critic import ActorCritic
-from modumorph.policies.rollout import RolloutStepper
+from modumorph.policies.stepper import RolloutStepper
 
 _PER_SAMPLE: dict[int, ActorCritic] = {}
 

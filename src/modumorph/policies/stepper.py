@@ -1,8 +1,9 @@
-"""The rollout fast path: the policy's per-robot work kept per env slot between steps.
+"""The per-env-slot inference cache: the policy's per-robot work kept per slot between steps.
 
 Split from :mod:`.actor_critic` because it is an optimisation of :meth:`ActorCritic.act` /
-:meth:`ActorCritic.value` for rollouts, not part of the model: the caller creates one
-``RolloutStepper(policy)`` per rollout. It uses only the policy's public methods.
+:meth:`ActorCritic.value` for loops that step the same env slots again and again (training's
+rollouts, the evaluation's episode loop), not part of the model: the caller creates one
+``RolloutStepper(policy)`` per loop. It uses only the policy's public methods.
 """
 
 from __future__ import annotations

@@ -18,7 +18,7 @@ from modumorph.robots.morphology import load_morphology
 from modumorph.robots.suites import resolve_suite
 
 
-def run_rollout(args) -> int:
+def run_random_rollout(args) -> int:
     """The command line's flags, passed on as typed arguments."""
     return random_rollout(
         args.robots, args.task, num_envs=args.num_envs, workers=args.workers, steps=args.steps,

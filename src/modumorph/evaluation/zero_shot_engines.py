@@ -1,4 +1,8 @@
-"""The two rollout engines of a zero-shot evaluation: robot by robot, or many robots at once.
+"""The two engines of a zero-shot evaluation: robot by robot, or many robots at once.
+
+Both are observers of the one episode loop (:class:`~.episode_loop.EpisodeLoop`): they
+decide which episode runs in which env slot, with which reset seed and which action noise,
+and what each episode returned; the loop steps the envs and acts.
 
 Both run the same episodes (:mod:`.zero_shot` says which): env ``k`` of block ``j`` of a
 robot starts from the seed that env ``k`` of a ``protocol.block``-env vector env gets at
@@ -29,7 +33,8 @@ import torch
 
 from modumorph.envs.vector import first_episode_seed
 from modumorph.errors import ModumorphError
-from modumorph.policies.inputs import torch_observation
+
+from .episode_loop import EpisodeLoop
 
 
 @dataclass
@@ -75,7 +80,7 @@ def _unstable(info: dict, i: int) -> bool:
 # -- robot by robot -----------------------------------------------------------------------------
 
 
-def run_per_robot(policy, prepare, obs_norm, envs, names, protocol, todo, on_result) -> list:
+def run_per_robot(loop: EpisodeLoop, envs, names, protocol, todo, on_result) -> list:
     """Each robot's blocks in turn in ``envs`` (``protocol.block`` envs; its sampler
     ``.robot`` is set to the robot evaluated, so that autoresets stay on it)."""
     out = []
@@ -83,50 +88,57 @@ def run_per_robot(policy, prepare, obs_norm, envs, names, protocol, todo, on_res
         envs.sampler.robot = robot
         result = RobotResult(names[robot])
         for j, count in enumerate(block_counts(protocol)):
-            _run_block(policy, prepare, obs_norm, envs, robot, j, count, protocol, result)
+            loop.run(envs, _OneBlock(robot, j, count, protocol, result))
         out.append(result)
         if on_result is not None:
             on_result(result)
     return out
 
 
-def _run_block(
-    policy, prepare, obs_norm, envs, robot: int, j: int, count: int, protocol, result
-) -> None:
-    """First episode of ``count`` of the block's envs (the rest run but are not recorded)."""
-    env_seed, noise_seed = block_seeds(protocol.seed, result.name, j)
-    gen = torch.Generator().manual_seed(noise_seed)
-    n = envs.num_envs
-    obs, info = envs.reset(seed=env_seed, options={"robot_ids": [robot] * n})
-    returns = np.zeros(n)
-    lengths = np.zeros(n, np.int64)
-    unstable = np.zeros(n, bool)
-    done = np.zeros(n, bool)
-    done[count:] = True
-    for _ in range(protocol.episode_steps + 1):
-        if done.all():
-            break
-        action = _act(policy, prepare, obs_norm, obs, info["robot_id"], protocol.deterministic, gen)
-        obs, _, _, _, info = envs.step(action)
+class _OneBlock:
+    """The loop's observer for block ``j`` of a robot: the first episode of ``count`` of the
+    envs, added to ``result`` (the rest run but are not recorded)."""
+
+    def __init__(self, robot: int, j: int, count: int, protocol, result: RobotResult):
+        self.robot, self.count, self.protocol, self.result = robot, count, protocol, result
+        self.env_seed, noise_seed = block_seeds(protocol.seed, result.name, j)
+        self.gen = torch.Generator().manual_seed(noise_seed)
+
+    def start(self, envs):
+        n = envs.num_envs
+        obs, info = envs.reset(seed=self.env_seed, options={"robot_ids": [self.robot] * n})
+        self.returns = np.zeros(n)
+        self.lengths = np.zeros(n, np.int64)
+        self.unstable = np.zeros(n, bool)
+        self.done = np.zeros(n, bool)
+        self.done[self.count :] = True
+        self.steps = 0
+        return obs, info["robot_id"]
+
+    def noise(self, shape):
+        """One ``(block, S, 2)`` draw of the block's generator per step."""
+        return None if self.protocol.deterministic else torch.randn(shape, generator=self.gen)
+
+    def record(self):
+        return None
+
+    def stepped(self, envs, action, obs, reward, terminated, truncated, info):
+        self.steps += 1
         if "_episode" in info:
-            for i in np.flatnonzero(info["_episode"] & ~done):
-                returns[i] = info["episode"]["r"][i]
-                lengths[i] = info["episode"]["l"][i]
-                unstable[i] = _unstable(info, i)
-                done[i] = True
-    if not done.all():
-        raise _not_ended(result.name, protocol)
-    result.returns.extend(float(r) for r in returns[:count])
-    result.lengths.extend(int(x) for x in lengths[:count])
-    result.unstable += int(unstable[:count].sum())
-
-
-def _act(policy, prepare, obs_norm, obs, robot_ids, deterministic: bool, gen) -> np.ndarray:
-    tobs = torch_observation(obs, obs_norm)
-    with torch.inference_mode():
-        inp = prepare(tobs, torch.as_tensor(robot_ids))
-        # The noise is drawn from ``gen`` in both modes (see ActorCritic.sample_action).
-        return policy.sample_action(inp, deterministic, gen)[0].numpy()
+            for i in np.flatnonzero(info["_episode"] & ~self.done):
+                self.returns[i] = info["episode"]["r"][i]
+                self.lengths[i] = info["episode"]["l"][i]
+                self.unstable[i] = _unstable(info, i)
+                self.done[i] = True
+        if self.done.all():
+            count, result = self.count, self.result
+            result.returns.extend(float(r) for r in self.returns[:count])
+            result.lengths.extend(int(x) for x in self.lengths[:count])
+            result.unstable += int(self.unstable[:count].sum())
+            return None
+        if self.steps > self.protocol.episode_steps:
+            raise _not_ended(self.result.name, self.protocol)
+        return obs, info["robot_id"]
 
 
 # -- many robots at once ------------------------------------------------------------------------
@@ -209,33 +221,59 @@ class EpisodeQueue:
         return out
 
 
-def run_batched(policy, prepare, obs_norm, envs, queue: EpisodeQueue, on_result) -> list:
+def run_batched(loop: EpisodeLoop, envs, queue: EpisodeQueue, on_result) -> list:
     """The episodes of ``queue`` in the slots of ``envs`` (whose sampler autoresets onto
     ``queue.upcoming``, see :class:`EvalSampler`), each finished slot refilled at once;
     results and ``on_result`` in ``todo`` order, each robot once it and every robot
     before it have ended."""
-    protocol, n = queue.protocol, envs.num_envs
-    slot: list[tuple[_Block, int] | None] = [None] * n  # (block, env k) of each slot
-    steps = np.zeros(n, np.int64)  # steps of each slot's episode so far
-    out: list[RobotResult] = []
+    slots = _Slots(queue, on_result)
+    loop.run(envs, slots)
+    return slots.out
 
-    def start(free: list[int], obs):
-        items = queue.pop(len(free))
+
+class _Slots:
+    """The loop's observer for the batched engine: which episode runs in each env slot."""
+
+    def __init__(self, queue: EpisodeQueue, on_result):
+        self.queue, self.protocol, self.on_result = queue, queue.protocol, on_result
+        self.out: list[RobotResult] = []
+
+    def start(self, envs):
+        n = envs.num_envs
+        self.slot: list[tuple[_Block, int] | None] = [None] * n  # (block, env k) of each slot
+        self.steps = np.zeros(n, np.int64)  # steps of each slot's episode so far
+        obs, _ = envs.reset(options={"robot_ids": self.queue.upcoming(n)})
+        return self._fill(envs, list(range(n)), obs), envs.robot_ids
+
+    def _fill(self, envs, free: list[int], obs):
+        """The next episodes of the queue in the slots ``free`` (each from its own seed)."""
+        items = self.queue.pop(len(free))
         if not items:
             return obs
         for i, item in zip(free, items, strict=False):
-            slot[i], steps[i] = item, 0
+            self.slot[i], self.steps[i] = item, 0
         robots, seeds = [b.robot for b, _ in items], [b.seeds[k] for b, k in items]
         return envs.reset_envs(free[: len(items)], robots, seeds)
 
-    obs, _ = envs.reset(options={"robot_ids": queue.upcoming(n)})
-    obs = start(list(range(n)), obs)
-    while any(item is not None for item in slot):
-        action = _act_slots(policy, prepare, obs_norm, obs, envs.robot_ids, protocol, slot, steps)
-        obs, _, _, _, info = envs.step(action)
-        steps += 1
+    def noise(self, shape):
+        """Each running episode's row of its block's draw for its step; idle slots (their
+        episodes are not recorded) act with the mean."""
+        if self.protocol.deterministic:
+            return None
+        draw, idle = (self.protocol.block, *shape[1:]), torch.zeros(shape[1:])
+        rows = [
+            idle if item is None else item[0].noise(int(t), draw)[item[1]]
+            for item, t in zip(self.slot, self.steps, strict=True)
+        ]
+        return torch.stack(rows)
+
+    def record(self):
+        return None
+
+    def stepped(self, envs, action, obs, reward, terminated, truncated, info):
+        self.steps += 1
         ended = info["_episode"]
-        for i, item in enumerate(slot):
+        for i, item in enumerate(self.slot):
             if item is None:
                 continue
             block, k = item
@@ -246,35 +284,17 @@ def run_batched(policy, prepare, obs_norm, envs, queue: EpisodeQueue, on_result)
                 block.left -= 1
                 if not block.left:
                     block.draws = []  # every episode of the block has ended
-                slot[i] = None
-            elif steps[i] > protocol.episode_steps:
-                raise _not_ended(queue.names[block.robot], protocol)
-        for result in queue.ended():
-            out.append(result)
-            if on_result is not None:
-                on_result(result)
-        obs = start([int(i) for i in np.flatnonzero(ended)], obs)
-    return out
-
-
-def _act_slots(policy, prepare, obs_norm, obs, robot_ids, protocol, slot, steps) -> np.ndarray:
-    """Actions of every slot in one policy call; each running episode's noise is the row of
-    its block's draw for its step, added as ``ActorCritic.sample_action`` adds it. Idle
-    slots act with the mean (their episodes are not recorded)."""
-    tobs = torch_observation(obs, obs_norm)
-    with torch.inference_mode():
-        inp = prepare(tobs, torch.as_tensor(robot_ids))
-        action, mean = policy.sample_action(inp, True)
-        if protocol.deterministic:
-            return action.numpy()
-        shape, idle = (protocol.block, *mean.shape[1:]), torch.zeros(mean.shape[1:])
-        rows = [
-            idle if item is None else item[0].noise(int(t), shape)[item[1]]
-            for item, t in zip(slot, steps, strict=True)
-        ]
-        sampled = mean + torch.exp(policy.log_std.float()) * torch.stack(rows)
-        running = torch.tensor([item is not None for item in slot]).view(-1, 1, 1)
-        return torch.where((tobs["action_mask"] != 0) & running, sampled, action).numpy()
+                self.slot[i] = None
+            elif self.steps[i] > self.protocol.episode_steps:
+                raise _not_ended(self.queue.names[block.robot], self.protocol)
+        for result in self.queue.ended():
+            self.out.append(result)
+            if self.on_result is not None:
+                self.on_result(result)
+        obs = self._fill(envs, [int(i) for i in np.flatnonzero(ended)], obs)
+        if all(item is None for item in self.slot):
+            return None
+        return obs, envs.robot_ids
 
 
 # -- the sampler of both ------------------------------------------------------------------------
