@@ -45,7 +45,7 @@ def run_once(loaded, make_env, names, protocol, workers: int, batch: int) -> dic
 
     start = time.perf_counter()
     results = evaluate_robots(loaded.policy, loaded.obs_norm, make_env, names, protocol,
-                             workers=workers, batch=batch)  # fmt: skip
+                              workers=workers, batch=batch)  # fmt: skip
     seconds = time.perf_counter() - start
     steps = int(sum(sum(r.lengths) for r in results))
     return {"seconds": seconds, "env_steps": steps, "steps_per_s": steps / seconds,

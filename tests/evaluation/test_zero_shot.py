@@ -1,4 +1,4 @@
-"""The batched rollout (several robots' blocks per step) against the robot-by-robot one:
+"""The batched engine (several robots' blocks per step) against the robot-by-robot one:
 the same returns whatever the batch, order, subset or worker count; results in order."""
 
 from __future__ import annotations
@@ -86,8 +86,8 @@ def test_results_come_in_order_when_later_robots_end_first():
     yet every robot is handed on in order, each once, and only after it ended."""
     seen = []
     results = evaluate_robots(ScriptedPolicy(), identity_normalizer(),
-                             functools.partial(make_varied, long=11), NAMES, PROTOCOL,
-                             on_result=seen.append, batch=5)  # fmt: skip
+                              functools.partial(make_varied, long=11), NAMES, PROTOCOL,
+                              on_result=seen.append, batch=5)  # fmt: skip
     assert [r.name for r in seen] == [r.name for r in results] == list(NAMES)
     assert results[0].lengths == [11] * 5 and max(max(r.lengths) for r in results[1:]) < 11
     assert all(len(r.returns) == len(r.lengths) == 5 for r in results)
@@ -98,8 +98,8 @@ def test_an_episode_that_does_not_end_is_a_one_line_error(batch):
     seen = []
     with pytest.raises(ModumorphError, match=r"^robot r1: an episode did not end within 12 "):
         evaluate_robots(ScriptedPolicy(), identity_normalizer(),
-                       functools.partial(make_varied, endless=True), NAMES, PROTOCOL,
-                       on_result=seen.append, batch=batch)  # fmt: skip
+                        functools.partial(make_varied, endless=True), NAMES, PROTOCOL,
+                        on_result=seen.append, batch=batch)  # fmt: skip
     assert [r.name for r in seen] == ["r0"][: len(seen)]  # nothing after the failing robot
 
 
@@ -107,7 +107,7 @@ def test_a_bad_batch_is_a_one_line_error():
     for bad in (0, -1, 1.5, True):
         with pytest.raises(ConfigError, match="evaluation batch: expected a positive integer"):
             evaluate_robots(ScriptedPolicy(), identity_normalizer(), make_varied, NAMES,
-                           PROTOCOL, batch=bad)  # fmt: skip
+                            PROTOCOL, batch=bad)  # fmt: skip
 
 
 @pytest.mark.numerics
