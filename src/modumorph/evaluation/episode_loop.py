@@ -73,13 +73,15 @@ class EpisodeLoop:
     def run(self, env, observer: Observer) -> None:
         """Step ``env`` until ``observer`` is done."""
         with inference_threads(1):  # tiny batches: one thread, the cores to the simulators
+            with torch.inference_mode():
+                std = torch.exp(self.policy.log_std.float())  # the policy is frozen
             step = observer.start(env)
             while step is not None:
                 obs, robot_ids = step
-                action = self._act(obs, robot_ids, observer).numpy()
+                action = self._act(obs, robot_ids, std, observer).numpy()
                 step = observer.stepped(env, action, *env.step(action))
 
-    def _act(self, obs, robot_ids, observer: Observer) -> torch.Tensor:
+    def _act(self, obs, robot_ids, std: torch.Tensor, observer: Observer) -> torch.Tensor:
         tobs = torch_observation(obs, self.obs_norm)
         with torch.inference_mode():
             ids = torch.as_tensor(robot_ids)
@@ -89,5 +91,4 @@ class EpisodeLoop:
             noise = observer.noise(tuple(mean.shape))
             if noise is None:
                 return mean
-            std = torch.exp(self.policy.log_std.float())
             return torch.where(tobs["action_mask"] != 0, mean + std * noise, mean)
