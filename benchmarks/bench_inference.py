@@ -48,7 +48,7 @@ class OldPath:
 
 def _config(method: str, robots: str = "default"):
     """The cpu preset of ``method`` on ``robots`` (also bench_update.py's)."""
-    from modumorph.runs.config import resolve_train_config
+    from modumorph.runs.train_config import resolve_train_config
 
     layer = {"method": method, "eval_robots": None, "total_steps": 10**9, "robots": robots}
     return resolve_train_config("cpu", layer)

@@ -127,7 +127,7 @@ def base_layer(args) -> dict:
 
 
 def make_config(args, layer: dict):
-    from modumorph.runs.config import resolve_train_config
+    from modumorph.runs.train_config import resolve_train_config
 
     return resolve_train_config("cpu", base_layer(args), layer)
 

@@ -57,7 +57,7 @@ from _reference_harness import (  # noqa: E402
 from modumorph.errors import ModumorphError  # noqa: E402
 from modumorph.policies import SyntheticRobots, make_policy, random_robots  # noqa: E402
 from modumorph.runs.allocator import keep_freed_memory  # noqa: E402
-from modumorph.runs.config import cpu_supports_bf16  # noqa: E402
+from modumorph.runs.train_config import cpu_supports_bf16  # noqa: E402
 
 PRECISIONS = ("fp32", "bf16")
 # The learner speed goals: ours / published samples/s at paper size on a 2-core CPU.

@@ -102,7 +102,7 @@ def record_row(args, r: dict, first: dict) -> None:
 
 
 def make_config(args, preset: str, method: str):
-    from modumorph.runs.config import resolve_train_config
+    from modumorph.runs.train_config import resolve_train_config
 
     layer: dict = {"method": method, "task": "ft", "robots": args.robots, "seed": args.seed,
                    "eval_robots": None, "checkpoint_every": 10_000}  # fmt: skip

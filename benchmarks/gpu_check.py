@@ -42,8 +42,8 @@ from modumorph.policies.actor_critic import ActorCritic
 from modumorph.policies.synthetic import random_robots
 from modumorph.robots.generate import generate_suite
 from modumorph.robots.suites import open_suite
-from modumorph.runs.config import resolve_train_config
 from modumorph.runs.run_dir import RunDir
+from modumorph.runs.train_config import resolve_train_config
 from modumorph.training.distributed import DistContext
 from modumorph.training.ppo import ppo_update
 from modumorph.training.trainer import Trainer

@@ -13,13 +13,13 @@ from pathlib import Path
 PACKAGE = Path(__file__).resolve().parents[1] / "src" / "modumorph"
 
 # Lowest first; a module may import its own layer and any layer below it. The base modules
-# (errors, fileio, config: the typed-config helpers) are below everything.
+# (errors, fileio, typed_config: the typed-config helpers) are below everything.
 # Training and evaluation are siblings above ``runs`` (the files a run writes and its readers
 # read): evaluation imports nothing from training.
 LAYERS = (
     "base", "robots", "envs", "policies", "runs", "training", "evaluation", "study", "commands",
 )  # fmt: skip
-BASE = {"modumorph", "modumorph.errors", "modumorph.fileio", "modumorph.config"}
+BASE = {"modumorph", "modumorph.errors", "modumorph.fileio", "modumorph.typed_config"}
 # The entry point above the commands: ``python -m modumorph``.
 ENTRY = {"modumorph.__main__"}
 
@@ -155,9 +155,9 @@ def test_no_modules_import_each_other_in_a_circle():
 
 def test_the_checker_flags_an_import_from_evaluation_into_training():
     graph = {
-        "modumorph.evaluation.x": {"modumorph.training.trainer", "modumorph.runs.config"},
-        "modumorph.training.trainer": {"modumorph.runs.config"},
-        "modumorph.runs.config": {"modumorph.envs.tasks"},
+        "modumorph.evaluation.x": {"modumorph.training.trainer", "modumorph.runs.train_config"},
+        "modumorph.training.trainer": {"modumorph.runs.train_config"},
+        "modumorph.runs.train_config": {"modumorph.envs.tasks"},
         "modumorph.envs.tasks": {"modumorph.training.trainer"},
     }
     assert _upward(graph) == {

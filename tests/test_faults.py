@@ -472,7 +472,7 @@ def test_generate_refuses_an_existing_suite_without_force(suite, tmp_path, capsy
 
 def test_the_update_stops_on_a_nan_loss_before_stepping(monkeypatch):
     """The unit under the NaN fault: a NaN loss raises before the optimizer steps."""
-    from modumorph.runs.config import PPOConfig
+    from modumorph.runs.train_config import PPOConfig
 
     policy = torch.nn.Linear(2, 1)
     before = {k: v.clone() for k, v in policy.state_dict().items()}
@@ -554,7 +554,7 @@ def test_the_refusals_take_seconds_and_little_memory_as_processes(suite, tmp_pat
     """Each refusal above as the user meets it, a separate process: one line within 30 s,
     under 1 GB of resident memory, nothing left behind."""
     from modumorph.runs import memory
-    from modumorph.runs.config import resolve_train_config
+    from modumorph.runs.train_config import resolve_train_config
     from tests.test_memory import run_modumorph
 
     out, cache = tmp_path / "big", tmp_path / "cache"

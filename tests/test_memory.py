@@ -30,7 +30,7 @@ from modumorph.policies.normalize import ObsNormalizer
 from modumorph.robots.generate import generate_suite
 from modumorph.robots.suites import resolve_suite
 from modumorph.runs import memory
-from modumorph.runs.config import resolve_train_config
+from modumorph.runs.train_config import resolve_train_config
 from modumorph.training.storage import RolloutStorage
 from tests.conftest import REPO, shared_suite
 
@@ -174,7 +174,7 @@ def test_the_update_part_is_the_peak_of_a_real_ppo_update(method):
         from modumorph.policies.actor_critic import ActorCritic
         from modumorph.policies.synthetic import random_robots
         from modumorph.runs import memory
-        from modumorph.runs.config import resolve_train_config
+        from modumorph.runs.train_config import resolve_train_config
         from modumorph.training.ppo import make_optimizer, ppo_update
 
         def status(key):

@@ -108,8 +108,8 @@ def test_a_folder_without_a_name_is_kept_and_said_so(trained, tmp_path):
     import dataclasses
     import shutil
 
-    from modumorph.config import load_yaml, save_yaml
-    from modumorph.runs.config import config_from_saved
+    from modumorph.runs.train_config import config_from_saved
+    from modumorph.typed_config import load_yaml, save_yaml
 
     run = tmp_path / "run"
     shutil.copytree(trained["run"], run, ignore=shutil.ignore_patterns("run.lock"))

@@ -383,7 +383,7 @@ def test_one_task_registry_for_env_presets_and_training():
     and the training config take the registry's names, not lists of their own."""
     from modumorph.envs.tasks import TASK_ALIASES, TASK_NAMES, resolve_task
     from modumorph.policies import presets
-    from modumorph.runs.config import resolve_train_config
+    from modumorph.runs.train_config import resolve_train_config
 
     assert presets.TASKS == TASK_NAMES and presets.resolve_task is resolve_task
     for alias, name in TASK_ALIASES.items():
@@ -396,7 +396,7 @@ def test_one_task_registry_for_env_presets_and_training():
 def test_height_map_length_has_one_source():
     from modumorph.envs import tasks
     from modumorph.envs.heightmap import HeightMapSampler
-    from modumorph.policies.config import HEIGHT_MAP_DIM, HeightMapConfig
+    from modumorph.policies.policy_config import HEIGHT_MAP_DIM, HeightMapConfig
 
     assert HEIGHT_MAP_DIM == tasks.HEIGHT_MAP_DIM == HeightMapSampler().size == 47 * 30
     assert HeightMapConfig().input_dim == HEIGHT_MAP_DIM
@@ -419,7 +419,7 @@ def test_every_reader_of_a_task_takes_it_from_its_spec():
     from modumorph.evaluation.compare import TASK_LABELS
     from modumorph.evaluation.zero_shot import EvalProtocol
     from modumorph.policies.presets import METHODS, make_config
-    from modumorph.runs.config import kl_threshold, resolve_train_config
+    from modumorph.runs.train_config import kl_threshold, resolve_train_config
 
     assert TASK_NAMES == tuple(TASKS) and len(TASKS) == 5
     for name, spec in TASKS.items():

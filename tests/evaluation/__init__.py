@@ -93,8 +93,8 @@ def fake_run(path: Path, suite: Path | str = "default", checkpoint: bool = True,
     from modumorph.policies.actor_critic import ActorCritic
     from modumorph.policies.normalize import ObsNormalizer
     from modumorph.runs.checkpoint import save_checkpoint
-    from modumorph.runs.config import resolve_train_config
     from modumorph.runs.run_dir import RunDir
+    from modumorph.runs.train_config import resolve_train_config
 
     cfg = resolve_train_config("smoke", {"robots": str(suite), "eval_robots": None, **config})
     run = RunDir.create(path, cfg)

@@ -340,7 +340,7 @@ def test_the_run_is_evaluated_with_its_own_torso_start_pose(tmp_path, monkeypatc
     """A run trained with the start-pose context is evaluated with it, one trained without
     (``torso_start_pose=false``, or saved before the switch existed) without it."""
     from modumorph.evaluation import evaluate as evaluate_mod
-    from modumorph.runs.config import config_from_saved
+    from modumorph.runs.train_config import config_from_saved
 
     suite = tmp_path / "suite"
     generate_suite(suite, count=1, seed=2)

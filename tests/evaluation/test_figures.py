@@ -42,11 +42,11 @@ def make_run(
     """A run directory as the trainer leaves it: config, checkpoint, metrics.csv."""
     import torch
 
-    from modumorph.config import save_yaml
     from modumorph.policies.actor_critic import ActorCritic
     from modumorph.policies.normalize import ObsNormalizer
     from modumorph.runs.checkpoint import save_checkpoint
-    from modumorph.runs.config import resolve_train_config
+    from modumorph.runs.train_config import resolve_train_config
+    from modumorph.typed_config import save_yaml
 
     layer = {"robots": str(robots), "method": method, "seed": seed, "task": task,
              "total_steps": total_steps, "policy": dict(policy)}  # fmt: skip

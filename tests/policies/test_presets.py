@@ -14,7 +14,7 @@ from modumorph.policies import (
     make_config,
     make_policy,
 )
-from modumorph.runs.config import kl_threshold, resolve_train_config
+from modumorph.runs.train_config import kl_threshold, resolve_train_config
 
 
 @pytest.mark.parametrize(

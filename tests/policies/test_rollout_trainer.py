@@ -10,7 +10,7 @@ import torch
 import modumorph.training.ppo as ppo_module
 from modumorph.robots.generate import generate_suite
 from modumorph.robots.suites import open_suite
-from modumorph.runs.config import resolve_train_config
+from modumorph.runs.train_config import resolve_train_config
 from modumorph.training.trainer import Trainer
 from tests.policies import per_sample
 

@@ -54,7 +54,7 @@ def test_freed_memory_stays_in_the_process_and_is_reused():
 
 def test_only_the_cpu_preset_keeps_freed_memory():
     """Small tensors: no memory cost; paper size: +70 % peak memory, so opt-in there."""
-    from modumorph.runs.config import resolve_train_config
+    from modumorph.runs.train_config import resolve_train_config
 
     assert resolve_train_config("cpu", {}).keep_freed_memory
     assert not resolve_train_config("paper", {}).keep_freed_memory

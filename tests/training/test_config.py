@@ -6,9 +6,9 @@ import dataclasses
 
 import pytest
 
-from modumorph.config import parse_overrides
 from modumorph.errors import ConfigError
-from modumorph.runs.config import resolve_train_config
+from modumorph.runs.train_config import resolve_train_config
+from modumorph.typed_config import parse_overrides
 
 # Paper, appendix table:ES (early-stopping thresholds per method and environment).
 ES = {
@@ -51,7 +51,7 @@ def test_overrides_and_strict_keys():
 
 
 def test_cpu_preset_uses_bf16_only_where_native():
-    from modumorph.runs.config import cpu_supports_bf16
+    from modumorph.runs.train_config import cpu_supports_bf16
 
     assert resolve_train_config("cpu").bf16 == cpu_supports_bf16()
     assert resolve_train_config("cpu", {"bf16": False}).bf16 is False
@@ -64,7 +64,7 @@ def test_bf16_follows_the_learner_device(monkeypatch):
     failing inside the first update."""
     import torch
 
-    from modumorph.runs.config import cpu_supports_bf16, learner_supports_bf16
+    from modumorph.runs.train_config import cpu_supports_bf16, learner_supports_bf16
     from modumorph.training.placement import check_bf16
 
     assert learner_supports_bf16("cpu") == cpu_supports_bf16()
@@ -150,7 +150,7 @@ def test_readme_lists_every_switch_of_the_reference_preset():
 def test_exponents_without_a_dot_are_numbers_and_ranges_are_checked(tmp_path):
     """PyYAML reads ``1e-5`` as a string; a number field takes it as the number it is.
     Values that can only crash or diverge later are refused here, naming the field."""
-    from modumorph.config import load_yaml
+    from modumorph.typed_config import load_yaml
 
     (tmp_path / "c.yaml").write_text("ppo:\n  lr: 3e-4\n  adam_eps: 1e-8\ntotal_steps: 2e5\n")
     cfg = resolve_train_config(

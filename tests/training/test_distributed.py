@@ -22,7 +22,7 @@ import torch.distributed as dist
 from modumorph.commands import main
 from modumorph.policies.actor_critic import ActorCritic
 from modumorph.robots.generate import generate_suite
-from modumorph.runs.config import resolve_train_config
+from modumorph.runs.train_config import resolve_train_config
 from modumorph.training.distributed import DistContext, rank_seed
 from modumorph.training.ppo import PPO
 from modumorph.training.shards import ShardSampler, shard_robots

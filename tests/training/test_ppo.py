@@ -7,7 +7,7 @@ import pytest
 import torch
 
 from modumorph.policies import make_policy, random_robots
-from modumorph.runs.config import PPOConfig
+from modumorph.runs.train_config import PPOConfig
 from modumorph.training.update import keep_fused, learning_rate, make_optimizer, ppo_update
 
 

@@ -16,9 +16,9 @@ from modumorph.errors import ModumorphError
 from modumorph.policies.normalize import ObsNormalizer
 from modumorph.runs import checkpoint as checkpoint_mod
 from modumorph.runs.checkpoint import load_checkpoint, save_checkpoint
-from modumorph.runs.config import resolve_train_config
 from modumorph.runs.logger import MetricsLogger
 from modumorph.runs.run_dir import LOCK, RunDir
+from modumorph.runs.train_config import resolve_train_config
 
 
 def test_a_run_another_process_locks_is_refused_naming_its_pid(tmp_path):

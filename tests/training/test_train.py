@@ -14,8 +14,8 @@ from modumorph.commands import main
 from modumorph.errors import ConfigError, ModumorphError
 from modumorph.robots.generate import generate_suite
 from modumorph.robots.suites import open_suite
-from modumorph.runs.config import resolve_train_config
 from modumorph.runs.run_dir import RunDir
+from modumorph.runs.train_config import resolve_train_config
 from modumorph.training import ppo as ppo_mod
 from modumorph.training.metrics import EpisodeLog
 from modumorph.training.trainer import Trainer

@@ -13,13 +13,13 @@ from pathlib import Path
 
 import numpy as np
 
-from modumorph.config import load_yaml, parse_overrides
 from modumorph.errors import ModumorphError
 from modumorph.robots.morphology import load_morphology
 from modumorph.robots.suites import Suite, held_out_split, resolve_suite
-from modumorph.runs.config import RESUME_OVERRIDES, TrainConfig, layered_config
 from modumorph.runs.memory import check_memory
 from modumorph.runs.run_dir import RunDir
+from modumorph.runs.train_config import RESUME_OVERRIDES, TrainConfig, layered_config
+from modumorph.typed_config import load_yaml, parse_overrides
 
 
 def _flag_layer(args) -> dict:
@@ -105,7 +105,7 @@ def run_train(args) -> int:
         if args.dry_run:
             import yaml
 
-            from modumorph.config import to_dict
+            from modumorph.typed_config import to_dict
 
             if main_rank:
                 print(yaml.safe_dump(to_dict(cfg), sort_keys=False), end="")

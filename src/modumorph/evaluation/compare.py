@@ -27,13 +27,13 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from modumorph.config import to_dict
 from modumorph.envs.tasks import TASK_NAMES, TASKS
 from modumorph.errors import ModumorphError
 from modumorph.evaluation.evaluate import list_evaluations, read_evaluation
 from modumorph.evaluation.stats import Marks, mark_best, mean_std
 from modumorph.policies.presets import METHODS
 from modumorph.runs.run_dir import RunDir
+from modumorph.typed_config import to_dict
 
 METHOD_LABELS = {
     "metamorph": "MetaMorph",

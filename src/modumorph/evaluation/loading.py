@@ -15,8 +15,8 @@ from pathlib import Path
 from modumorph.errors import ModumorphError
 from modumorph.policies.actor_critic import ActorCritic
 from modumorph.policies.normalize import ObsNormalizer, with_normalizer
-from modumorph.runs.config import TrainConfig
 from modumorph.runs.run_dir import CHECKPOINT, CONFIG, RunDir
+from modumorph.runs.train_config import TrainConfig
 
 
 @dataclass

@@ -10,7 +10,6 @@ Typical use::
 """
 
 from .actor_critic import ActorCritic
-from .config import HEIGHT_MAP_DIM, HeightMapConfig, PolicyConfig
 from .controller import TokenController
 from .export import (
     DeployedMLP,
@@ -24,6 +23,7 @@ from .export import (
 from .grouping import RobotGroups, grouped_linear
 from .inputs import PolicyInput
 from .mlp import MLPController
+from .policy_config import HEIGHT_MAP_DIM, HeightMapConfig, PolicyConfig
 from .presets import (
     METHODS,
     SIZES,

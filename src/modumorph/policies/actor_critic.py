@@ -21,12 +21,12 @@ from torch import Tensor, nn
 
 from modumorph.errors import ModumorphError
 
-from .config import PolicyConfig
 from .controller import TokenController
 from .grouping import RobotGroups
 from .inputs import PolicyInput
 from .mlp import MLPController
 from .normalize import ObsNormalizer
+from .policy_config import PolicyConfig
 
 Obs = dict[str, Tensor]
 _LOG_SQRT_2PI = 0.5 * math.log(2 * math.pi)

@@ -18,7 +18,6 @@ from torch import Tensor, nn
 
 from modumorph.errors import ModumorphError
 
-from .config import PolicyConfig
 from .grouping import (
     RobotGroups,
     Tokens,
@@ -29,6 +28,7 @@ from .grouping import (
 )
 from .inputs import PolicyInput
 from .modulation import ContextEncoder, HyperNetwork, Modulation, NodeWiseParams
+from .policy_config import PolicyConfig
 from .seeded_dropout import seeded_keep_mask
 from .transformer import Encoder, init_output_layer, make_mlp
 

@@ -19,8 +19,8 @@ from torch import Tensor, nn
 
 from modumorph.errors import ModumorphError
 
-from .config import PolicyConfig
 from .inputs import PolicyInput
+from .policy_config import PolicyConfig
 from .transformer import init_output_layer, make_mlp
 
 

@@ -13,7 +13,7 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor, nn
 
-from .config import PolicyConfig
+from .policy_config import PolicyConfig
 
 
 class ContextEncoder(nn.Module):

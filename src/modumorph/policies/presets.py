@@ -19,7 +19,7 @@ from modumorph.envs.tasks import (
 )
 from modumorph.errors import ConfigError
 
-from .config import HeightMapConfig, PolicyConfig, config_field_names
+from .policy_config import HeightMapConfig, PolicyConfig, config_field_names
 
 METHODS = ("metamorph", "metamorph-star", "fa", "hn", "modumorph", "mlp")
 TASKS = TASK_NAMES  # the task registry is modumorph.envs.tasks

@@ -12,7 +12,7 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
-from .config import HEIGHT_MAP_DIM
+from .policy_config import HEIGHT_MAP_DIM
 
 
 @dataclass(frozen=True)

@@ -37,7 +37,7 @@ import torch
 
 from modumorph.envs.tasks import make_task, observation_space
 from modumorph.errors import ConfigError
-from modumorph.runs.config import TrainConfig
+from modumorph.runs.train_config import TrainConfig
 
 # Resident memory of one UnimalEnv object of its own (compiled model, data, the touched part
 # of its arena; the height field of vt and obstacles), built, reset and stepped: the mean over

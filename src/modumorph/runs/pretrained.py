@@ -24,10 +24,10 @@ import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 
-from modumorph.config import save_yaml
 from modumorph.errors import ModumorphError
 from modumorph.fileio import write_text_atomic
 from modumorph.runs.run_dir import CHECKPOINT, CONFIG, RunDir
+from modumorph.typed_config import save_yaml
 
 PREFIX = "pretrained:"
 CARD = "card.json"

@@ -24,12 +24,12 @@ import shutil
 import weakref
 from pathlib import Path
 
-from modumorph.config import load_yaml, save_yaml
 from modumorph.errors import ModumorphError
 from modumorph.fileio import make_folder, os_error_text, write_text_atomic
 from modumorph.runs.checkpoint import load_checkpoint, save_checkpoint
-from modumorph.runs.config import TrainConfig, config_from_saved
 from modumorph.runs.logger import MetricsLogger
+from modumorph.runs.train_config import TrainConfig, config_from_saved
+from modumorph.typed_config import load_yaml, save_yaml
 
 CONFIG = "config.yaml"
 CHECKPOINT = "checkpoint.pt"

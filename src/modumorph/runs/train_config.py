@@ -15,11 +15,11 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from modumorph.config import from_dict, to_dict, unknown_key_error
 from modumorph.envs.tasks import task_spec
 from modumorph.errors import ConfigError
-from modumorph.policies.config import PolicyConfig
+from modumorph.policies.policy_config import PolicyConfig
 from modumorph.policies.presets import make_config, resolve_method
+from modumorph.typed_config import from_dict, to_dict, unknown_key_error
 
 
 def _check_ranges(cfg, prefix: str, rules: tuple) -> None:
@@ -381,7 +381,7 @@ def config_from_saved(data: dict) -> TrainConfig:
     hm = policy.get("height_map")
     pol = from_dict(PolicyConfig, {k: v for k, v in policy.items() if k != "height_map"})
     if hm is not None:
-        from modumorph.policies.config import HeightMapConfig
+        from modumorph.policies.policy_config import HeightMapConfig
 
         pol = dataclasses.replace(pol, height_map=from_dict(HeightMapConfig, hm))
     else:

@@ -31,7 +31,7 @@ def parameter_count(config_yaml: Path) -> int:
     import yaml
 
     from modumorph.policies.actor_critic import ActorCritic
-    from modumorph.runs.config import config_from_saved
+    from modumorph.runs.train_config import config_from_saved
 
     cfg = config_from_saved(yaml.safe_load(config_yaml.read_text()))
     return sum(p.numel() for p in ActorCritic(cfg.policy).parameters() if p.requires_grad)

@@ -11,7 +11,7 @@ import dataclasses
 import torch
 
 from modumorph.errors import ConfigError
-from modumorph.runs.config import PPOConfig, TrainConfig
+from modumorph.runs.train_config import PPOConfig, TrainConfig
 from modumorph.training.distributed import DistContext, pick_device
 
 

@@ -16,7 +16,7 @@ import torch
 
 from modumorph.policies.actor_critic import ActorCritic
 from modumorph.policies.stepper import RolloutStepper
-from modumorph.runs.config import PPOConfig
+from modumorph.runs.train_config import PPOConfig
 from modumorph.training.distributed import DistContext
 from modumorph.training.reward_scale import RewardScaler, sync_statistics
 from modumorph.training.storage import Batch, RolloutStorage

@@ -12,11 +12,11 @@ from pathlib import Path
 
 import torch
 
-from modumorph.config import to_dict
 from modumorph.errors import ModumorphError
 from modumorph.policies.normalize import with_normalizer
 from modumorph.runs.checkpoint import first_non_finite, weights_problem
-from modumorph.runs.config import RESUME_OVERRIDES, TrainConfig
+from modumorph.runs.train_config import RESUME_OVERRIDES, TrainConfig
+from modumorph.typed_config import to_dict
 
 
 def resume_config(cfg: TrainConfig) -> dict:

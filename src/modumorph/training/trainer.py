@@ -40,8 +40,8 @@ from modumorph.policies.actor_critic import ActorCritic
 from modumorph.policies.normalize import UNSTABLE_LOOKBACK, ObsNormalizer
 from modumorph.robots.suites import Suite
 from modumorph.runs.allocator import keep_freed_memory
-from modumorph.runs.config import TrainConfig
 from modumorph.runs.run_dir import CONFIG, RunDir
+from modumorph.runs.train_config import TrainConfig
 from modumorph.training.collect import Collected, Collector
 from modumorph.training.distributed import DistContext, rank_seed
 from modumorph.training.metrics import EpisodeLog, UpdateSums, episode_row, robot_curve

@@ -18,8 +18,8 @@ import numpy as np
 import torch
 
 from modumorph.errors import ModumorphError
-from modumorph.runs.config import PPOConfig
 from modumorph.runs.logger import RATIO_BINS
+from modumorph.runs.train_config import PPOConfig
 from modumorph.training.storage import minibatches
 
 
