@@ -154,11 +154,11 @@ def time_update(policy, batch, ppo_cfg, epochs: int, bf16: bool, seed: int) -> d
 def bench_one(args, preset: str, method: str) -> dict:
     import modumorph.training.ppo as ppo_mod
     import modumorph.training.trainer as trainer_mod
-    from modumorph.commands.train import training_suite
+    from modumorph.runs.resolve import open_training_suite
     from modumorph.runs.run_dir import RunDir
 
     cfg = make_config(args, preset, method)
-    suite = training_suite(cfg.robots, cfg.num_tokens)
+    suite = open_training_suite(cfg.robots, cfg.num_tokens)
     run = RunDir.create(Path(args.runs_dir) / f"{preset}-{method}", cfg, force=True)
     capture = _Capture(ppo_mod.ppo_update)
     t0 = time.perf_counter()

@@ -197,7 +197,7 @@ def _evaluate(args, loaded, protocol, workers: int, printer: _Printer) -> int:
             groups = {group: json_summary(ev) for group, ev in report.evaluations.items()}
             print(json.dumps({"run": loaded.label, "variants": groups}))
         return 0
-    from modumorph.commands.train import eval_suite_spec
+    from modumorph.runs.resolve import eval_suite_spec
 
     # a shipped controller: the held-out split of its training suite, wherever it trained
     default = held_out_split(loaded.config.robots) if loaded.pretrained else None

@@ -9,17 +9,15 @@ from __future__ import annotations
 
 import os
 import sys
-from pathlib import Path
 
 import numpy as np
+import yaml
 
 from modumorph.errors import ModumorphError
-from modumorph.robots.morphology import load_morphology
-from modumorph.robots.suites import Suite, held_out_split, resolve_suite
-from modumorph.runs.memory import check_memory
+from modumorph.robots.suites import resolve_suite
+from modumorph.runs.resolve import ResolvedRun, resolve_run
 from modumorph.runs.run_dir import RunDir
-from modumorph.runs.train_config import RESUME_OVERRIDES, TrainConfig, layered_config
-from modumorph.typed_config import load_yaml, parse_overrides
+from modumorph.typed_config import to_dict
 
 
 def _flag_layer(args) -> dict:
@@ -35,108 +33,47 @@ def _flag_layer(args) -> dict:
     return layer
 
 
-def training_suite(spec: str, num_tokens: int) -> Suite:
-    """The suite to train on (a suite dir, ``default``, or one robot file), checked up front."""
-    path = Path(spec)
-    if path.suffix == ".xml":
-        if not path.is_file():
-            raise ModumorphError(f"{path}: no such robot file")
-        if path.parent.name != "xml":
-            raise ModumorphError(f"{path}: a single robot must sit in a suite's xml/ folder")
-        suite = Suite(root=path.parent.parent, names=(path.stem,))
-    else:
-        suite = resolve_suite(spec)
-    for robot in suite.paths:
-        morph = load_morphology(robot, require_metadata=False)
-        if morph.num_tokens > num_tokens:
-            raise ModumorphError(
-                f"{robot}: {morph.num_tokens} limb tokens but the model takes {num_tokens} "
-                "(set num_tokens=...)"
-            )
-    return suite
-
-
-def eval_suite_spec(cfg: TrainConfig) -> str | None:
-    """What a run is evaluated on zero-shot: ``eval_robots``, where ``auto`` is the training
-    suite's test split (:func:`held_out_split`); None when there is nothing to evaluate on."""
-    if cfg.eval_robots == "auto":
-        return held_out_split(cfg.robots)
-    return cfg.eval_robots
-
-
-def _resumed_config(args) -> TrainConfig:
-    """The saved config of ``--resume``, with the overrides that do not change the run."""
-    layer = parse_overrides(args.overrides)
-    changed = sorted(set(layer) - set(RESUME_OVERRIDES)) + sorted(_flag_layer(args))
-    # Options that would be ignored by a resume are refused, not silently dropped.
-    flags = [f"--{name.replace('_', '-')}" for name in ("config", "preset", "out", "force",
-             "dry_run", "single_robot") if getattr(args, name, None)]  # fmt: skip
-    if flags or changed:
-        allowed = ", ".join(f"{key}=..." for key in RESUME_OVERRIDES)
-        got = ", ".join(flags + changed)
-        raise ModumorphError(
-            f"--resume continues a run with its saved config; only {allowed}, --no-eval and "
-            f"--no-progress may be given (got {got})"
-        )
-    _, cfg = RunDir.open(args.resume, with_logger=False)
-    threads = layer.get("torch_threads", cfg.torch_threads)
-    if cfg.deterministic and threads != cfg.torch_threads:
-        raise ModumorphError(
-            f"--resume: torch_threads={threads} would break the bitwise resume of this "
-            f"deterministic run (it ran with torch_threads={cfg.torch_threads})"
-        )
-    return layered_config(saved=cfg, overrides=layer)
-
-
 def run_train(args) -> int:
     """The command. Under ``torchrun`` every rank runs it; rank 0 alone writes and prints."""
-    main_rank = int(os.environ.get("RANK", "0")) == 0
-    preset = args.preset or "cpu"
-    if args.resume:
-        cfg = _resumed_config(args)
-    else:
-        cfg = layered_config(
-            preset,
-            file=load_yaml(args.config) if args.config else None,
-            flags=_flag_layer(args),
-            overrides=parse_overrides(args.overrides),
-            single_robot=args.single_robot,
-        )
-        if args.dry_run:
-            import yaml
-
-            from modumorph.typed_config import to_dict
-
-            if main_rank:
-                print(yaml.safe_dump(to_dict(cfg), sort_keys=False), end="")
-            return 0
-        if not args.out:
-            raise ModumorphError("--out RUN_DIR is required (where the run is written)")
-    suite = training_suite(cfg.robots, cfg.num_tokens)
-    if args.single_robot and len(suite) != 1:
-        raise ModumorphError(f"--single-robot needs one robot, the suite has {len(suite)}")
-    check_memory(cfg, len(suite))  # before the run directory and the workers
+    plan = resolve_run(
+        args.preset,
+        resume=args.resume,
+        config_file=args.config,
+        flags=_flag_layer(args),
+        overrides=args.overrides,
+        single_robot=args.single_robot,
+        out=args.out,
+        force=args.force,
+        dry_run=args.dry_run,
+    )
+    cfg = plan.config
+    if args.dry_run:
+        if int(os.environ.get("RANK", "0")) == 0:
+            print(yaml.safe_dump(to_dict(cfg), sort_keys=False), end="")
+        return 0
     from modumorph.training.distributed import init_distributed
     from modumorph.training.placement import check_layout, learner_device
     from modumorph.training.trainer import train
 
     dist = init_distributed(learner_device(cfg), cfg.dist_timeout_s)
     run = lock = None
+    evaluate = False
     try:
         batch = check_layout(cfg, dist.world_size).batch_size * dist.world_size
-        run = _open_run(args, cfg, dist)
+        run = _open_run(plan, args.no_eval, dist)
         lock = run.hold() if run is not None else None  # until the evaluation is written
         if dist.is_main:
+            robots = len(plan.suite)
             ranks = f" on {dist.world_size} ranks ({dist.backend})" if dist.enabled else ""
-            print(f"run {run.path}: {cfg.method} on {cfg.task}, {len(suite)} robots from "
-                  f"{suite.root}{ranks}, {cfg.total_steps} steps "
+            print(f"run {run.path}: {cfg.method} on {cfg.task}, {robots} robots from "
+                  f"{plan.suite.root}{ranks}, {cfg.total_steps} steps "
                   f"({max(1, cfg.total_steps // batch)} iterations of {batch})")  # fmt: skip
-            if cfg.eval_robots and not (args.no_eval or run.options.get("no_eval")):
-                spec = eval_suite_spec(cfg)
-                print(f"then zero-shot on {spec}" if spec else
+            evaluate = bool(cfg.eval_robots) and not (args.no_eval or run.options.get("no_eval"))
+            if evaluate:
+                print(f"then zero-shot on {plan.eval_suite}" if plan.eval_suite else
                       f"no test split for the training suite {cfg.robots}: no zero-shot "
                       "evaluation after training (set eval_robots=DIR)")  # fmt: skip
-        result = train(cfg, run, suite, resume=bool(args.resume),
+        result = train(cfg, run, plan.suite, resume=plan.resume is not None,
                        progress=not args.no_progress, dist=dist)  # fmt: skip
     except BaseException as exc:
         for handle in (run, lock):
@@ -148,15 +85,15 @@ def run_train(args) -> int:
     finally:
         dist.close()  # a no-op once the group is broken
     try:
-        return _finish(args, cfg, run, dist, result)
+        return _finish(plan, run, dist, result, evaluate)
     finally:
         if lock is not None:
             lock.close()
 
 
-def _finish(args, cfg: TrainConfig, run: RunDir | None, dist, result) -> int:
-    """Report the end of training and, unless ``--no-eval`` (given now or when the run was
-    started), evaluate zero-shot."""
+def _finish(plan: ResolvedRun, run: RunDir | None, dist, result, evaluate: bool) -> int:
+    """Report the end of training and, when ``evaluate`` (not ``--no-eval``, given now or
+    when the run was started), evaluate zero-shot."""
     if result.interrupted:
         if dist.is_main:
             print(f"interrupted at iteration {result.iterations}; checkpoint saved in {run.path} "
@@ -167,8 +104,8 @@ def _finish(args, cfg: TrainConfig, run: RunDir | None, dist, result) -> int:
     if not dist.is_main:
         return 0
     _print_curve(run, result)
-    if cfg.eval_robots and not (args.no_eval or run.options.get("no_eval")):
-        _evaluate(cfg, run)
+    if evaluate:
+        _evaluate(plan, run)
     print(f"watch it: modumorph render {run.path} --out {run.path / 'walk.gif'} "
           f"--filmstrip {run.path / 'walk.png'}")  # fmt: skip
     return 0
@@ -240,16 +177,16 @@ def _leave_broken_group(exc: BaseException) -> None:
     os._exit(code)
 
 
-def _open_run(args, cfg: TrainConfig, dist) -> RunDir | None:
+def _open_run(plan: ResolvedRun, no_eval: bool, dist) -> RunDir | None:
     """Rank 0 opens (resume) or creates the run directory; a problem stops every rank."""
     run, problem = None, None
     if dist.is_main:
         try:
-            if args.resume:
-                run, _ = RunDir.open(args.resume)
+            if plan.resume is not None:
+                run, _ = RunDir.open(plan.resume)
             else:  # remembered, so that a resumed run does not evaluate either
-                options = {"no_eval": True} if args.no_eval else None
-                run = RunDir.create(args.out, cfg, force=args.force, options=options)
+                options = {"no_eval": True} if no_eval else None
+                run = RunDir.create(plan.out, plan.config, force=plan.force, options=options)
         except ModumorphError as exc:
             problem = str(exc)
     problem = dist.broadcast(problem, "the run directory check")
@@ -258,13 +195,13 @@ def _open_run(args, cfg: TrainConfig, dist) -> RunDir | None:
     return run
 
 
-def _evaluate(cfg: TrainConfig, run: RunDir) -> None:
+def _evaluate(plan: ResolvedRun, run: RunDir) -> None:
     """Zero-shot on the held-out suite, written like ``modumorph evaluate`` would."""
     from modumorph.evaluation.evaluate import evaluate_run
     from modumorph.evaluation.loading import load_run_policy
     from modumorph.evaluation.zero_shot import make_protocol
 
-    spec = eval_suite_spec(cfg)
+    cfg, spec = plan.config, plan.eval_suite
     if spec is None:
         print(f"no zero-shot evaluation: the training suite {cfg.robots} has no test split "
               "(a sibling test/ suite folder); set eval_robots=DIR to evaluate on other "

@@ -1,8 +1,10 @@
 """Training configuration: PPO hyperparameters, run options and the named size presets.
 
-Resolution order (later wins): the preset (``paper``, ``reference``, ``cpu``, ``smoke``), a YAML
-file, then dotted command-line overrides. ``reference`` is ``paper`` with every switch set to
-the published code's behaviour. The policy section is built by the policies package from
+:func:`resolve_train_config` builds a config from a preset (``paper``, ``reference``, ``cpu``,
+``smoke``) and nested layers (later wins); :func:`modumorph.runs.resolve.resolve_run` is where
+a run's layers (the file, the flags, the overrides, a resumed run's saved config) are put
+together and checked. ``reference`` is ``paper`` with every switch set to the published
+code's behaviour. The policy section is built by the policies package from
 ``method``/``task``/``policy_size`` and then overridden field by field; the KL threshold
 defaults to the paper's value for that method and task (``table:ES``).
 """
@@ -17,9 +19,9 @@ from typing import Any
 
 from modumorph.envs.tasks import task_spec
 from modumorph.errors import ConfigError
-from modumorph.policies.policy_config import PolicyConfig
+from modumorph.policies.policy_config import HeightMapConfig, PolicyConfig
 from modumorph.policies.presets import make_config, resolve_method
-from modumorph.typed_config import from_dict, to_dict, unknown_key_error
+from modumorph.typed_config import from_dict, unknown_key_error
 
 
 def _check_ranges(cfg, prefix: str, rules: tuple) -> None:
@@ -339,34 +341,6 @@ def single_robot_steps(budget: str, task: str) -> int:
     raise ConfigError(f"--single-robot: expected sr-fair or sr-10m, got {budget!r}")
 
 
-def layered_config(
-    preset: str = "cpu",
-    *,
-    saved: TrainConfig | None = None,
-    file: dict | None = None,
-    flags: dict | None = None,
-    overrides: dict | None = None,
-    single_robot: str | None = None,
-) -> TrainConfig:
-    """The one place a run's settings are layered, later wins: the preset, the saved config
-    of a resumed run (which stands for the preset, the file and the flags), a YAML file, the
-    command-line flags, the dotted overrides.
-
-    ``single_robot`` (``sr-fair`` or ``sr-10m``) puts its budget at the flags' place, for the
-    task the layers give, and trains the MLP unless the flags name a method."""
-    if saved is not None:
-        return config_from_saved(merge(to_dict(saved), overrides)) if overrides else saved
-    flags = dict(flags or {})
-    layers = [file or {}, flags, overrides or {}]
-    cfg = resolve_train_config(preset, *layers)
-    if not single_robot:
-        return cfg
-    flags["total_steps"] = single_robot_steps(single_robot, cfg.task)
-    if cfg.method == "modumorph" and "method" not in flags:
-        layers.append({"method": "mlp"})
-    return resolve_train_config(preset, *layers)
-
-
 def config_from_saved(data: dict) -> TrainConfig:
     """Rebuild the exact config saved in a run directory's ``config.yaml``."""
     data = dict(data)
@@ -381,8 +355,6 @@ def config_from_saved(data: dict) -> TrainConfig:
     hm = policy.get("height_map")
     pol = from_dict(PolicyConfig, {k: v for k, v in policy.items() if k != "height_map"})
     if hm is not None:
-        from modumorph.policies.policy_config import HeightMapConfig
-
         pol = dataclasses.replace(pol, height_map=from_dict(HeightMapConfig, hm))
     else:
         pol = dataclasses.replace(pol, height_map=None)
