@@ -130,7 +130,7 @@ def test_rank_seeds_differ_and_are_stable():
 def test_each_rank_gets_its_own_gpu_or_a_clear_error(monkeypatch):
     """The rank -> GPU rule, on a pretend 8-GPU node (the mapping is plain logic)."""
     from modumorph.errors import ConfigError
-    from modumorph.training.distributed import pick_device
+    from modumorph.runs.devices import pick_device
 
     monkeypatch.setattr(torch.cuda, "is_available", lambda: True)
     monkeypatch.setattr(torch.cuda, "device_count", lambda: 8)

@@ -210,13 +210,6 @@ class ObsNormalizer(nn.Module):
         """Copies of the current statistics (``mean``, ``var``, ``count``), as numpy."""
         return self.rms.state_dict()
 
-    def load_statistics(self, state: dict) -> None:
-        """Set the statistics from a ``statistics()`` dict (numpy or tensors)."""
-        self.rms.load_state_dict(
-            {k: np.asarray(torch.as_tensor(v).cpu()) for k, v in state.items()}
-        )
-        self._publish()
-
     def _publish(self) -> None:
         """Copy the working statistics into the buffers (on whatever device they are)."""
         with torch.no_grad():

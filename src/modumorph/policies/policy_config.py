@@ -157,10 +157,6 @@ class PolicyConfig:
         """Whether some computation depends on the robot alone (and can be cached per robot)."""
         return self.fixed_attention or self.hypernet or self.node_wise
 
-    @property
-    def action_dim(self) -> int:
-        return self.num_tokens * self.slots_per_token
-
 
 def config_field_names() -> list[str]:
     return [f.name for f in fields(PolicyConfig)]

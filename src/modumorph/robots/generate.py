@@ -66,10 +66,6 @@ def generate_robot(rng: np.random.Generator, name: str) -> GeneratedRobot:
     return robot_from_genome(generate_genome(rng), name)
 
 
-def suite_names(count: int, seed: int, prefix: str = "gen") -> list[str]:
-    return [f"{prefix}-{seed}-{i}" for i in range(count)]
-
-
 def generate_suite(
     out_dir: Path,
     count: int,

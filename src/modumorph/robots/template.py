@@ -24,7 +24,6 @@ MARKER_SITE_CLASSES = (
     "btm_pos_site",
     "box_face_site",
 )
-JOINT_CLASSES = ("normal_joint", "walker_joint", "stiff_joint", "free")
 
 # name, texture (or None), texrepeat+texuniform, reflectance, rgba, emission
 _MATERIALS = (

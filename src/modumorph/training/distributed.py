@@ -38,7 +38,7 @@ import torch
 import torch.distributed as dist
 
 from modumorph.errors import ConfigError, ModumorphError
-from modumorph.runs.devices import env_int, local_rank_from_env, pick_device  # noqa: F401 - re-exported
+from modumorph.runs.devices import env_int, local_rank_from_env, pick_device
 
 # The process group's own timeout is a backstop behind ours: NCCL's watchdog tears the
 # process down when it fires, so it must come after our deadline and the snapshot save.

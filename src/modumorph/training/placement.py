@@ -11,8 +11,9 @@ import dataclasses
 import torch
 
 from modumorph.errors import ConfigError
+from modumorph.runs.devices import pick_device
 from modumorph.runs.train_config import PPOConfig, TrainConfig
-from modumorph.training.distributed import DistContext, pick_device
+from modumorph.training.distributed import DistContext
 
 
 def learner_device(cfg: TrainConfig) -> str:
