@@ -259,3 +259,21 @@ def use(trainer, monkeypatch, t):
     trainer.collect()
 """
     assert _foreign_private(source) == {"_collect", "_gather", "_update"}
+
+
+def test_no_two_modules_share_a_name_unless_one_is_the_others_command():
+    """A module's name says what it holds, so two modules of one name are one thing: the
+    only repeats allowed are a command (``commands/evaluate.py``, the ``modumorph evaluate``
+    command) and the library module of the same name that it runs."""
+    by_name: dict[str, list[Path]] = {}
+    for path in sorted(PACKAGE.rglob("*.py")):
+        if path.name not in ("__init__.py", "__main__.py"):
+            by_name.setdefault(path.stem, []).append(path.relative_to(PACKAGE))
+    repeats = {name: paths for name, paths in by_name.items() if len(paths) > 1}
+    for name, paths in repeats.items():
+        commands = [p for p in paths if p.parts[0] == "commands"]
+        assert len(paths) == 2 and len(commands) == 1, f"{name}: {[str(p) for p in paths]}"
+        command = (PACKAGE / commands[0]).read_text()
+        (library,) = (p for p in paths if p not in commands)
+        dotted = ".".join(["modumorph", *library.with_suffix("").parts])
+        assert dotted in command, f"commands/{name}.py does not run {dotted}"

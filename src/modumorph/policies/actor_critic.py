@@ -223,15 +223,3 @@ class ActorCritic(nn.Module):
     ) -> Tensor:
         """The critic alone (to bootstrap returns), (B,); ``obs`` as in :meth:`act`."""
         return self._value(self._input(obs, robot_ids, dropout_seeds))
-
-    def sample_action(
-        self,
-        inp: PolicyInput,
-        deterministic: bool = False,
-        generator: torch.Generator | None = None,
-    ) -> tuple[Tensor, Tensor]:
-        """The zero-shot evaluator's interface (:class:`~modumorph.evaluation.zero_shot.Actor`):
-        :meth:`act`'s action, without log-probability and value, and the mean."""
-        mean = self.action_mean(inp)
-        action = self._draw(mean, deterministic, generator)
-        return torch.where(inp.action_mask, action, torch.zeros_like(action)), mean
