@@ -77,8 +77,9 @@ def resolve_run(
     flags = dict(flags or {})
     if resume:
         layer = parse_overrides(list(overrides))
-        _refuse_changes(layer, flags, preset=preset, config_file=config_file, out=out,
-                        force=force, dry_run=dry_run, single_robot=single_robot)  # fmt: skip
+        given = {"--config": config_file, "--preset": preset, "--out": out, "--force": force,
+                 "--dry-run": dry_run, "--single-robot": single_robot}  # fmt: skip
+        _refuse_changes(layer, flags, given)
         _, saved = RunDir.open(resume, with_logger=False)
         _check_deterministic_threads(saved, layer)
         cfg = config_from_saved(merge(to_dict(saved), layer)) if layer else saved
@@ -98,7 +99,9 @@ def resolve_run(
                        out=out, force=force)  # fmt: skip
 
 
-def _layered(preset: str, file: dict, flags: dict, overrides: dict, single_robot: str | None):
+def _layered(
+    preset: str, file: dict, flags: dict, overrides: dict, single_robot: str | None
+) -> TrainConfig:
     """The preset, the file, the flags and the overrides; a single-robot budget at the
     flags' place, for the task the layers give."""
     layers = [file, flags, overrides]
@@ -111,15 +114,15 @@ def _layered(preset: str, file: dict, flags: dict, overrides: dict, single_robot
     return resolve_train_config(preset, *layers)
 
 
-def _refuse_changes(layer: dict, flags: dict, **options) -> None:
-    """Options that a resume would ignore are refused, not silently dropped."""
+def _refuse_changes(layer: dict, flags: dict, given: dict[str, Any]) -> None:
+    """Options that a resume would ignore are refused, not silently dropped: the overrides
+    other than :data:`RESUME_OVERRIDES`, the flag layer's keys and the options in ``given``
+    (by the flag that sets them) that have a value."""
     changed = sorted(set(layer) - set(RESUME_OVERRIDES)) + sorted(flags)
-    names = ("config_file", "preset", "out", "force", "dry_run", "single_robot")
-    given = [f"--{'config' if name == 'config_file' else name.replace('_', '-')}"
-             for name in names if options[name]]  # fmt: skip
-    if given or changed:
+    options = [flag for flag, value in given.items() if value]
+    if options or changed:
         allowed = ", ".join(f"{key}=..." for key in RESUME_OVERRIDES)
-        got = ", ".join(given + changed)
+        got = ", ".join(options + changed)
         raise ModumorphError(
             f"--resume continues a run with its saved config; only {allowed}, --no-eval and "
             f"--no-progress may be given (got {got})"
