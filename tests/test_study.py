@@ -22,6 +22,7 @@ import yaml
 from modumorph.commands import main
 from modumorph.envs.vector import usable_cpus
 from modumorph.robots.generate import generate_suite
+from modumorph.robots.variations import PARAMETERS
 from modumorph.study import plan as study_plan
 from modumorph.study.driver import Slots
 
@@ -42,12 +43,14 @@ def study(*args) -> int:
 def tiny_plan(suites: SimpleNamespace, steps: int = STEPS, seeds=SEEDS) -> study_plan.Plan:
     return study_plan.Plan(
         cells=(
-            study_plan.Cell("ft", ("modumorph", "metamorph-star"), steps=steps),
+            study_plan.Cell("ft", ("modumorph", "metamorph-star"), steps=steps, variants=True),
             study_plan.Cell("ft", ("metamorph-star-wide",), steps=steps),
             study_plan.Cell("incline", ("modumorph",), steps=steps),
         ),
         seeds=tuple(seeds), robots=str(suites.train), test_robots=str(suites.test),
         episodes=1, preset="smoke", overrides=("ppo.epochs=1", "workers=0"),
+        variants=study_plan.Variants(robots=2, seed=0, per_parameter=1, episodes=1,
+                                     episode_steps=64),
     )  # fmt: skip
 
 
@@ -117,6 +120,33 @@ def test_run_trains_evaluates_and_records_every_run_of_the_plan(grid):
         assert (grid.docs / folder / "table.md").is_file()
     status = (grid.docs / "status.md").read_text()
     assert all(f"- {key}: done" in status for key in RUNS)
+    varied = [k for k in RUNS if k.startswith("ft/") and "wide" not in k]
+    assert all(f"- {key}: done, variants done" in status for key in varied)
+
+
+def test_the_ft_runs_are_evaluated_on_the_variants_and_tabled(grid):
+    """The variants step after each FT run of a cell that asks for it; collect's
+    per-parameter table (score and ratio) and figure, ModuMorph against MetaMorph*."""
+    for key in RUNS:
+        folder, name = key.split("/")
+        path = grid.docs / folder / "runs" / name / "evaluation" / "study_variants"
+        asked = folder == "ft" and "wide" not in name
+        assert (path / "variants.json").is_file() == asked, key
+        if asked:
+            data = json.loads((path / "variants.json").read_text())
+            assert data["complete"] and set(data["parameters"]) <= set(PARAMETERS)
+    text = (grid.docs / "ft" / "variants.md").read_text()
+    rows = [line for line in text.splitlines() if line.startswith("| ")]
+    methods = [line.split(" | ")[0][2:] for line in rows[1:]]
+    # ModuMorph and MetaMorph* first, then the p-values of one against the other (twice:
+    # scores, then ratios to the unvaried robots)
+    assert methods[:3] == ["ModuMorph (FA+HN)", "MetaMorph*", "p (ModuMorph vs MetaMorph*)"]
+    assert text.count("p (ModuMorph vs MetaMorph*)") == 2
+    assert "1 variants per parameter of 2 training robots drawn with seed 0" in text
+    assert "not the official variant files" in text
+    assert (grid.docs / "ft" / "variants.png").is_file()
+    assert "zero-shot on the variants" in (grid.docs / "table.md").read_text()
+    assert not (grid.docs / "incline" / "variants.md").exists()
     saved = json.loads((grid.docs / "study.json").read_text())
     assert saved == json.loads((grid.out / "study.json").read_text())
     assert saved["format"] == study_plan.FORMAT
@@ -176,6 +206,9 @@ def test_status_and_collect(grid, tmp_path, capfd):
     assert len(err) == 1 and "no study.json" in err[0]
 
 
+ZERO_STEPS = '{"cells": [{"task": "ft", "arms": ["hn"]}], "variants": {"episode_steps": 0}}'
+
+
 def test_bad_plans_and_options_are_one_line_errors(tmp_path, capfd):
     cases = {
         "[1, 2]": "not a study plan",
@@ -184,6 +217,7 @@ def test_bad_plans_and_options_are_one_line_errors(tmp_path, capfd):
         '{"cells": [{"task": "moon", "arms": ["hn"]}]}': "moon",
         '{"cells": [{"task": "ft", "arms": ["hn", "hn"]}]}': "runs listed twice",
         "{": "cannot read the study plan",
+        ZERO_STEPS: "variants.episode_steps: expected an integer >= 1, got 0",
     }
     for text, expected in cases.items():
         path = tmp_path / "plan.json"

@@ -88,7 +88,7 @@ def save_figure(fig: Figure, stem: str | Path, panels: int = 1, dpi: int = 120) 
     stem.parent.mkdir(parents=True, exist_ok=True)
     png, pdf = stem.with_name(stem.name + ".png"), stem.with_name(stem.name + ".pdf")
     fig.savefig(png, dpi=dpi)
-    fig.savefig(pdf)
+    fig.savefig(pdf, metadata={"CreationDate": None})  # the same figure, the same bytes
     return FigurePaths(png, pdf, panels)
 
 

@@ -238,8 +238,8 @@ def evaluate_variants(plan: Plan, places: Places, r: StudyRun, slots: Slots,
     assert plan.variants is not None
     code = modumorph(
         "evaluate", str(places.run(r)), "--variants", str(folder), "--episodes",
-        str(plan.variants.episodes), "--out", VARIANTS, "--no-progress",
-        *slots.eval_options(plan), log=log,
+        str(plan.variants.episodes), "--episode-steps", str(plan.variants.episode_steps),
+        "--out", VARIANTS, "--no-progress", *slots.eval_options(plan), log=log,
     )  # fmt: skip
     if code != 0:
         raise RunStopped(f"evaluating {r.key} on the variants stopped (exit {code})")

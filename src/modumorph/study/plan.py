@@ -69,12 +69,15 @@ class Cell:
 @dataclass(frozen=True)
 class Variants:
     """The variant robots the FT runs are evaluated on: ``per_parameter`` variants of each
-    of ``robots`` training robots chosen with ``seed`` (``modumorph robots vary``)."""
+    of ``robots`` training robots chosen with ``seed`` (``modumorph robots vary``), each run
+    with ``episodes`` episodes of at most ``episode_steps`` steps per robot (1000: the
+    paper's episode; fewer for a quick check)."""
 
     robots: int = 20
     seed: int = 0
     per_parameter: int = 4
     episodes: int = 2
+    episode_steps: int = 1000
 
 
 @dataclass(frozen=True)
@@ -178,6 +181,12 @@ def check(plan: Plan) -> Plan:
         raise ConfigError(f"study plan: runs listed twice: {', '.join(dup)} (use a group)")
     if plan.episodes < 1:
         raise ConfigError(f"study plan episodes: expected >= 1, got {plan.episodes}")
+    if plan.variants is not None:
+        for name in ("robots", "per_parameter", "episodes", "episode_steps"):
+            value = getattr(plan.variants, name)
+            if not isinstance(value, int) or value < 1:
+                raise ConfigError(f"study plan variants.{name}: expected an integer >= 1, "
+                                  f"got {value!r}")  # fmt: skip
     return plan
 
 

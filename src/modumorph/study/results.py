@@ -9,6 +9,10 @@
   duplicates.
 - ``<group>/table.md`` and ``<group>/curves.png``: per group, each run and the training curves
   (mean ± std over seeds per arm).
+- ``<task>/variants.md`` and ``<task>/variants.png``: for a task whose runs are evaluated on
+  the kinematics and dynamics variants, the per-parameter table (mean ± std over seeds per
+  method, best and Welch's-test ties, ModuMorph against MetaMorph*; as scores and as ratios to
+  the same robots unvaried) and the figure in the paper's layout (methods x parameters).
 - ``status.md``: which runs are done.
 """
 
@@ -27,9 +31,15 @@ import numpy as np
 from modumorph.envs.tasks import TASKS
 from modumorph.evaluation import figures
 from modumorph.evaluation.stats import mark_best, mean_std, welch
+from modumorph.evaluation.variants import (
+    VariantRun,
+    plot_variant_table,
+    table_markdown,
+    variant_table,
+)
 from modumorph.fileio import write_text_atomic
 
-from .driver import INFO, ZERO_SHOT, Places, has_variants, is_recorded
+from .driver import INFO, VARIANTS, ZERO_SHOT, Places, has_variants, is_recorded
 from .plan import Plan, StudyRun
 
 TASK_ORDER = tuple(TASKS)  # the paper's row order
@@ -235,6 +245,11 @@ def collect(plan: Plan, places: Places) -> list[dict]:
     reruns = [r for r in summary if r["group"] != r["task"]]
     if reruns:
         parts += ["## Reruns", "", group_table(reruns)]
+    for task, runs in variant_runs(plan, places).items():
+        parts += [f"## {TASK_LABELS.get(task, task)}: zero-shot on the variants", "",
+                  f"{len(runs)} runs evaluated; the table and figure: [{task}/variants.md]"
+                  f"({task}/variants.md).", ""]  # fmt: skip
+        write_variants(plan, places, task, runs)
     write_text_atomic(docs / "table.md", "\n".join(parts) + "\n")
     for folder in sorted({r.cell.folder for r in done}):
         rows = [s for s in summary if s["group"] == folder]
@@ -250,3 +265,41 @@ def collect(plan: Plan, places: Places) -> list[dict]:
             "steps per run",
         )  # fmt: skip
     return summary
+
+
+def variant_runs(plan: Plan, places: Places) -> dict[str, list[VariantRun]]:
+    """Per task, the recorded runs with a variants evaluation. A (method, seed) recorded in
+    two groups (a rerun of a run whose checkpoint was gone) counts once: the later in the
+    plan, the one the variants were evaluated on."""
+    by_task: dict[str, dict[tuple[str, int], VariantRun]] = {}
+    for r in plan.runs():
+        if r.cell.variants and is_recorded(places, r) and has_variants(places, r):
+            runs = by_task.setdefault(r.cell.task, {})
+            runs[(r.arm.name, r.seed)] = VariantRun(r.arm.name, r.seed, places.record(r),
+                                                    VARIANTS)  # fmt: skip
+    return {task: list(runs.values()) for task, runs in by_task.items()}
+
+
+def write_variants(plan: Plan, places: Places, task: str, runs: list[VariantRun]) -> None:
+    """``<task>/variants.md`` (score and ratio tables) and ``<task>/variants.png``."""
+    v = plan.variants
+    label = TASK_LABELS.get(task, task)
+    what = ("" if v is None else
+            f"{v.per_parameter} variants per parameter of {v.robots} training robots drawn "
+            f"with seed {v.seed} (`modumorph robots vary {plan.robots} --seed {v.seed} "
+            f"--variants {v.per_parameter} --count {v.robots}`; made by the library's "
+            f"generator the paper's way, not the official variant files), {v.episodes} "
+            f"episodes of at most {v.episode_steps} steps per robot. ")  # fmt: skip
+    parts = [f"# {label}: zero-shot on the kinematics and dynamics variants", "",
+             what + "Which robots and their digest: [../variants.json](../variants.json). "
+             "Runs: " + ", ".join(f"{r.method}-s{r.seed}" for r in runs) + ".", ""]  # fmt: skip
+    tables = {}
+    for value, heading in (("score", "Mean return over the variant robots"),
+                           ("ratio", "Score as a fraction of the same robots unvaried")):  # fmt: skip
+        tables[value] = variant_table(runs, value=value)
+        parts += [f"## {heading}", "", table_markdown(tables[value], 2 if value == "ratio"
+                                                      else 0)]  # fmt: skip
+    parts.append("![variants](variants.png)")
+    write_text_atomic(places.docs / task / "variants.md", "\n".join(parts) + "\n")
+    plot_variant_table(tables["score"], places.docs / task / "variants",
+                       title=f"{label}: zero-shot on the variants")  # fmt: skip
