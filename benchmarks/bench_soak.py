@@ -6,24 +6,26 @@ Usage (from the repository root)::
         [--eval-robots unimal-100/train] [--note TEXT] [--quick]
 
 ``modumorph train --preset cpu`` runs in this process on the training robots with a step
-budget it does not reach; after ``--minutes`` it gets SIGINT (the clean stop: the last update
+budget it does not reach; after ``--minutes`` it gets SIGTERM (the clean stop: the last update
 is saved). Then ``modumorph evaluate`` runs the trained policy briefly on a large suite (one
 short episode per robot). At every training iteration (the trainer's per-iteration log is
 wrapped, nothing else) and every ``--eval-every`` seconds of the evaluation, the resident
 memory (``VmRSS`` from ``/proc``) of the learner (this process) and of each env worker is
 sampled, with the env objects each worker has built so far.
 
-Why the envs built matter: a worker keeps one compiled env per robot it has run (and per
-env slot), so its memory rises until it has drawn every robot; on 100 robots and a slow
-machine that takes longer than the warm-up. Growth is therefore given twice per worker: as
-measured, and net of its env pool (the RSS minus ``runs.memory.ENV_BYTES`` per env built
-since the baseline), which is what a leak would show in.
+Why the envs built matter: a worker keeps one free compiled env per robot it has run beside
+the envs of its slots (at most slots + robots env objects), so its memory rises until it has
+drawn every robot; on 100 robots and a slow machine that can take longer than the warm-up.
+``envs_built`` counts the compiles (a copy of a robot closed and built again counts again), and
+``growth_net_of_envs`` subtracts ``runs.memory.ENV_BYTES`` per env built since the baseline:
+an upper bound of what the pool can explain, so growth that remains is what a leak would show.
 
-Growth: the first ``--warmup`` fraction of the training samples is warm-up (the allocator
-reaching its working set, the optimizer's state made). The baseline is the median of the next
-``--window`` fraction of samples, the end the median of the last ``--window`` fraction;
-``ratio`` = end / baseline per process and ``growth`` = ratio - 1 (the target is under 0.10).
-The evaluation is reported by its peak and the same ratio over its own samples.
+Growth: the first ``--warmup`` fraction of the training *time* is warm-up (the allocator
+reaching its working set, the optimizer's state made, the env pools filling). The baseline is
+the median of the samples in the next ``--window`` fraction of the time, the end the median of
+the last ``--window`` fraction; by time, since a shared machine's iteration rate varies
+several-fold. ``ratio`` = end / baseline per process and ``growth`` = ratio - 1 (the target is
+under 0.10). The evaluation is reported by its peak and the same ratio over its own samples.
 
 Writes the curve (``--curve``, CSV: phase, iteration, seconds, then per process its RSS in MB
 and, for workers, the envs built) and appends one JSON record to ``--record`` (default
@@ -62,8 +64,10 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--eval-episode-steps", type=int, default=100,
                    help="steps of the one evaluation episode per robot (default 100)")  # fmt: skip
     p.add_argument("--eval-every", type=float, default=2.0, help="seconds between eval samples")
-    p.add_argument("--warmup", type=float, default=0.2, help="fraction of samples that is warm-up")
-    p.add_argument("--window", type=float, default=0.1, help="fraction of samples per median")
+    p.add_argument(
+        "--warmup", type=float, default=0.2, help="fraction of the training time that is warm-up"
+    )
+    p.add_argument("--window", type=float, default=0.1, help="fraction of the time per median")
     p.add_argument("--runs-dir", default=str(Path(tempfile.gettempdir()) / "modumorph-soak"))
     p.add_argument("--curve", default=str(REPO / "benchmarks" / "results" / "soak_curve.csv"))
     p.add_argument("--record", default=str(REPO / "benchmarks" / "results" / "soak.jsonl"))
@@ -144,7 +148,9 @@ def train_phase(argv: list[str], seconds: float, rows: list) -> int:
         state["iterations"] = self.iteration
         if now >= seconds and not state["stopped"]:
             state["stopped"] = True
-            os.kill(os.getpid(), signal.SIGINT)  # the clean stop: this update is saved
+            # SIGTERM, the trainer's clean stop (this update is saved): SIGINT is ignored
+            # by a process that a shell started in the background
+            os.kill(os.getpid(), signal.SIGTERM)
         return out
 
     trainer_module.Trainer.log = logged
@@ -200,6 +206,20 @@ def _names(rows: list[dict]) -> list[str]:
                                                              if k.endswith("_envs")})  # fmt: skip
 
 
+def windows(rows: list[dict], warmup: float, window: float) -> tuple[list[dict], list[dict]]:
+    """The samples of the baseline window (``warmup`` to ``warmup + window`` of the phase's
+    time) and of the end window (its last ``window``), by time, not by sample count: the
+    iteration rate of a shared machine varies several-fold, and a warm-up is a stretch of
+    the run, not a number of iterations. Each window holds at least one sample."""
+    t0, t1 = rows[0]["seconds"], rows[-1]["seconds"]
+    span = max(t1 - t0, 1e-9)
+    start = [r for r in rows if warmup <= (r["seconds"] - t0) / span < warmup + window]
+    end = [r for r in rows if (r["seconds"] - t0) / span >= 1 - window]
+    if not start:
+        start = [next((r for r in rows if (r["seconds"] - t0) / span >= warmup), rows[-1])]
+    return start, end or rows[-1:]
+
+
 def growth(rows: list[dict], warmup: float, window: float, env_mb: float = 0.0) -> dict:
     """Per process: baseline and end (MB, medians of a window after the warm-up and at the
     end), ratio end / baseline, and for workers the envs built at both and the ratio net of
@@ -209,16 +229,15 @@ def growth(rows: list[dict], warmup: float, window: float, env_mb: float = 0.0) 
         have = [r for r in rows if r.get(name) is not None]
         if len(have) < 3:
             continue
-        skip = int(len(have) * warmup)
-        width = max(1, int(len(have) * window))
-        base = statistics.median(r[name] for r in have[skip : skip + width])
-        last = statistics.median(r[name] for r in have[-width:])
+        start, end = windows(have, warmup, window)
+        base = statistics.median(r[name] for r in start)
+        last = statistics.median(r[name] for r in end)
         item = {"baseline_mb": round(base, 1), "end_mb": round(last, 1),
                 "ratio": round(last / base, 4)}  # fmt: skip
         envs = f"{name}_envs"
         if all(envs in r for r in have):
-            built_base = statistics.median(r[envs] for r in have[skip : skip + width])
-            built_end = statistics.median(r[envs] for r in have[-width:])
+            built_base = statistics.median(r[envs] for r in start)
+            built_end = statistics.median(r[envs] for r in end)
             item["envs_baseline"], item["envs_end"] = built_base, built_end
             net = last - env_mb * (built_end - built_base)
             item["ratio_net_of_envs"] = round(net / base, 4)
@@ -293,10 +312,12 @@ def main(argv=None) -> int:
     write_curve(Path(args.curve), rows)
     watched = [n for n in figures if n == "learner" or n.startswith("worker")]
     numbers = {
-        "train_minutes": args.minutes,
+        "train_minutes": round(train_rows[-1]["seconds"] / 60, 1) if train_rows else 0.0,
         "iterations": iterations,
         "samples": len(train_rows),
-        "warmup_samples": int(len(train_rows) * args.warmup),
+        "warmup_samples": sum(
+            1 for r in train_rows if r["seconds"] < args.warmup * train_rows[-1]["seconds"]
+        ),  # fmt: skip
         "growth": {n: round(figures[n]["ratio"] - 1, 4) for n in watched},
         "growth_net_of_envs": {
             n: round(f["ratio_net_of_envs"] - 1, 4)
@@ -312,7 +333,7 @@ def main(argv=None) -> int:
         "eval_peak_mb": eval_peak,
         "eval_ratio": {n: f["ratio"] for n, f in eval_figures.items()},
     }
-    print(f"soak: {iterations} iterations in {args.minutes:g} min on {args.robots}, "
+    print(f"soak: {iterations} iterations in {numbers['train_minutes']:g} min on {args.robots}, "
           f"then {eval_seconds:.0f} s of evaluation on {eval_robots}")  # fmt: skip
     for name in watched:
         f = figures[name]

@@ -283,6 +283,40 @@ def test_bounded_env_cache_evicts_and_changes_nothing_else():
     bounded.close()
 
 
+def test_the_env_pool_stays_bounded_by_slots_plus_robots_and_changes_nothing():
+    """A robot run in several slots at once leaves one free env behind, not every copy: over
+    many episodes a worker holds at most its slots' envs plus one per robot; the episodes
+    are those of a pool that kept every copy (the same trajectories)."""
+    alive = []
+
+    class Counted(DummyEnv):
+        def __init__(self, robot_id):
+            super().__init__(robot_id)
+            alive.append(self)
+
+        def close(self):
+            alive.remove(self)
+
+    robots, slots = 3, 6  # 6 slots on 3 robots: every robot runs in several slots at once
+    envs = MultiRobotVectorEnv(Counted, robots, slots, sampler="uniform", in_process=True)
+    most = 0
+    rng = np.random.default_rng(0)
+    envs.reset(seed=3)
+    for _ in range(200):
+        envs.step(rng.uniform(-1, 1, (slots, S, 2)))
+        most = max(most, len(alive))
+    assert most <= slots + robots, most
+    assert envs.envs_built > slots + robots  # copies were closed and built again
+    expected = MultiRobotVectorEnv(make_dummy, robots, slots, sampler="uniform", in_process=True)
+    expected.preload(copies=slots)  # every copy any episode can need: nothing is closed
+    bounded = MultiRobotVectorEnv(Counted, robots, slots, sampler="uniform", in_process=True)
+    for a, b in zip(_trace(expected, 60), _trace(bounded, 60), strict=True):
+        np.testing.assert_array_equal(a, b)
+    for e in (envs, expected, bounded):
+        e.close()
+    assert not alive
+
+
 def test_multiprocess_matches_in_process_and_closes_cleanly(alarm):
     envs = MultiRobotVectorEnv(make_dummy, 6, 5, sampler="uniform", in_process=True)
     expected = _trace(envs, 30)

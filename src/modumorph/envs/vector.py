@@ -109,8 +109,9 @@ class VectorEnvOptions:
     single CPU. Several training ranks on one machine leave it off (``Trainer``)."""
     max_cached_envs: int | None = None
     """Per worker: close the least recently used free env objects beyond this many (in use
-    plus free; envs in use are never closed). None: keep every env built (one per robot
-    and concurrent use), which is what makes robot switches free."""
+    plus free; envs in use are never closed). None: keep one free env per robot (more after
+    ``preload(copies=k)``) beside the envs in use, which is what makes robot switches free
+    while the pool stays bounded by slots + robots."""
 
     def __post_init__(self) -> None:
         if self.context not in ("forkserver", "spawn"):

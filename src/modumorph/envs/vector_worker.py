@@ -56,8 +56,15 @@ class _EnvFailure(Exception):
 class _EnvPool:
     """Env objects not in use, per robot, so that a robot's model is compiled once per worker.
 
-    With ``max_envs`` set, the free env released longest ago is closed whenever more than
-    ``max_envs`` env objects exist (in use plus free); envs in use are never evicted.
+    A robot keeps ``keep`` free envs (1, or the ``copies`` of :meth:`_EnvSlots.preload`): an
+    env released while its robot already has that many free is closed. Why: a robot run in
+    several slots at once would otherwise keep every copy ever made, and over a long run the
+    pool would grow towards slots x robots envs; bounded, a worker holds at most its slots'
+    envs plus ``keep`` per robot (what :mod:`modumorph.runs.memory` counts), and a robot
+    switch still costs no compile. A reset env does not depend on what it ran before, so
+    closing one changes no result. With ``max_envs`` set, the free env released longest ago
+    is also closed whenever more than ``max_envs`` env objects exist (in use plus free); envs
+    in use are never evicted.
     """
 
     def __init__(self, make_env: EnvFactory, obs_spec: dict[str, Any], max_envs: int | None):
@@ -67,6 +74,7 @@ class _EnvPool:
         self.free: OrderedDict[int, list[gym.Env]] = OrderedDict()  # oldest release first
         self.total = 0  # env objects alive, in use or free
         self.built = 0  # make_env calls so far
+        self.keep = 1  # free envs kept per robot
 
     def count(self, robot: int) -> int:
         return len(self.free.get(robot, ()))
@@ -100,7 +108,12 @@ class _EnvPool:
         return env
 
     def give(self, robot: int, env: gym.Env) -> None:
-        self.free.setdefault(robot, []).append(env)
+        free = self.free.setdefault(robot, [])
+        if len(free) >= self.keep:
+            self.total -= 1
+            _close_quietly(env)
+            return
+        free.append(env)
         self.free.move_to_end(robot)
         self._evict()
 
@@ -192,6 +205,7 @@ class _EnvSlots:
 
     def preload(self, robots: Sequence[int], copies: int = 1) -> int:
         """Build envs until each robot has ``copies`` (in use + free); returns envs built so far."""
+        self.pool.keep = max(self.pool.keep, copies)
         in_use: dict[int, int] = {}
         for robot, _ in self.active.values():
             in_use[robot] = in_use.get(robot, 0) + 1
