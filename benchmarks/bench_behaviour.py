@@ -234,7 +234,7 @@ def main(argv=None) -> int:
     held = all(r["same"] for r in results.values())
     record(args, "behaviour_vs_base_commit", {"base": sha, "checks": results, "all_same": held},
            ratio=None, precision="as the cpu preset resolves it",
-           baseline=f"commit {sha[:10]}, run here in the same session")  # fmt: skip
+           baseline=f"commit {sha[:10]}, run on this machine by the same invocation")  # fmt: skip
     return 0 if held else 1
 
 
