@@ -23,7 +23,9 @@ import os
 import platform
 import re
 import shlex
+import subprocess
 import sys
+import tempfile
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -186,3 +188,22 @@ def json_lines_of(main, argv: list[str]) -> tuple[int, list[dict]]:
             with contextlib.suppress(ValueError):
                 lines.append(json.loads(line))
     return rc, lines
+
+
+def checkout(base: str, where: Path | None) -> tuple[Path, str]:
+    """A detached git worktree of ``base`` (at ``where``, or in a new temporary folder) and
+    the commit it holds; a kept worktree must already hold that commit."""
+    sha = subprocess.run(["git", "-C", str(ROOT), "rev-parse", base], check=True,
+                         capture_output=True, text=True).stdout.strip()  # fmt: skip
+    path = where or Path(tempfile.mkdtemp(prefix="bench-base-")) / "tree"
+    if not (path / ".git").exists():
+        subprocess.run(["git", "-C", str(ROOT), "worktree", "add", "--detach", str(path), sha],
+                       check=True, capture_output=True)  # fmt: skip
+    else:  # a kept worktree must hold the commit asked for, or the ratios mean nothing
+        held = subprocess.run(["git", "-C", str(path), "rev-parse", "HEAD"], check=True,
+                              capture_output=True, text=True).stdout.strip()  # fmt: skip
+        if held != sha:
+            raise SystemExit(f"{Path(sys.argv[0]).stem}: the kept worktree {path} holds "
+                             f"{held[:10]}, not {base} ({sha[:10]}); remove it or give "
+                             "another folder")  # fmt: skip
+    return path, sha

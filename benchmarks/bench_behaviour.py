@@ -40,7 +40,7 @@ import tempfile
 import time
 from pathlib import Path
 
-from _common import add_record_flag, record
+from _common import add_record_flag, checkout, record
 
 ROOT = Path(__file__).resolve().parents[1]
 TIMING = ("steps_per_s", "time_sim", "time_inference", "time_update")
@@ -76,7 +76,7 @@ def modumorph(tree: Path, *args: str, stop_after: int | None = None) -> None:
         if proc.poll() is None:
             proc.send_signal(signal.SIGTERM)
     out, _ = proc.communicate()
-    if proc.returncode not in (0, 130) or (stop_after is None and proc.returncode != 0):
+    if proc.returncode not in ((0,) if stop_after is None else (0, 130)):
         raise SystemExit(f"bench_behaviour: {' '.join(cmd)} failed ({proc.returncode}):\n"
                          f"{out[-3000:]}")  # fmt: skip
 
@@ -172,13 +172,8 @@ def eval_suite(work: Path, test: str, count: int) -> Path:
 
 def main(argv=None) -> int:
     args = parse(argv)
-    sha = subprocess.run(["git", "-C", str(ROOT), "rev-parse", args.base], check=True,
-                         capture_output=True, text=True).stdout.strip()  # fmt: skip
     work = Path(args.work or tempfile.mkdtemp(prefix="bench-behaviour-")).resolve()
-    base = work / "base_tree"
-    if not (base / ".git").exists():
-        subprocess.run(["git", "-C", str(ROOT), "worktree", "add", "--detach", str(base), sha],
-                       check=True, capture_output=True)  # fmt: skip
+    base, sha = checkout(args.base, work / "base_tree")
     steps = str(args.iterations * SAMPLES_PER_ITERATION)
     train = ["train", "--preset", "cpu", "--robots", args.train_robots, "--no-eval",
              "--no-progress", "--force"]  # fmt: skip

@@ -25,10 +25,9 @@ import shutil
 import statistics
 import subprocess
 import sys
-import tempfile
 from pathlib import Path
 
-from _common import add_record_flag, record
+from _common import add_record_flag, checkout, record
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -56,22 +55,6 @@ def parse(argv: list[str] | None = None) -> tuple[argparse.Namespace, list[str]]
     if args.rounds < 1:
         raise SystemExit("bench_commits: --rounds must be >= 1")
     return args, command
-
-
-def checkout(base: str, where: Path | None) -> tuple[Path, str]:
-    sha = subprocess.run(["git", "-C", str(ROOT), "rev-parse", base], check=True,
-                         capture_output=True, text=True).stdout.strip()  # fmt: skip
-    path = where or Path(tempfile.mkdtemp(prefix="bench-base-")) / "tree"
-    if not (path / ".git").exists():
-        subprocess.run(["git", "-C", str(ROOT), "worktree", "add", "--detach", str(path), sha],
-                       check=True, capture_output=True)  # fmt: skip
-    else:  # a kept worktree must hold the commit asked for, or the ratios mean nothing
-        held = subprocess.run(["git", "-C", str(path), "rev-parse", "HEAD"], check=True,
-                              capture_output=True, text=True).stdout.strip()  # fmt: skip
-        if held != sha:
-            raise SystemExit(f"bench_commits: --base-dir {path} holds {held[:10]}, not "
-                             f"{base} ({sha[:10]}); remove it or give another folder")  # fmt: skip
-    return path, sha
 
 
 def run_once(tree: Path, command: list[str]) -> list[dict]:
