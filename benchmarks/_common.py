@@ -20,7 +20,6 @@ from __future__ import annotations
 import datetime
 import json
 import os
-import platform
 import re
 import shlex
 import subprocess
@@ -30,36 +29,9 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 RESULTS = ROOT / "benchmarks" / "results"
-# The instruction sets that decide the speed of the learner on a CPU: bf16 is native only
-# with avx512_bf16 or amx_tile, and the cpu preset turns bf16 on only there.
-SIMD_FLAGS = ("avx2", "avx512f", "avx512_bf16", "amx_tile")
 FIELDS = ("what", "command", "commit", "cpu_model", "cpu_flags", "precision", "torch",
           "mujoco", "date", "numbers", "baseline", "ratio")  # fmt: skip
 _WHAT = re.compile(r"^[a-z0-9][a-z0-9_]*$")
-
-
-def cpu_model() -> str:
-    """The CPU's model name (``/proc/cpuinfo``; the platform's name elsewhere)."""
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or platform.machine()
-
-
-def cpu_flags() -> list[str]:
-    """Which of :data:`SIMD_FLAGS` the CPU has."""
-    try:
-        text = Path("/proc/cpuinfo").read_text()
-    except OSError:
-        return []
-    flags = set()
-    for line in text.splitlines():
-        if line.startswith("flags"):
-            flags.update(line.split(":", 1)[1].split())
-    return [f for f in SIMD_FLAGS if f in flags]
 
 
 def git_commit(repo: Path = ROOT) -> str | None:
@@ -73,13 +45,15 @@ def machine() -> dict:
     """The machine and software fields of a record."""
     import torch
 
+    from modumorph.runs.devices import cpu_model, cpu_simd_flags
+
     try:
         import mujoco
 
         mj = mujoco.__version__
     except ImportError:
         mj = None
-    return {"commit": git_commit(), "cpu_model": cpu_model(), "cpu_flags": cpu_flags(),
+    return {"commit": git_commit(), "cpu_model": cpu_model(), "cpu_flags": cpu_simd_flags(),
             "torch": torch.__version__, "mujoco": mj, "threads": torch.get_num_threads(),
             "cpus": os.cpu_count()}  # fmt: skip
 

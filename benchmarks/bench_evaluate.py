@@ -27,7 +27,7 @@ import time
 from pathlib import Path
 
 import numpy as np
-from _common import cpu_flags, cpu_model, git_commit
+from _common import git_commit
 
 from modumorph.errors import ModumorphError
 
@@ -37,7 +37,9 @@ RESULTS = REPO / "benchmarks" / "results" / "evaluate.jsonl"
 
 def cpu_info() -> tuple[str, list[str]]:
     """(model name, which of the SIMD flags that decide the learner's speed) of this CPU."""
-    return cpu_model(), cpu_flags()
+    from modumorph.runs.devices import cpu_model, cpu_simd_flags
+
+    return cpu_model(), cpu_simd_flags()
 
 
 def run_once(loaded, make_env, names, protocol, workers: int, batch: int) -> dict:

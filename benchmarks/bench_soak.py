@@ -39,7 +39,6 @@ import csv
 import datetime as dt
 import json
 import os
-import platform
 import signal
 import statistics
 import sys
@@ -50,7 +49,6 @@ from pathlib import Path
 
 REPO = Path(__file__).resolve().parent.parent
 SHARED_TRAIN = Path("/work/shared/unimals_100/train")
-FLAGS = ("avx2", "avx512f", "avx512_bf16", "amx_tile")
 KEYS = ("phase", "iteration", "seconds")
 
 
@@ -264,18 +262,6 @@ def git_commit() -> str | None:
     return commit_of(REPO)
 
 
-def cpu_info() -> tuple[str, list[str]]:
-    try:
-        text = Path("/proc/cpuinfo").read_text()
-    except OSError:
-        return platform.processor(), []
-    model = next((line.split(":", 1)[1].strip() for line in text.splitlines()
-                  if line.startswith("model name")), platform.processor())  # fmt: skip
-    flags = next((line.split(":", 1)[1].split() for line in text.splitlines()
-                  if line.startswith("flags")), [])  # fmt: skip
-    return model, [f for f in FLAGS if f in flags]
-
-
 def main(argv=None) -> int:
     args = parse_args(argv)
     if args.quick:
@@ -347,7 +333,9 @@ def main(argv=None) -> int:
         ratio = eval_figures.get(name, {}).get("ratio", 1.0)
         print(f"  eval {name:>8}: peak {peak:7.1f} MB, end / baseline {ratio:.3f}")
     print(f"curve: {args.curve}")
-    model, flags = cpu_info()
+    from modumorph.runs.devices import cpu_model, cpu_simd_flags
+
+    model, flags = cpu_model(), cpu_simd_flags()
     record = {
         "what": "soak: resident memory of the learner and each env worker over a long "
         "cpu-preset training run (in-process), then a short evaluation on a large suite",

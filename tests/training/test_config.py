@@ -58,6 +58,33 @@ def test_cpu_preset_uses_bf16_only_where_native():
     assert resolve_train_config("paper").bf16 is False  # fp32 stays the reference
 
 
+def test_the_cpu_facts_are_read_from_cpuinfo(monkeypatch, tmp_path):
+    """One reader of /proc/cpuinfo serves the bf16 choice and every record's CPU fields."""
+    from pathlib import Path
+
+    from modumorph.runs import devices
+    from modumorph.runs.train_config import cpu_supports_bf16
+
+    info = tmp_path / "cpuinfo"
+    info.write_text(
+        "processor\t: 0\nmodel name\t: Example CPU 9000\nflags\t\t: fpu avx2 amx_tile "
+        "amx_bf16 sse\n\nprocessor\t: 1\nmodel name\t: Example CPU 9000\nflags\t\t: fpu\n"
+    )
+    real_read = Path.read_text
+    monkeypatch.setattr(
+        Path,
+        "read_text",
+        lambda self, *a, **k: real_read(info if str(self) == "/proc/cpuinfo" else self, *a, **k),
+    )
+    assert devices.cpu_model() == "Example CPU 9000"
+    assert devices.cpu_simd_flags() == ["avx2", "amx_tile"]
+    assert cpu_supports_bf16() is True
+    info.write_text("processor\t: 0\nflags\t\t: fpu avx2 avx512f\n")
+    assert devices.cpu_simd_flags() == ["avx2", "avx512f"]
+    assert cpu_supports_bf16() is False
+    assert devices.cpu_model()  # no model name line: the platform's name, never empty
+
+
 def test_bf16_follows_the_learner_device(monkeypatch):
     """On a GPU the preset asks the GPU (native bf16 from compute capability 8, Ampere), not
     the host CPU; a GPU where bf16 autocast cannot run is refused before training instead of

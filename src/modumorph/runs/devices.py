@@ -1,12 +1,17 @@
-"""Which device this process trains on, read from the launcher's environment.
+"""Which device this process trains on, read from the launcher's environment, and what its
+CPU is.
 
 Below the training code because the saved config resolves ``precision=auto`` with it (bf16
 only where the learner's device runs it natively) without starting any distributed machinery.
+The CPU facts live here once, for that choice and for every record that says where a number
+came from (the study's run records, the benchmarks).
 """
 
 from __future__ import annotations
 
 import os
+import platform
+from pathlib import Path
 
 import torch
 
@@ -70,3 +75,40 @@ def local_rank_from_env() -> int:
     """This process's rank on its node: torchrun's ``LOCAL_RANK``, else SLURM's
     ``SLURM_LOCALID``, else 0."""
     return env_int("LOCAL_RANK", env_int("SLURM_LOCALID", 0))
+
+
+# The instruction sets that decide a CPU learner's speed: bfloat16 is native only with
+# AVX512-BF16 or AMX, and the cpu preset turns bf16 on only there.
+SIMD_FLAGS = ("avx2", "avx512f", "avx512_bf16", "amx_tile")
+
+
+def _cpuinfo() -> str:
+    try:
+        return Path("/proc/cpuinfo").read_text()
+    except OSError:
+        return ""
+
+
+def cpu_model() -> str:
+    """The CPU's model name (``/proc/cpuinfo`` on Linux; what ``platform`` says elsewhere)."""
+    for line in _cpuinfo().splitlines():
+        key, _, value = line.partition(":")
+        if key.strip() == "model name":
+            return value.strip()
+    return platform.processor() or platform.machine() or "unknown"
+
+
+def cpu_flag_set() -> frozenset[str]:
+    """Every flag ``/proc/cpuinfo`` lists (empty where there is none)."""
+    flags: set[str] = set()
+    for line in _cpuinfo().splitlines():
+        key, _, value = line.partition(":")
+        if key.strip() == "flags":
+            flags.update(value.split())
+    return frozenset(flags)
+
+
+def cpu_simd_flags() -> list[str]:
+    """Which of :data:`SIMD_FLAGS` this CPU has, in that order."""
+    flags = cpu_flag_set()
+    return [f for f in SIMD_FLAGS if f in flags]

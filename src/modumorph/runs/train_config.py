@@ -14,7 +14,6 @@ from __future__ import annotations
 import dataclasses
 import math
 from dataclasses import dataclass, field
-from pathlib import Path
 from typing import Any
 
 from modumorph.envs.tasks import task_spec
@@ -243,10 +242,9 @@ def cpu_supports_bf16() -> bool:
     such CPUs the update is faster (docs/training.md links the records). Elsewhere bf16 is
     emulated and slower, so fp32 stays.
     """
-    try:
-        flags = Path("/proc/cpuinfo").read_text()
-    except OSError:
-        return False
+    from modumorph.runs.devices import cpu_flag_set
+
+    flags = cpu_flag_set()
     return "avx512_bf16" in flags or "amx_bf16" in flags
 
 

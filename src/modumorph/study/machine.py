@@ -7,24 +7,6 @@ import platform
 from pathlib import Path
 from typing import Any
 
-FLAGS = ("avx2", "avx512f", "avx512_bf16", "amx_tile")
-
-
-def cpu() -> tuple[str, list[str]]:
-    """The CPU model and which of :data:`FLAGS` it has (Linux; elsewhere what platform says)."""
-    try:
-        text = Path("/proc/cpuinfo").read_text()
-    except OSError:
-        return platform.processor() or "unknown", []
-    model, flags = "unknown", set()
-    for line in text.splitlines():
-        key, _, value = line.partition(":")
-        if key.strip() == "model name" and model == "unknown":
-            model = value.strip()
-        elif key.strip() == "flags" and not flags:
-            flags = set(value.split())
-    return model, [f for f in FLAGS if f in flags]
-
 
 def parameter_count(config_yaml: Path) -> int:
     """Trainable parameters of the policy a run's ``config.yaml`` describes."""
@@ -42,13 +24,14 @@ def machine_info(config_yaml: Path) -> dict[str, Any]:
     import torch
     import yaml
 
-    model, flags = cpu()
+    from modumorph.runs.devices import cpu_model, cpu_simd_flags
+
     saved = yaml.safe_load(config_yaml.read_text())
     return {
         "parameters": parameter_count(config_yaml),
         "precision": "bf16" if saved.get("bf16") else "fp32",
-        "cpu_model": model,
-        "cpu_flags": flags,
+        "cpu_model": cpu_model(),
+        "cpu_flags": cpu_simd_flags(),
         "torch": torch.__version__,
         "mujoco": mujoco.__version__,
         "python": platform.python_version(),
