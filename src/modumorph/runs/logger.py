@@ -1,4 +1,4 @@
-"""Per-iteration metrics: ``metrics.csv`` and ``metrics.jsonl`` always, TensorBoard when present.
+"""Per-iteration metrics: ``metrics.csv`` and ``metrics.jsonl`` always, TensorBoard beside them.
 
 The CSV has one row per iteration with a fixed column order (the first row's keys); the JSONL
 file carries the same rows plus arrays (ratio histograms, per-robot returns). Both are
@@ -164,11 +164,9 @@ class MetricsLogger:
             return
         try:
             if self._tb is None:
-                try:
-                    from torch.utils.tensorboard import SummaryWriter
-                except ImportError:  # tensorboard is optional
-                    self._tb_ok = False
-                    return
+                # a dependency of the package; an install without it warns below
+                from torch.utils.tensorboard import SummaryWriter
+
                 self._tb = SummaryWriter(
                     log_dir=str(self.run_dir / "tb"), purge_step=self._tb_purge_step
                 )
