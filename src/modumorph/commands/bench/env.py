@@ -29,9 +29,7 @@ from typing import Any
 import numpy as np
 
 from modumorph.envs.vector import EnvFactory, MultiRobotVectorEnv
-from modumorph.errors import ConfigError
-
-SHARED_SUITE = Path("/work/shared/unimals_100/train")
+from modumorph.errors import ConfigError, ModumorphError
 
 
 @dataclass(frozen=True)
@@ -56,8 +54,14 @@ class BenchOptions:
 
 
 def default_robots() -> str:
-    """The shared Unimal-100 train split when present, else the embedded generated suite."""
-    return str(SHARED_SUITE) if (SHARED_SUITE / "xml").is_dir() else "default"
+    """Unimal-100's training robots when installed, else the embedded generated suite."""
+    from modumorph.robots.suites import benchmark_manifest
+
+    try:
+        installed = "train" in ((benchmark_manifest() or {}).get("splits") or {})
+    except ModumorphError:  # an unreadable install record: the embedded suite still works
+        installed = False
+    return "unimal-100/train" if installed else "default"
 
 
 def real_env_factory(
@@ -346,7 +350,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--robots",
         default=None,
-        help=f"suite directory (default: {SHARED_SUITE} if present, else the embedded suite)",
+        help="suite folder or name (default: unimal-100/train when installed, else the "
+        "embedded suite)",
     )
     p.add_argument("--task", default="ft", help="task arena (default ft)")
     p.add_argument("--num-envs", type=int, default=32, help="envs stepped together (32)")
