@@ -21,7 +21,7 @@ Usage (needs a checkout of the published repository; nothing to install beyond t
         --quick                        # minibatch 512, 2 rounds: checks the harness in ~1 min
     ... --json                         # one JSON object per line
     ... --profile                      # a torch.profiler table of our MetaMorph* step
-    ... --keep-freed-memory --methods metamorph-star   # malloc keeps freed memory (runs/allocator.py)
+    ... --keep-freed-memory --methods metamorph-star   # malloc keeps freed memory (allocator.py)
 """
 
 from __future__ import annotations
@@ -54,9 +54,9 @@ from _reference_harness import (  # noqa: E402
     token_counts,
 )
 
+from modumorph.allocator import keep_freed_memory  # noqa: E402
 from modumorph.errors import ModumorphError  # noqa: E402
 from modumorph.policies import SyntheticRobots, make_policy, random_robots  # noqa: E402
-from modumorph.runs.allocator import keep_freed_memory  # noqa: E402
 from modumorph.runs.train_config import cpu_supports_bf16  # noqa: E402
 
 PRECISIONS = ("fp32", "bf16")
@@ -235,7 +235,7 @@ def _spread(xs: list[float]) -> dict[str, float]:
 def run(args: argparse.Namespace, log: Callable[[str], None]) -> list[dict]:
     counts = token_counts(args.robots_dir) if args.robots_dir else None  # inputs first
     ref = load_reference(args.reference_dir)
-    # As the trainer's keep_freed_memory=true (runs/allocator.py); process-wide: both models.
+    # As the trainer's keep_freed_memory=true (allocator.py); process-wide: both models.
     args.kept_freed_memory = getattr(args, "keep_freed_memory", False) and keep_freed_memory()
     methods = [m.strip() for m in args.methods.split(",") if m.strip()]
     asked = [p.strip() for p in args.precisions.split(",") if p.strip()]

@@ -123,7 +123,7 @@ def update(args) -> list[dict]:
         policy.load_state_dict(saved["policy"])
         ppo = dataclasses.replace(cfg.ppo, kl_early_stop=False)
         if getattr(cfg, "keep_freed_memory", False):  # as the trainer (older commits: absent)
-            from modumorph.runs.allocator import keep_freed_memory
+            from modumorph.allocator import keep_freed_memory
 
             keep_freed_memory()
         torch.set_num_threads(cfg.torch_threads or torch.get_num_threads())

@@ -10,7 +10,9 @@ from __future__ import annotations
 import functools
 import gc
 import os
+import platform
 import signal
+import sys
 import time
 from pathlib import Path
 
@@ -283,10 +285,15 @@ def test_bounded_env_cache_evicts_and_changes_nothing_else():
     bounded.close()
 
 
-def test_the_env_pool_stays_bounded_by_slots_plus_robots_and_changes_nothing():
+def test_the_env_pool_stays_bounded_by_slots_plus_robots_and_changes_nothing(monkeypatch):
     """A robot run in several slots at once leaves one free env behind, not every copy: over
     many episodes a worker holds at most its slots' envs plus one per robot; the episodes
-    are those of a pool that kept every copy (the same trajectories)."""
+    are those of a pool that kept every copy (the same trajectories). Each close offers the
+    freed pages back to the system (HeapTrimmer)."""
+    from modumorph.allocator import HeapTrimmer
+
+    frees = []
+    monkeypatch.setattr(HeapTrimmer, "after_free", lambda self: frees.append(1))
     alive = []
 
     class Counted(DummyEnv):
@@ -307,6 +314,7 @@ def test_the_env_pool_stays_bounded_by_slots_plus_robots_and_changes_nothing():
         most = max(most, len(alive))
     assert most <= slots + robots, most
     assert envs.envs_built > slots + robots  # copies were closed and built again
+    assert len(frees) == envs.envs_built - len(alive) > 0  # every close
     expected = MultiRobotVectorEnv(make_dummy, robots, slots, sampler="uniform", in_process=True)
     expected.preload(copies=slots)  # every copy any episode can need: nothing is closed
     bounded = MultiRobotVectorEnv(Counted, robots, slots, sampler="uniform", in_process=True)
@@ -315,6 +323,36 @@ def test_the_env_pool_stays_bounded_by_slots_plus_robots_and_changes_nothing():
     for e in (envs, expected, bounded):
         e.close()
     assert not alive
+
+
+@pytest.mark.skipif(
+    not sys.platform.startswith("linux") or platform.libc_ver()[0] != "glibc",
+    reason="malloc_trim is glibc's",
+)
+def test_a_worker_gives_freed_heap_pages_back_while_it_waits(alarm):
+    """Closed copies leave holes in a worker's heap; once they add up past the trimmer's
+    slack, the worker hands them back when no step comes (the learner's update), not in the
+    middle of a rollout."""
+    from ._heavy_env import HeavyFactory
+
+    def rss_mb(pid: int) -> float:
+        for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+            if line.startswith("VmRSS:"):
+                return int(line.split()[1]) / 1024
+        raise AssertionError("no VmRSS")
+
+    envs = MultiRobotVectorEnv(HeavyFactory(), 3, 6, sampler="uniform", num_workers=1)
+    pid = envs._procs[0].pid
+    rng = np.random.default_rng(0)
+    envs.reset(seed=3)
+    for _ in range(60):
+        envs.step(rng.uniform(-1, 1, (6, S, 2)))
+    busy = rss_mb(pid)
+    time.sleep(0.5)  # idle: longer than IDLE_TRIM_S
+    idle = rss_mb(pid)
+    envs.close()
+    assert envs.envs_built > 6 + 3  # copies were closed
+    assert busy - idle > 40, (busy, idle)
 
 
 def test_multiprocess_matches_in_process_and_closes_cleanly(alarm):

@@ -30,6 +30,7 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 
+from modumorph.allocator import HeapTrimmer
 from modumorph.envs.contract import fast_steps
 from modumorph.envs.observations import ProprioBatch
 from modumorph.envs.vector_shared import (
@@ -65,6 +66,11 @@ class _EnvPool:
     closing one changes no result. With ``max_envs`` set, the free env released longest ago
     is also closed whenever more than ``max_envs`` env objects exist (in use plus free); envs
     in use are never evicted.
+
+    After a close the pool's :class:`~modumorph.allocator.HeapTrimmer` hands freed pages
+    back to the system once they add up: a closed env's compiled blocks leave holes in the C
+    heap, and without it a worker's memory creeps up over a long run. In a worker process
+    (``trim_when_idle``) the trim waits until the worker is idle (:func:`_worker_main`).
     """
 
     def __init__(self, make_env: EnvFactory, obs_spec: dict[str, Any], max_envs: int | None):
@@ -75,6 +81,8 @@ class _EnvPool:
         self.total = 0  # env objects alive, in use or free
         self.built = 0  # make_env calls so far
         self.keep = 1  # free envs kept per robot
+        self.trimmer = HeapTrimmer()
+        self.trim_when_idle = False
 
     def count(self, robot: int) -> int:
         return len(self.free.get(robot, ()))
@@ -110,8 +118,7 @@ class _EnvPool:
     def give(self, robot: int, env: gym.Env) -> None:
         free = self.free.setdefault(robot, [])
         if len(free) >= self.keep:
-            self.total -= 1
-            _close_quietly(env)
+            self._close(env)
             return
         free.append(env)
         self.free.move_to_end(robot)
@@ -123,8 +130,13 @@ class _EnvPool:
             env = envs.pop(0)
             if not envs:
                 del self.free[robot]
-            self.total -= 1
-            _close_quietly(env)
+            self._close(env)
+
+    def _close(self, env: gym.Env) -> None:
+        self.total -= 1
+        _close_quietly(env)
+        if self.trimmer.after_free() and not self.trim_when_idle:
+            self.trimmer.trim()
 
     def close(self) -> None:
         for envs in self.free.values():
@@ -132,6 +144,11 @@ class _EnvPool:
                 _close_quietly(env)
         self.free.clear()
         self.total = 0
+
+
+# A worker idle this long is waiting for the learner's update (a rollout's next step comes
+# within milliseconds), so a due heap trim runs then.
+IDLE_TRIM_S = 0.05
 
 
 def _close_quietly(env: gym.Env) -> None:
@@ -342,7 +359,9 @@ def _worker_main(
     worker's count of built envs so that the parent can report compile activity.
     """
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the parent's to handle
-    core = _EnvSlots(slots, layout.views(shared), _EnvPool(make_env, obs_spec, max_envs))
+    pool = _EnvPool(make_env, obs_spec, max_envs)
+    pool.trim_when_idle = True
+    core = _EnvSlots(slots, layout.views(shared), pool)
     handlers: dict[str, Callable[[Any], Any]] = {
         "step": lambda _: core.step(),
         "reset": core.reset,
@@ -351,6 +370,9 @@ def _worker_main(
     try:
         conn.send(("ok", None))
         while True:
+            # a due trim runs once no message has come for a while: during the update
+            if pool.trimmer.due and not conn.poll(IDLE_TRIM_S):
+                pool.trimmer.trim()
             if spin_s > 0 and not conn.poll(0):
                 deadline = time.perf_counter() + spin_s
                 while not conn.poll(0) and time.perf_counter() < deadline:

@@ -136,7 +136,7 @@ class TrainConfig:
     bf16: bool = False  # bfloat16 autocast for the update on CPU (fp32 is the reference)
     torch_threads: int = 0  # 0 = torch's default (distributed: the node's cores / local ranks)
     # CPU learner: glibc's malloc keeps freed memory for the next minibatch instead of
-    # returning it and faulting it in again (runs/allocator.py). Faster, but the process keeps
+    # returning it and faulting it in again (allocator.py). Faster, but the process keeps
     # its peak and glibc's heap adds slack (much more memory at paper size), so only the cpu
     # preset turns it on; elsewhere it is opt-in.
     keep_freed_memory: bool = False
@@ -207,7 +207,7 @@ PRESETS: dict[str, dict[str, Any]] = {
         "checkpoint_every": 5,
         "eval_episodes": 2,
         # Small tensors: reused memory costs nothing here (peak RSS ~750 MB either way) and
-        # MetaMorph*'s update gains (runs/allocator.py; docs/training.md).
+        # MetaMorph*'s update gains (allocator.py; docs/training.md).
         "keep_freed_memory": True,
         "ppo": {"num_envs": 16, "rollout_steps": 256, "epochs": 3, "minibatch_size": 1024},
         "policy": {"num_layers": 2, "ff_dim": 128},

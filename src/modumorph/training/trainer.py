@@ -32,6 +32,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from modumorph.allocator import keep_freed_memory
 from modumorph.envs.factory import suite_env_factory
 from modumorph.envs.unimal_env import EnvConfig
 from modumorph.envs.vector import MultiRobotVectorEnv, usable_cpus
@@ -39,7 +40,6 @@ from modumorph.errors import ModumorphError
 from modumorph.policies.actor_critic import ActorCritic
 from modumorph.policies.normalize import UNSTABLE_LOOKBACK, ObsNormalizer
 from modumorph.robots.suites import Suite
-from modumorph.runs.allocator import keep_freed_memory
 from modumorph.runs.run_dir import CONFIG, RunDir
 from modumorph.runs.train_config import TrainConfig
 from modumorph.training.collect import Collected, Collector
@@ -84,7 +84,7 @@ class Trainer:
         self.ppo_cfg = ppo = check_layout(cfg, self.dist.world_size)
         self.global_batch_size = ppo.batch_size * self.dist.world_size
         if cfg.keep_freed_memory and self.device.type == "cpu":
-            keep_freed_memory()  # the update's large tensors reuse memory (runs/allocator.py)
+            keep_freed_memory()  # the update's large tensors reuse memory (allocator.py)
         if cfg.torch_threads > 0:
             torch.set_num_threads(cfg.torch_threads)
         elif self.dist.enabled:  # ranks on one node share its cores
