@@ -13,13 +13,15 @@ from pathlib import Path
 PACKAGE = Path(__file__).resolve().parents[1] / "src" / "modumorph"
 
 # Lowest first; a module may import its own layer and any layer below it. The base modules
-# (errors, fileio, typed_config: the typed-config helpers) are below everything.
+# (errors, fileio, typed_config: the typed-config helpers; allocator: the C allocator's
+# settings, for the learner and the env workers) are below everything.
 # Training and evaluation are siblings above ``runs`` (the files a run writes and its readers
 # read): evaluation imports nothing from training.
 LAYERS = (
     "base", "robots", "envs", "policies", "runs", "training", "evaluation", "study", "commands",
 )  # fmt: skip
-BASE = {"modumorph", "modumorph.errors", "modumorph.fileio", "modumorph.typed_config"}
+BASE = {"modumorph", "modumorph.errors", "modumorph.fileio", "modumorph.typed_config",
+        "modumorph.allocator"}  # fmt: skip
 # The entry point above the commands: ``python -m modumorph``.
 ENTRY = {"modumorph.__main__"}
 
