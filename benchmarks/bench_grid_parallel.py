@@ -39,16 +39,16 @@ SHARED_TRAIN = Path("/work/shared/unimals_100/train")
 def study_argv(arm_name: str, task: str, robots: str, seed: int, iterations: int,
                out: Path) -> list[str]:  # fmt: skip
     """The driver's training command for one run of the built-in plan, cut to ``iterations``."""
-    from modumorph.study.plan import default_plan
+    import dataclasses
 
-    plan = default_plan()
-    arm = plan.arm(arm_name)
+    from modumorph.study.driver import train_args
+    from modumorph.study.plan import Cell, StudyRun, default_plan
+
+    plan = dataclasses.replace(default_plan(), robots=robots)
     given = dict(o.split("=", 1) for o in plan.overrides)
     samples = int(given["ppo.num_envs"]) * int(given["ppo.rollout_steps"])
-    return ["train", "--preset", plan.preset, "--task", task, "--method", arm.method,
-            "--robots", robots, "--steps", str(iterations * samples), "--seed", str(seed),
-            "--out", str(out), "--force", "--no-eval", "--no-progress", *plan.overrides,
-            *arm.overrides]  # fmt: skip
+    cell = Cell(task, (arm_name,), steps=iterations * samples)
+    return train_args(plan, StudyRun(cell, plan.arm(arm_name), seed), out)
 
 
 def run_phase(argvs: list[list[str]], share: list[str], skip: int) -> dict:

@@ -163,6 +163,15 @@ def _commit() -> str:
     return out.stdout.strip() or "unknown"
 
 
+def train_args(plan: Plan, r: StudyRun, out: Path) -> list[str]:
+    """The ``modumorph`` arguments that start run ``r`` in ``out`` (its share of the machine
+    is added by the caller)."""
+    return ["train", "--preset", plan.preset, "--task", r.cell.task, "--method", r.arm.method,
+            "--robots", plan.robots, "--steps", str(r.cell.steps), "--seed", str(r.seed),
+            "--out", str(out), "--force", "--no-eval", "--no-progress", *plan.overrides,
+            *r.arm.overrides]  # fmt: skip
+
+
 def train(plan: Plan, places: Places, r: StudyRun, slots: Slots, log: Path | None) -> None:
     run = places.run(r)
     if (run / TRAINED).is_file():
@@ -176,12 +185,7 @@ def train(plan: Plan, places: Places, r: StudyRun, slots: Slots, log: Path | Non
     if (run / "checkpoint.pt").is_file():
         code = modumorph("train", "--resume", str(run), "--no-progress", *share, log=log)
     else:
-        code = modumorph(
-            "train", "--preset", plan.preset, "--task", r.cell.task, "--method", r.arm.method,
-            "--robots", plan.robots, "--steps", str(r.cell.steps), "--seed", str(r.seed),
-            "--out", str(run), "--force", "--no-eval", "--no-progress", *plan.overrides,
-            *r.arm.overrides, *share, log=log,
-        )  # fmt: skip
+        code = modumorph(*train_args(plan, r, run), *share, log=log)
     if code != 0:
         raise RunStopped(f"training {r.key} stopped (exit {code}); rerun the same command "
                          "to continue")  # fmt: skip
