@@ -19,16 +19,17 @@ both methods' models in one process it outgrew a 24 GiB machine.
 
 **An env worker gives it back.** A worker compiles a robot's model when a robot runs in two
 of its slots at once and closes the extra copy afterwards (``envs/vector_worker``'s bounded
-pool), about a thousand times an hour on the study's settings. Each compile and its data
-arena are blocks of up to ~13 MB that glibc places in its heap; freed, they leave holes that
-the next compile does not always fit, and the heap's touched pages grow by such a block
-every few hundred compiles: a quiet hour's soak showed a worker at 221 MB for 20 minutes and
-then climbing to 325-350 MB (``benchmarks/results/soak.jsonl``). ``malloc_trim`` hands the
-free pages inside the heap back to the system. A trim is not free (about a tenth of a second
-on a fragmented heap, and the next compile faults its scratch memory in again), so
-:class:`HeapTrimmer` trims only once the resident memory has grown by its slack since the
-last trim, and a worker does it while it waits for the learner's update: a worker then holds
-what its live envs use plus at most the slack.
+pool), about 1,800 times an hour on the cpu preset's 100 training robots. Each compile and
+its data arena are blocks of up to ~13 MB that glibc places in its heap; freed, they leave
+holes that the next compile does not always fit, and the heap's touched pages grow by such a
+block every few hundred compiles: a quiet hour's soak showed a worker at 221 MB for 20
+minutes and then climbing to 325-350 MB (``benchmarks/results/soak.jsonl``). ``malloc_trim``
+hands the free pages inside the heap back to the system. A trim is not free (the next
+compile faults its scratch memory in again; run in line, 56 trims cost 11.5 % of
+``benchmarks/bench_env_churn.py``'s compile-bound loop), so :class:`HeapTrimmer` trims only
+once the resident memory has grown by its slack since the last trim, and a worker does it
+while it waits for the learner's update: a worker then holds what its live envs use plus at
+most the slack.
 
 Only glibc has these settings; elsewhere (macOS, musl) nothing changes.
 """

@@ -73,7 +73,8 @@ class _EnvPool:
     (``trim_when_idle``) the trim waits until the worker is idle (:func:`_worker_main`).
     """
 
-    def __init__(self, make_env: EnvFactory, obs_spec: dict[str, Any], max_envs: int | None):
+    def __init__(self, make_env: EnvFactory, obs_spec: dict[str, Any], max_envs: int | None,
+                 trim_when_idle: bool = False):  # fmt: skip
         self.make_env = make_env
         self.obs_spec = obs_spec
         self.max_envs = max_envs
@@ -82,7 +83,7 @@ class _EnvPool:
         self.built = 0  # make_env calls so far
         self.keep = 1  # free envs kept per robot
         self.trimmer = HeapTrimmer()
-        self.trim_when_idle = False
+        self.trim_when_idle = trim_when_idle
 
     def count(self, robot: int) -> int:
         return len(self.free.get(robot, ()))
@@ -359,8 +360,7 @@ def _worker_main(
     worker's count of built envs so that the parent can report compile activity.
     """
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the parent's to handle
-    pool = _EnvPool(make_env, obs_spec, max_envs)
-    pool.trim_when_idle = True
+    pool = _EnvPool(make_env, obs_spec, max_envs, trim_when_idle=True)
     core = _EnvSlots(slots, layout.views(shared), pool)
     handlers: dict[str, Callable[[Any], Any]] = {
         "step": lambda _: core.step(),
