@@ -6,6 +6,7 @@ is trained once (module fixture); the other tests rerun the command against it."
 from __future__ import annotations
 
 import csv
+import dataclasses
 import json
 import math
 import os
@@ -172,6 +173,28 @@ def test_a_second_run_trains_nothing_and_another_plan_is_refused(grid, capfd):
     assert (grid.out / "study.json").read_text() == saved
 
 
+def test_a_plan_that_only_reorders_the_cells_is_taken_and_trains_nothing(grid, capfd):
+    plan = tiny_plan(grid)
+    reordered = dataclasses.replace(plan, cells=plan.cells[::-1])
+    path = plan_file(grid.out.parent / "reordered.json", reordered)
+    capfd.readouterr()
+    try:
+        assert study("study", "run", "--out", grid.out, "--docs", grid.docs, "--plan", path) == 0
+        out = capfd.readouterr().out
+        assert ran_commands(out) == []
+        assert [r.key for r in study_plan.read_plan(grid.out / "study.json").runs()] == [
+            r.key for r in reordered.runs()]  # fmt: skip
+        assert study_plan.read_plan(grid.docs / "study.json") == reordered
+        # a changed seed is not a reordering
+        other = dataclasses.replace(plan, seeds=(SEEDS[0] + 1,))
+        code = study("study", "run", "--out", grid.out, "--docs", grid.docs,
+                     "--plan", plan_file(grid.out.parent / "seeded.json", other))  # fmt: skip
+        assert code == 2 and "holds another plan" in capfd.readouterr().err
+    finally:  # the module's later tests read the plan in its first order
+        for where in (grid.out, grid.docs):
+            study_plan.write_plan(plan, where / "study.json")
+
+
 def test_a_fresh_out_with_the_same_docs_skips_the_recorded_runs(grid, tmp_path, capfd):
     out = tmp_path / "elsewhere"  # another machine: only the committed docs folder
     capfd.readouterr()
@@ -241,7 +264,9 @@ def test_the_default_plan_puts_the_capacity_control_and_the_ft_row_first():
     assert {k.split("/")[1].rsplit("-s", 1)[0] for k in keys[9:18]} == {"metamorph", "fa", "hn"}
     tasks = [k.split("/")[0] for k in keys[18:]]
     assert tasks[:6] == ["vt"] * 6 and tasks[6:12] == ["incline"] * 6
-    assert tasks[-6:] == ["ft-rerun"] * 6
+    # the reruns (the variants of the first result) come before FA and HN off FT
+    assert tasks[24:30] == ["ft-rerun"] * 6
+    assert {k.split("/")[1].rsplit("-s", 1)[0] for k in keys[48:]} == {"fa", "hn"}
     assert all(r.cell.variants for r in plan.runs() if r.cell.task == "ft")
     assert study_plan.from_json(study_plan.to_json(plan), "x") == plan
 

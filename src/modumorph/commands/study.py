@@ -19,9 +19,11 @@ from modumorph.errors import ConfigError
 
 EPILOG = """The built-in plan trains, in this order: ModuMorph and MetaMorph* on FT, the capacity
 control (MetaMorph* widened to ModuMorph's parameter count), MetaMorph, FA and HN on FT,
-then MetaMorph* and ModuMorph on vt, incline, obstacles and exploration, then FA and HN
-there, 3 seeds each at 5M steps; each FT run is also evaluated on kinematics and dynamics
-variants of 20 training robots. Stop it at any time; the same command resumes."""
+then MetaMorph* and ModuMorph on vt, incline, obstacles and exploration, then ModuMorph and
+MetaMorph* on FT again (group ft-rerun), then FA and HN on the four other environments, 3 seeds
+each at 5M steps; each FT run is also evaluated on kinematics and dynamics variants of 20
+training robots. Stop it at any time; the same command resumes. --plan with the saved plan's
+cells in another order reorders a study that has begun."""
 
 
 def register(sub) -> None:
@@ -40,7 +42,8 @@ def register(sub) -> None:
                        help="where the small result files go (default OUT/results)")  # fmt: skip
         if name == "run":
             p.add_argument("--plan", type=Path,
-                           help="a study.json plan for a new study (default: the built-in one)")  # fmt: skip
+                           help="a study.json plan for a new study, or the saved plan "
+                                "reordered (default: the built-in one)")  # fmt: skip
             p.add_argument("--parallel", type=int, default=1, metavar="K",
                            help="runs trained at once, each with 1/K of the CPUs")  # fmt: skip
         p.set_defaults(handler=run_study)

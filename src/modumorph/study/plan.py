@@ -8,14 +8,20 @@ number of seeds. The plan is saved as ``study.json`` beside the results; a later
 with a different plan in the same place is refused, so a grid never changes mid-way.
 
 ``default_plan()`` is the paper's evidence at CPU scale: the capacity control, the rest of
-the FT row, the four other environments, FA and HN there, and last a rerun of the FT runs
-whose checkpoints a fresh machine no longer has (their variants need a checkpoint).
+the FT row, the four other environments, a rerun of the FT runs whose checkpoints a fresh
+machine no longer has (their variants need a checkpoint), and last FA and HN on the four
+other environments.
+
+Only the order of a study may change once it has begun: a ``--plan`` that holds the saved
+plan's cells in another order is taken (every run and its config stay as they are; what runs
+next changes), anything else is refused.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import json
+from collections import Counter
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -140,13 +146,14 @@ def default_plan() -> Plan:
             Cell("incline", base),
             Cell("obstacles", base),
             Cell("exploration", base),
+            # the first cell's checkpoints are gone: retrained for their variants (ModuMorph
+            # against MetaMorph*, the variants' first comparison), and to show that the code
+            # of the day reproduces the first result
+            Cell("ft", base, group="ft-rerun", variants=True),
             Cell("vt", ("fa", "hn")),
             Cell("incline", ("fa", "hn")),
             Cell("obstacles", ("fa", "hn")),
             Cell("exploration", ("fa", "hn")),
-            # the first cell's checkpoints are gone: retrained for their variants, and to show
-            # that the code of the day reproduces the first result
-            Cell("ft", base, group="ft-rerun", variants=True),
         ),
         overrides=(
             "ppo.num_envs=32",
@@ -229,19 +236,25 @@ def write_plan(plan: Plan, path: Path) -> None:
     write_text_atomic(path, json.dumps(to_json(plan), indent=1) + "\n")
 
 
+def reordered(a: Plan, b: Plan) -> bool:
+    """Whether two plans hold the same cells (so the same runs and configs), in any order."""
+    same_rest = dataclasses.replace(a, cells=()) == dataclasses.replace(b, cells=())
+    return same_rest and Counter(a.cells) == Counter(b.cells)
+
+
 def load_or_save(out: Path, docs: Path, asked: Plan | None) -> Plan:
     """The plan of ``out`` (or of ``docs``), checked against the one asked for; saved in
-    both."""
+    both. An asked plan that only reorders the saved one's cells replaces it."""
     saved = None
     for where in (out / PLAN_FILE, docs / PLAN_FILE):
         if where.is_file():
             saved = read_plan(where)
-            if asked is not None and asked != saved:
+            if asked is not None and not reordered(asked, saved):
                 raise ConfigError(
                     f"{where} holds another plan; use another --out/--docs (or the same plan)"
                 )
             break
-    plan = saved or asked
+    plan = asked or saved
     if plan is None:
         raise ConfigError(f"{out}: no {PLAN_FILE}; start the study with `modumorph study run`")
     for where in (out, docs):
