@@ -223,14 +223,31 @@ def test_list_shows_each_controller_with_its_card(trained, capsys):
     assert row["zero_shot"] == round(card["scores"]["zero_shot"]["suite_mean"], 1)
 
 
-def test_the_installed_package_ships_ft_cpu_without_machine_paths(capsys):
-    assert "ft-cpu" in pretrained.available()
+SHIPPED = pretrained.available()
+
+
+def test_the_installed_package_ships_ft_cpu(capsys):
+    assert "ft-cpu" in SHIPPED
     card = pretrained.read_card(pretrained.resolve_pretrained("pretrained:ft-cpu"))
-    assert card["method"] == "modumorph" and card["training_suite"] == "unimal-100/train"
-    text = json.dumps(card)
-    assert "/work" not in text and "/home" not in text and "/tmp" not in text
+    assert card["method"] == "modumorph" and card["task"] == "ft"
     assert main(["pretrained", "list"]) == 0
     assert "pretrained:ft-cpu  modumorph on ft, 5.0M steps" in capsys.readouterr().out
+
+
+@pytest.mark.parametrize("name", SHIPPED)
+def test_every_shipped_controller_is_slim_and_names_no_machine_path(name):
+    from modumorph.policies.presets import METHODS
+
+    folder = pretrained.resolve_pretrained(f"pretrained:{name}")
+    card = pretrained.read_card(folder)
+    assert card["name"] == name and card["method"] in METHODS
+    assert card["training_suite"] == "unimal-100/train" and card["held_out"] == "unimal-100/test"
+    zero_shot = card["scores"]["zero_shot"]
+    assert zero_shot["complete"] and zero_shot["num_robots"] == 102  # the published test split
+    for text in (json.dumps(card), (folder / "config.yaml").read_text()):
+        assert "/work" not in text and "/home" not in text and "/tmp" not in text
+    ckpt = torch.load(folder / "checkpoint.pt", map_location="cpu", weights_only=True)
+    assert not any("optim" in key for key in ckpt), sorted(ckpt)
 
 
 SHARED_TEST = SHARED / "unimals_100" / "test"
@@ -238,25 +255,27 @@ WALKER = "floor-1409-7-12-01-11-47-40"  # the held-out robot of the README's fil
 
 
 @pytest.mark.skipif(not SHARED_TEST.is_dir(), reason=f"needs the real robots in {SHARED_TEST}")
-def test_ft_cpu_walks_zero_shot_on_real_held_out_robots(tmp_path, capsys):
-    """The shipped controller, loaded from the installed package, on two real Unimal-100 test
-    robots it never trained on. Both move forward: a return above 100 in 150 steps (the reward
-    is forward velocity; a policy that stands or falls scores near 0)."""
+@pytest.mark.parametrize("name", SHIPPED)
+def test_a_shipped_controller_runs_zero_shot_on_real_held_out_robots(name, tmp_path, capsys):
+    """Each shipped controller, loaded from the installed package, on two real Unimal-100 test
+    robots it never trained on. pretrained:ft-cpu moves both forward: a return above 100 in
+    150 steps (the reward is forward velocity; a policy that stands or falls scores near 0)."""
     import shutil
 
     suite = tmp_path / "two"
     other = "floor-1409-0-14-01-12-42-39"
-    for name in (WALKER, other):
+    for robot in (WALKER, other):
         for sub, ext in (("xml", "xml"), ("metadata", "json")):
             (suite / sub).mkdir(parents=True, exist_ok=True)
-            shutil.copy(SHARED_TEST / sub / f"{name}.{ext}", suite / sub)
+            shutil.copy(SHARED_TEST / sub / f"{robot}.{ext}", suite / sub)
     out = tmp_path / "ev"
-    rc = main(["evaluate", "pretrained:ft-cpu", "--robots", str(suite), "--out", str(out),
+    rc = main(["evaluate", f"pretrained:{name}", "--robots", str(suite), "--out", str(out),
                "--episodes", "1", "--episode-steps", "150", "--workers", "0", "--no-progress",
                "--deterministic", "--json"])  # fmt: skip
     summary = json.loads(capsys.readouterr().out)
-    assert rc == 0 and summary["complete"] and summary["run"] == "pretrained:ft-cpu"
+    assert rc == 0 and summary["complete"] and summary["run"] == f"pretrained:{name}"
     means = summary["robot_means"]
     assert sorted(means) == sorted([WALKER, other])
     assert summary["suite_mean"] == pytest.approx(sum(means.values()) / 2, rel=1e-6)
-    assert min(means.values()) > 100, means
+    if name == "ft-cpu":
+        assert min(means.values()) > 100, means
