@@ -45,7 +45,7 @@ def tiny_plan(suites: SimpleNamespace, steps: int = STEPS, seeds=SEEDS) -> study
     return study_plan.Plan(
         cells=(
             study_plan.Cell("ft", ("modumorph", "metamorph-star"), steps=steps, variants=True),
-            study_plan.Cell("ft", ("metamorph-star-wide",), steps=steps),
+            study_plan.Cell("ft", ("metamorph-star-wide",), steps=steps, variants=True),
             study_plan.Cell("incline", ("modumorph",), steps=steps),
         ),
         seeds=tuple(seeds), robots=str(suites.train), test_robots=str(suites.test),
@@ -121,7 +121,7 @@ def test_run_trains_evaluates_and_records_every_run_of_the_plan(grid):
         assert (grid.docs / folder / "table.md").is_file()
     status = (grid.docs / "status.md").read_text()
     assert all(f"- {key}: done" in status for key in RUNS)
-    varied = [k for k in RUNS if k.startswith("ft/") and "wide" not in k]
+    varied = [k for k in RUNS if k.startswith("ft/")]
     assert all(f"- {key}: done, variants done" in status for key in varied)
 
 
@@ -131,7 +131,7 @@ def test_the_ft_runs_are_evaluated_on_the_variants_and_tabled(grid):
     for key in RUNS:
         folder, name = key.split("/")
         path = grid.docs / folder / "runs" / name / "evaluation" / "study_variants"
-        asked = folder == "ft" and "wide" not in name
+        asked = folder == "ft"
         assert (path / "variants.json").is_file() == asked, key
         if asked:
             data = json.loads((path / "variants.json").read_text())
@@ -139,9 +139,10 @@ def test_the_ft_runs_are_evaluated_on_the_variants_and_tabled(grid):
     text = (grid.docs / "ft" / "variants.md").read_text()
     rows = [line for line in text.splitlines() if line.startswith("| ")]
     methods = [line.split(" | ")[0][2:] for line in rows[1:]]
-    # ModuMorph and MetaMorph* first, then the p-values of one against the other (twice:
-    # scores, then ratios to the unvaried robots)
-    assert methods[:3] == ["ModuMorph (FA+HN)", "MetaMorph*", "p (ModuMorph vs MetaMorph*)"]
+    # ModuMorph and MetaMorph* first, the capacity control by its label, then the p-values of
+    # ModuMorph against MetaMorph* (twice: scores, then ratios to the unvaried robots)
+    assert methods[:4] == ["ModuMorph (FA+HN)", "MetaMorph*", "MetaMorph* wide",
+                           "p (ModuMorph vs MetaMorph*)"]  # fmt: skip
     assert text.count("p (ModuMorph vs MetaMorph*)") == 2
     assert "1 variants per parameter of 2 training robots drawn with seed 0" in text
     assert "not the official variant files" in text

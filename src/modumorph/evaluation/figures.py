@@ -35,10 +35,21 @@ if TYPE_CHECKING:  # only types: plotting must not import torch or mujoco
 VARIANT_PARAMETERS = ("armature", "density", "damping", "gear", "limb_params", "joint_angle")
 """The six context parameters of ``fig:eval_variation``, in the paper's column order."""
 
-METHOD_ORDER = ("metamorph", "metamorph-star", "fa", "hn", "modumorph", "mlp")
+# "metamorph-star-wide" is the study's capacity control (MetaMorph* widened to ModuMorph's
+# parameter count): not a method of its own, but a column of every study table and figure.
+METHOD_ORDER = (
+    "metamorph",
+    "metamorph-star",
+    "metamorph-star-wide",
+    "fa",
+    "hn",
+    "modumorph",
+    "mlp",
+)
 METHOD_LABELS = {
     "metamorph": "MetaMorph",
     "metamorph-star": "MetaMorph*",
+    "metamorph-star-wide": "MetaMorph* wide",
     "fa": "FA",
     "hn": "HN",
     "modumorph": "ModuMorph (FA+HN)",
@@ -48,6 +59,7 @@ METHOD_LABELS = {
 METHOD_COLORS = {
     "metamorph": "#1f77b4",
     "metamorph-star": "#ff7f0e",
+    "metamorph-star-wide": "#ffbb78",  # MetaMorph*'s orange, lighter
     "fa": "#2ca02c",
     "hn": "#9467bd",
     "modumorph": "#d62728",

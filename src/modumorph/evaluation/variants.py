@@ -237,8 +237,10 @@ def format_report(report: VariantReport) -> str:
 
 
 # -- several runs: the per-parameter table and figure -------------------------------------------
-# ModuMorph and MetaMorph* first (the paper's comparison), then the other methods.
-TABLE_METHOD_ORDER = ("modumorph", "metamorph-star", "metamorph", "fa", "hn", "mlp")
+# ModuMorph and MetaMorph* first (the paper's comparison), then the capacity control, then the
+# other methods.
+TABLE_METHOD_ORDER = ("modumorph", "metamorph-star", "metamorph-star-wide", "metamorph", "fa",
+                      "hn", "mlp")  # fmt: skip
 
 
 @dataclass(frozen=True)
