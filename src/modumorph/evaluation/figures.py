@@ -28,6 +28,7 @@ import numpy as np
 from matplotlib.figure import Figure
 
 from modumorph.errors import ModumorphError
+from modumorph.evaluation.legend import Legend
 
 if TYPE_CHECKING:  # only types: plotting must not import torch or mujoco
     from .analysis import ActionCorrelation, AttentionMaps
@@ -35,36 +36,6 @@ if TYPE_CHECKING:  # only types: plotting must not import torch or mujoco
 VARIANT_PARAMETERS = ("armature", "density", "damping", "gear", "limb_params", "joint_angle")
 """The six context parameters of ``fig:eval_variation``, in the paper's column order."""
 
-# "metamorph-star-wide" is the study's capacity control (MetaMorph* widened to ModuMorph's
-# parameter count): not a method of its own, but a column of every study table and figure.
-METHOD_ORDER = (
-    "metamorph",
-    "metamorph-star",
-    "metamorph-star-wide",
-    "fa",
-    "hn",
-    "modumorph",
-    "mlp",
-)
-METHOD_LABELS = {
-    "metamorph": "MetaMorph",
-    "metamorph-star": "MetaMorph*",
-    "metamorph-star-wide": "MetaMorph* wide",
-    "fa": "FA",
-    "hn": "HN",
-    "modumorph": "ModuMorph (FA+HN)",
-    "mlp": "MLP",
-}
-# One colour per method across every figure (tab10 picks, ModuMorph in red as in the paper).
-METHOD_COLORS = {
-    "metamorph": "#1f77b4",
-    "metamorph-star": "#ff7f0e",
-    "metamorph-star-wide": "#ffbb78",  # MetaMorph*'s orange, lighter
-    "fa": "#2ca02c",
-    "hn": "#9467bd",
-    "modumorph": "#d62728",
-    "mlp": "#7f7f7f",
-}
 SINGLE_ROBOT_10M = 10_000_000  # total steps from which a single-robot run counts as SR-10M
 
 
@@ -78,18 +49,16 @@ class FigurePaths:
 
 
 def method_label(method: str) -> str:
-    return METHOD_LABELS.get(method, method)
+    return Legend().label(method)
 
 
 def method_color(method: str, index: int = 0) -> str:
-    fallback = ("#8c564b", "#e377c2", "#bcbd22", "#17becf")
-    return METHOD_COLORS.get(method, fallback[index % len(fallback)])
+    return Legend().color(method, index)
 
 
 def ordered_methods(methods: Sequence[str]) -> list[str]:
     """Known methods in the paper's order, then any others alphabetically."""
-    known = [m for m in METHOD_ORDER if m in methods]
-    return known + sorted(set(methods) - set(known))
+    return Legend().ordered(methods)
 
 
 def save_figure(fig: Figure, stem: str | Path, panels: int = 1, dpi: int = 120) -> FigurePaths:
@@ -266,15 +235,18 @@ def plot_training_curves(
     sr_10m: Sequence[RunCurve] = (),
     smooth: int = 1,
     title: str | None = None,
+    legend: Legend | None = None,
 ) -> FigurePaths:
     """``fig:training_curves``: mean return vs env steps, one line (mean ± std band across
-    seeds) per method, one panel per task.
+    seeds) per method, one panel per task. ``legend`` names, colours and orders the lines
+    (a curve's ``method`` may name a variant of a method there).
 
     Single-robot runs among ``curves`` (config ``robots`` is one ``.xml``) become horizontal
     SR-fair / SR-10M reference levels (by their step budget, < or >= 10M); runs passed via
     ``sr_fair`` / ``sr_10m`` are those levels whatever their config says. A level is the mean
     over its runs of each run's mean return over its last 10 % of iterations.
     """
+    legend = legend or Legend()
     multi = [c for c in curves if c.sr_kind is None]
     levels: dict[str, list[RunCurve]] = {"SR-fair": list(sr_fair), "SR-10M": list(sr_10m)}
     for c in curves:
@@ -290,14 +262,14 @@ def plot_training_curves(
     axes = fig.subplots(1, len(tasks), squeeze=False)[0]
     for ax, task in zip(axes, tasks, strict=True):
         here = [c for c in multi if c.task == task]
-        methods = ordered_methods(sorted({c.method for c in here}))
+        methods = legend.ordered({c.method for c in here})
         for i, method in enumerate(methods):
             seeds = [c for c in here if c.method == method]
             x, mean, std = seed_band(seeds, smooth)
             if x.size == 0:
                 continue
-            color = method_color(method, i)
-            label = f"{method_label(method)} ({len(seeds)} seed{'s' if len(seeds) > 1 else ''})"
+            color = legend.color(method, i)
+            label = f"{legend.label(method)} ({len(seeds)} seed{'s' if len(seeds) > 1 else ''})"
             ax.plot(x, mean, color=color, label=label, lw=1.6, marker="o" if x.size == 1 else None)
             if len(seeds) > 1:
                 ax.fill_between(x, mean - std, mean + std, color=color, alpha=0.2, lw=0)

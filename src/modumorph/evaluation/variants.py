@@ -20,7 +20,7 @@ import io
 import json
 import math
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -32,6 +32,7 @@ from modumorph.evaluation.evaluate import (
     evaluate_run,
     suite_robot_meta,
 )
+from modumorph.evaluation.legend import Legend
 from modumorph.evaluation.stats import (
     ParameterScore,
     WelchResult,
@@ -237,10 +238,9 @@ def format_report(report: VariantReport) -> str:
 
 
 # -- several runs: the per-parameter table and figure -------------------------------------------
-# ModuMorph and MetaMorph* first (the paper's comparison), then the capacity control, then the
-# other methods.
-TABLE_METHOD_ORDER = ("modumorph", "metamorph-star", "metamorph-star-wide", "metamorph", "fa",
-                      "hn", "mlp")  # fmt: skip
+# ModuMorph and MetaMorph* first (the paper's comparison), then the other methods; a variant
+# of a method (the study's capacity control) right after its method.
+TABLE_METHOD_ORDER = ("modumorph", "metamorph-star", "metamorph", "fa", "hn", "mlp")
 
 
 @dataclass(frozen=True)
@@ -282,6 +282,7 @@ class VariantTable:
     alpha: float
     ddof: int
     sources: dict[tuple[str, int], Path]  # (method, seed) -> the variants.json read
+    legend: Legend = field(default_factory=Legend)  # how the methods are named and coloured
 
 
 def variant_table(
@@ -289,8 +290,11 @@ def variant_table(
     value: str = "score",
     alpha: float = 0.05,
     ddof: int = 0,
+    legend: Legend | None = None,
 ) -> VariantTable:
     """The per-parameter table of ``runs`` (``VariantRun`` or (method, seed, run_dir[, name])).
+    A run's method may name a variant of a method in ``legend``: its rows sort after that
+    method's and carry its label.
 
     ``value``: ``score`` (mean return over the variant robots, the paper's figure) or ``ratio``
     (that score over the same robots unvaried). The best per parameter is the highest mean;
@@ -313,8 +317,8 @@ def variant_table(
                                  f"are both {run.method} with seed {run.seed}")  # fmt: skip
         sources[key] = _variants_json(run)
         per_run[key] = _parameter_values(sources[key], value)
-    methods = [m for m in TABLE_METHOD_ORDER if any(k[0] == m for k in per_run)]
-    methods += sorted({k[0] for k in per_run} - set(methods))
+    legend = legend or Legend()
+    methods = legend.ordered({k[0] for k in per_run}, TABLE_METHOD_ORDER)
     found = {p for values in per_run.values() for p in values}
     parameters = [p for p in PARAMETERS if p in found] + sorted(found - set(PARAMETERS))
     cells: dict[tuple[str, str], ParameterCell] = {}
@@ -337,7 +341,7 @@ def variant_table(
             cell.p_vs_best = None if test is None else test.p
         if "modumorph" in column and "metamorph-star" in column:
             star[parameter] = welch(column["modumorph"], column["metamorph-star"])
-    return VariantTable(methods, parameters, cells, star, value, alpha, ddof, sources)
+    return VariantTable(methods, parameters, cells, star, value, alpha, ddof, sources, legend)
 
 
 def _variants_json(run: VariantRun) -> Path:
@@ -381,7 +385,7 @@ def table_markdown(table: VariantTable, decimals: int = 1) -> str:
     head = ["Method", *table.parameters]
     lines = ["| " + " | ".join(head) + " |", "|---" + "|---:" * len(table.parameters) + "|"]
     for m in table.methods:
-        row = [method_label(m)]
+        row = [table.legend.label(m)]
         for p in table.parameters:
             row.append(_cell_text(table.cells.get((m, p)), decimals, " ± ", "**{}**", "<u>{}</u>"))
         lines.append("| " + " | ".join(row) + " |")
@@ -399,7 +403,7 @@ def table_latex(table: VariantTable, decimals: int = 1) -> str:
              r"\toprule", " & ".join(["Method", *(p.replace("_", r"\_") for p in
                                                   table.parameters)]) + r" \\", r"\midrule"]  # fmt: skip
     for m in table.methods:
-        row = [method_label(m).replace("*", "$^*$")]
+        row = [table.legend.label(m).replace("*", "$^*$")]
         for p in table.parameters:
             text = _cell_text(table.cells.get((m, p)), decimals, r"\pm", r"\bf{{{}}}",
                               r"\underline{{{}}}")  # fmt: skip
@@ -411,12 +415,6 @@ def table_latex(table: VariantTable, decimals: int = 1) -> str:
         lines.append(" & ".join(["$p$ (ModuMorph vs MetaMorph$^*$)", *cells]) + r" \\")
     lines += [r"\bottomrule", r"\end{tabular}"]
     return "\n".join(lines) + "\n"
-
-
-def method_label(method: str) -> str:
-    from modumorph.evaluation.figures import method_label as label  # matplotlib, only here
-
-    return label(method)
 
 
 def _cell_text(cell: ParameterCell | None, d: int, pm: str, bold: str, under: str) -> str:
@@ -450,7 +448,7 @@ def plot_variant_table(table: VariantTable, stem: str | Path, title: str | None 
     ``stem.png`` and ``stem.pdf``."""
     from matplotlib.figure import Figure
 
-    from modumorph.evaluation.figures import method_color, save_figure
+    from modumorph.evaluation.figures import save_figure
 
     n = len(table.parameters)
     fig = Figure(figsize=(2.3 * n + 1.0, 3.2), layout="constrained")
@@ -463,7 +461,7 @@ def plot_variant_table(table: VariantTable, stem: str | Path, title: str | None 
                 continue
             v = np.asarray(cell.values)
             bar = ax.bar(i, cell.mean, yerr=cell.std if v.size > 1 else None, capsize=3,
-                         color=method_color(method, i), alpha=0.85, width=0.8,
+                         color=table.legend.color(method, i), alpha=0.85, width=0.8,
                          edgecolor="black" if cell.best else "none")  # fmt: skip
             ax.scatter(np.full(v.size, i), v, s=8, color="black", zorder=3)
             handles.setdefault(method, bar)
@@ -474,7 +472,7 @@ def plot_variant_table(table: VariantTable, stem: str | Path, title: str | None 
         ax.grid(axis="y", alpha=0.3)
     axes[0].set_ylabel("return" if table.value == "score" else "return / unvaried")
     fig.legend([handles[m] for m in table.methods if m in handles],
-               [method_label(m) for m in table.methods if m in handles],
+               [table.legend.label(m) for m in table.methods if m in handles],
                loc="outside lower center", ncol=min(6, len(handles)), fontsize=8)  # fmt: skip
     if title:
         fig.suptitle(title)

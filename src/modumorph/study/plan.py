@@ -41,7 +41,9 @@ WIDE_OVERRIDES = ("policy.d_model=128", "policy.ff_dim=336")
 
 @dataclass(frozen=True)
 class Arm:
-    """A column of the tables: a method, possibly with config overrides of its own."""
+    """A column of the tables: a method, possibly with config overrides of its own. An arm
+    named other than its method is a variant of that method: tables and figures show it as
+    ``label`` (else its name), right after the method, in the method's colour made lighter."""
 
     name: str
     method: str

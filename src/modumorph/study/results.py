@@ -30,8 +30,10 @@ import numpy as np
 
 from modumorph.envs.tasks import TASKS
 from modumorph.evaluation import figures
+from modumorph.evaluation.legend import Legend
 from modumorph.evaluation.stats import mark_best, mean_std, welch
 from modumorph.evaluation.variants import (
+    TABLE_METHOD_ORDER,
     VariantRun,
     plot_variant_table,
     table_markdown,
@@ -44,10 +46,10 @@ from .plan import Plan, StudyRun
 
 TASK_ORDER = tuple(TASKS)  # the paper's row order
 TASK_LABELS = {name: spec.label for name, spec in TASKS.items()}
-ARM_ORDER = ("metamorph", "metamorph-star", "metamorph-star-wide", "fa", "hn", "modumorph")
-ARM_LABELS = {"metamorph": "MetaMorph", "metamorph-star": "MetaMorph*",
-              "metamorph-star-wide": "MetaMorph* wide", "fa": "FA", "hn": "HN",
-              "modumorph": "FA+HN (ModuMorph)"}  # fmt: skip
+# Table 1's column headings; an arm that varies a method (the capacity control) is headed by
+# its label in the plan.
+TABLE_HEADINGS = {"metamorph": "MetaMorph", "metamorph-star": "MetaMorph*", "fa": "FA",
+                  "hn": "HN", "modumorph": "FA+HN (ModuMorph)"}  # fmt: skip
 # The paper's Table 1 (zero-shot on the test robots, 3 seeds; 100M steps, 200M for vt and
 # obstacles): task -> method -> (mean, std).
 PAPER = {
@@ -134,16 +136,23 @@ def _fmt(x: float | None, decimals: int = 0) -> str:
     return "–" if x is None or not math.isfinite(x) else f"{x:,.{decimals}f}"
 
 
-def _arms_in(plan: Plan) -> list[str]:
-    seen = {a for c in plan.cells for a in c.arms}
-    return [a for a in ARM_ORDER if a in seen] + sorted(seen - set(ARM_ORDER))
+def arm_legend(plan: Plan, headings: dict[str, str] | None = None) -> Legend:
+    """How the plan's arms are named, coloured and ordered: an arm that varies a method
+    (``Arm.overrides``) is that method's variant, labelled by ``Arm.label`` (else its name);
+    ``headings`` relabel methods."""
+    arms = [plan.arm(name) for name in dict.fromkeys(a for c in plan.cells for a in c.arms)]
+    variants = {a.name: a.method for a in arms if a.name != a.method}
+    labels = {**(headings or {}), **{a.name: a.label or a.name for a in arms
+                                     if a.name in variants}}  # fmt: skip
+    return Legend(variants, labels)
 
 
 def paper_table(plan: Plan, summary: Sequence[dict], score: str) -> str:
     """The paper's Table 1 layout for one score of the main (non-rerun) groups."""
-    arms = _arms_in(plan)
+    legend = arm_legend(plan, TABLE_HEADINGS)
+    arms = legend.ordered(a for c in plan.cells for a in c.arms)
     planned = {(c.task, a): c for c in plan.cells if c.folder == c.task for a in c.arms}
-    head = "| Environment (budget) | " + " | ".join(ARM_LABELS.get(a, a) for a in arms) + " |"
+    head = "| Environment (budget) | " + " | ".join(legend.label(a) for a in arms) + " |"
     lines = [head, "|---" + "|---:" * len(arms) + "|"]
     for task in [t for t in TASK_ORDER if any(c.task == t for c in plan.cells)]:
         samples = {a: [r[score] for r in summary if r["task"] == task and r["arm"] == a
@@ -186,20 +195,23 @@ def paper_table(plan: Plan, summary: Sequence[dict], score: str) -> str:
     return "\n".join(lines) + "\n"
 
 
-def comparisons(summary: Sequence[dict], score: str) -> list[str]:
-    """ModuMorph against each baseline per task, Welch's t-test."""
+def comparisons(plan: Plan, summary: Sequence[dict], score: str) -> list[str]:
+    """ModuMorph against each other arm per task (MetaMorph* and its variants first),
+    Welch's t-test."""
+    legend = arm_legend(plan, TABLE_HEADINGS)
     out = []
     for task in TASK_ORDER:
         rows = [r for r in summary if r["task"] == task and r["group"] == task
                 and r[score] is not None]  # fmt: skip
         a = [r[score] for r in rows if r["arm"] == "modumorph"]
-        for other in ("metamorph-star", "metamorph-star-wide", "metamorph", "fa", "hn"):
+        others = legend.ordered({r["arm"] for r in rows} - {"modumorph"}, TABLE_METHOD_ORDER)
+        for other in others:
             b = [r[score] for r in rows if r["arm"] == other]
             if len(a) < 2 or len(b) < 2:
                 continue
             w = welch(a, b)
             out.append(f"- {TASK_LABELS[task]}: ModuMorph {np.mean(a):,.1f} vs "
-                       f"{ARM_LABELS.get(other, other)} {np.mean(b):,.1f}, Welch's t-test "
+                       f"{legend.label(other)} {np.mean(b):,.1f}, Welch's t-test "
                        f"p = {w.p:.3g} ({len(a)} and {len(b)} seeds)")  # fmt: skip
     return out
 
@@ -241,7 +253,7 @@ def collect(plan: Plan, places: Places) -> list[dict]:
              "t-test, p >= 0.05, at least 2 seeds each).", ""]  # fmt: skip
     for score, what in SCORES:
         parts += [f"## Zero-shot on {what}", "", paper_table(plan, summary, score)]
-        parts += comparisons(summary, score) + [""]
+        parts += comparisons(plan, summary, score) + [""]
     reruns = [r for r in summary if r["group"] != r["task"]]
     if reruns:
         parts += ["## Reruns", "", group_table(reruns)]
@@ -262,7 +274,7 @@ def collect(plan: Plan, places: Places) -> list[dict]:
         figures.plot_training_curves(
             curves, docs / folder / "curves",
             title=f"{folder}: {max(r.cell.steps for r in done if r.cell.folder == folder):,} "
-            "steps per run",
+            "steps per run", legend=arm_legend(plan),
         )  # fmt: skip
     return summary
 
@@ -296,7 +308,7 @@ def write_variants(plan: Plan, places: Places, task: str, runs: list[VariantRun]
     tables = {}
     for value, heading in (("score", "Mean return over the variant robots"),
                            ("ratio", "Score as a fraction of the same robots unvaried")):  # fmt: skip
-        tables[value] = variant_table(runs, value=value)
+        tables[value] = variant_table(runs, value=value, legend=arm_legend(plan))
         parts += [f"## {heading}", "", table_markdown(tables[value], 2 if value == "ratio"
                                                       else 0)]  # fmt: skip
     parts.append("![variants](variants.png)")
