@@ -30,19 +30,14 @@ from pathlib import Path
 from modumorph.envs.tasks import TASK_NAMES, TASKS
 from modumorph.errors import ModumorphError
 from modumorph.evaluation.evaluate import list_evaluations, read_evaluation
+from modumorph.evaluation.legend import Legend
 from modumorph.evaluation.stats import Marks, mark_best, mean_std
 from modumorph.policies.presets import METHODS
 from modumorph.runs.run_dir import RunDir
 from modumorph.typed_config import to_dict
 
-METHOD_LABELS = {
-    "metamorph": "MetaMorph",
-    "metamorph-star": "MetaMorph*",
-    "fa": "FA",
-    "hn": "HN",
-    "modumorph": "FA+HN",
-    "mlp": "MLP",
-}
+# Table 1's headings: the methods' labels, ModuMorph as the paper's column names it.
+COLUMNS = Legend(labels={"modumorph": "FA+HN"})
 TASK_LABELS = {name: spec.label for name, spec in TASKS.items()}
 LEGACY = "zero_shot"  # evaluation/zero_shot.json written by `modumorph train`
 
@@ -350,7 +345,7 @@ def _order(values: set[str], preferred: Sequence[str]) -> list[str]:
 
 
 def label(by: str, group: str) -> str:
-    return METHOD_LABELS.get(group, group) if by == "method" else f"{by}={group}"
+    return COLUMNS.label(group) if by == "method" else f"{by}={group}"
 
 
 def _notes(table: Table, untested: list[str]) -> list[str]:
