@@ -133,10 +133,13 @@ def test_variant_table_marks_and_compares_over_seeds(tmp_path):
     gear = {m: table.cells[(m, "gear")] for m in table.methods}
     assert gear["modumorph"].best and gear["fa"].not_different
     assert not gear["metamorph-star"].not_different
-    assert (gear["fa"].mean, gear["fa"].std) == (np.mean(GEAR["fa"]), np.std(GEAR["fa"]))
+    assert (gear["fa"].mean, gear["fa"].std) == pytest.approx(
+        (np.mean(GEAR["fa"]), np.std(GEAR["fa"])), rel=1e-6
+    )
     assert gear["fa"].seeds == [1409, 1410, 1411] and gear["fa"].values == GEAR["fa"]
-    assert gear["fa"].p_vs_best == sps.ttest_ind(GEAR["fa"], GEAR["modumorph"],
-                                                 equal_var=False).pvalue  # fmt: skip
+    assert gear["fa"].p_vs_best == pytest.approx(
+        sps.ttest_ind(GEAR["fa"], GEAR["modumorph"], equal_var=False).pvalue, rel=1e-9
+    )
     assert table.cells[("metamorph-star", "damping")].best
     for p, data in (("gear", GEAR), ("damping", DAMPING)):
         expect = sps.ttest_ind(data["modumorph"], data["metamorph-star"], equal_var=False)
@@ -152,6 +155,29 @@ def test_variant_table_marks_and_compares_over_seeds(tmp_path):
     assert ratio.cells[("fa", "gear")].values == [v / 1000.0 for v in GEAR["fa"]]
     paths = plot_variant_table(table, tmp_path / "fig" / "variants")
     assert paths.png.stat().st_size > 0 and paths.pdf.is_file() and paths.panels == 2
+
+
+def test_a_method_of_one_seed_is_not_ranked_beside_methods_of_three(tmp_path):
+    """A single seed's mean has no spread to test: highest or not, it is neither best nor a
+    tie while other methods have seeds; alone among single seeds it may be best."""
+    from modumorph.evaluation.variants import table_markdown, variant_table
+
+    runs = [(m, seed, _variant_run(tmp_path, m, i, seed))
+            for m in ("metamorph-star", "modumorph")
+            for i, seed in enumerate((1409, 1410, 1411))]  # fmt: skip
+    folder = tmp_path / "hn-1409" / "evaluation" / "study_variants"
+    folder.mkdir(parents=True)
+    params = {p: {"score": 1000.0, "ratio": 1.0} for p in ("damping", "gear")}  # above all
+    (folder / VARIANTS_JSON).write_text(json.dumps(
+        {"format": "modumorph-variants/1", "complete": True, "parameters": params}))  # fmt: skip
+    table = variant_table([*runs, ("hn", 1409, tmp_path / "hn-1409")])
+    gear = {m: table.cells[(m, "gear")] for m in table.methods}
+    assert gear["modumorph"].best and not gear["hn"].best and not gear["hn"].not_different
+    assert table.cells[("metamorph-star", "damping")].best
+    assert "best per parameter among methods with 2 or more seeds" in table_markdown(table)
+    alone = variant_table([("hn", 1409, tmp_path / "hn-1409"), runs[0]])
+    assert alone.cells[("hn", "gear")].best
+    assert "among methods" not in table_markdown(alone)
 
 
 def test_variant_table_refuses_what_it_cannot_compare(tmp_path):

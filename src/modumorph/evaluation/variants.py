@@ -299,7 +299,8 @@ def variant_table(
     ``value``: ``score`` (mean return over the variant robots, the paper's figure) or ``ratio``
     (that score over the same robots unvaried). The best per parameter is the highest mean;
     entries not significantly different from it are Welch's-test ties at ``alpha``
-    (:func:`~modumorph.evaluation.stats.mark_best`). A run with no complete variants
+    (:func:`~modumorph.evaluation.stats.mark_best`). Entries of one seed take part only
+    where no entry has more (a mean without a spread can be neither best nor tied). A run with no complete variants
     evaluation, or two runs of one (method, seed), is a one-line error.
     """
     if value not in ("score", "ratio"):
@@ -332,7 +333,9 @@ def variant_table(
     star: dict[str, WelchResult] = {}
     for parameter in parameters:
         column = {m: cells[(m, parameter)].values for m in methods if (m, parameter) in cells}
-        marks = mark_best(column, alpha)
+        # a one-seed entry has no spread to test: while others have seeds, it is not ranked
+        ranked = {m: v for m, v in column.items() if len(v) >= 2} or column
+        marks = mark_best(ranked, alpha)
         for m in column:
             cell = cells[(m, parameter)]
             cell.best = m == marks.best
@@ -435,8 +438,9 @@ def _table_note(table: VariantTable) -> str:
     counts = sorted({len(c.values) for c in table.cells.values()})
     what = "mean return over the variant robots" if table.value == "score" else \
         "score over the same robots unvaried"  # fmt: skip
+    among = " among methods with 2 or more seeds" if len(counts) > 1 and counts[0] == 1 else ""
     return (f"Mean ± std (ddof={table.ddof}) over {'/'.join(map(str, counts))} training "
-            f"seed(s) of each run's {what}; bold: best per parameter; underlined: not "
+            f"seed(s) of each run's {what}; bold: best per parameter{among}; underlined: not "
             f"significantly different from the best (Welch's t-test, p >= {table.alpha:g}); "
             "p: Welch's t-test of ModuMorph against MetaMorph* over seeds.")  # fmt: skip
 
