@@ -272,6 +272,22 @@ def test_the_default_plan_puts_the_capacity_control_and_the_ft_row_first():
     assert study_plan.from_json(study_plan.to_json(plan), "x") == plan
 
 
+def test_the_table_ranks_only_cells_of_two_seeds_or_more():
+    """A single seed shows its score without a spread, counted as 1 of 3 seeds, and is
+    neither best nor tied even when it scores highest."""
+    from modumorph.study.results import paper_table
+
+    plan = study_plan.Plan(cells=(study_plan.Cell("ft", ("modumorph", "metamorph-star", "fa")),))
+    scores = {"modumorph": [300.0, 320.0, 340.0], "metamorph-star": [100.0, 110.0, 120.0],
+              "fa": [900.0]}  # fmt: skip
+    summary = [{"task": "ft", "group": "ft", "arm": arm, "score": v, "parameters": 1}
+               for arm, values in scores.items() for v in values]  # fmt: skip
+    row = next(line for line in paper_table(plan, summary, "score").splitlines()
+               if line.startswith("| FT ("))  # fmt: skip
+    cells = [c.strip() for c in row.split("|")[2:-1]]
+    assert cells == ["110 ± 8", "900 (1 of 3 seeds)", "**320 ± 16**"]
+
+
 def test_the_wide_control_is_within_10_percent_of_modumorph():
     from modumorph.policies.presets import make_policy
 

@@ -170,7 +170,7 @@ def paper_table(plan: Plan, summary: Sequence[dict], score: str) -> str:
                 cells.append("not run")
                 continue
             m, s = mean_std(v)
-            text = f"{m:,.0f} ± {s:,.0f}"
+            text = f"{m:,.0f} ± {s:,.0f}" if len(v) > 1 else f"{m:,.0f}"  # one seed: no spread
             if marks is not None and a == marks.best:
                 text = f"**{text}**"
             elif marks is not None and marks.not_different(a):
