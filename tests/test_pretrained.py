@@ -95,6 +95,9 @@ def test_pack_writes_a_slim_checkpoint_config_and_card(trained, capsys):
     assert not any(str(trained["run"].parent) in str(v) for v in card.values())
     assert (card["method"], card["task"], card["seed"]) == ("modumorph", "ft", 1409)
     assert (card["iteration"], card["env_steps"]) == (full["iteration"], full["env_steps"])
+    # the policy's size: every trainable weight, not the normalizer's statistics
+    weights = sum(v.numel() for k, v in slim["model"].items() if not k.startswith("obs_norm."))
+    assert 0 < card["parameters"] <= weights
     base = read_evaluation(trained["run"] / "evaluation" / "base")
     assert card["scores"]["zero_shot"]["suite_mean"] == base["suite_mean"]
     assert "note" not in card
@@ -215,10 +218,12 @@ def test_pack_refuses_an_evaluation_of_another_checkpoint(trained, tmp_path, cap
 def test_list_shows_each_controller_with_its_card(trained, capsys):
     assert main(["pretrained", "list", "--root", str(trained["pkg"])]) == 0
     (line,) = capsys.readouterr().out.strip().splitlines()
-    assert line.startswith("pretrained:tiny  modumorph on ft") and "commit abc1" in line
+    card = json.loads((trained["pkg"] / "tiny" / "card.json").read_text())
+    assert line.startswith(f"pretrained:tiny  modumorph ({card['parameters']:,} parameters) on ft")
+    assert "commit abc1" in line
     assert main(["pretrained", "list", "--json", "--root", str(trained["pkg"])]) == 0
     row = json.loads(capsys.readouterr().out)
-    card = json.loads((trained["pkg"] / "tiny" / "card.json").read_text())
+    assert row["parameters"] == card["parameters"]
     assert row["env_steps"] == card["env_steps"] and row["training_suite"] == "unimal-100/train"
     assert row["zero_shot"] == round(card["scores"]["zero_shot"]["suite_mean"], 1)
 
@@ -231,19 +236,46 @@ def test_the_installed_package_ships_ft_cpu(capsys):
     card = pretrained.read_card(pretrained.resolve_pretrained("pretrained:ft-cpu"))
     assert card["method"] == "modumorph" and card["task"] == "ft"
     assert main(["pretrained", "list"]) == 0
-    assert "pretrained:ft-cpu  modumorph on ft, 5.0M steps" in capsys.readouterr().out
+    out = capsys.readouterr().out
+    assert "pretrained:ft-cpu  modumorph (622,211 parameters) on ft, 5.0M steps" in out
+    assert "zero-shot 373.4 on unimal-100/test (102 robots), 330.8 on its 86 distinct" in out
+
+
+def test_the_shipped_capacity_control_is_modumorphs_size_and_says_so():
+    """pretrained:ft-cpu-metamorph-star-wide is the study's MetaMorph* widened to within 10 %
+    of ModuMorph's parameter count (the study's d_model and feedforward overrides)."""
+    if "ft-cpu-metamorph-star-wide" not in SHIPPED:
+        pytest.skip("the capacity control is not shipped in this package")
+    import yaml
+
+    cards = {n: pretrained.read_card(pretrained.resolve_pretrained(f"pretrained:{n}"))
+             for n in ("ft-cpu", "ft-cpu-metamorph-star-wide")}  # fmt: skip
+    wide = cards["ft-cpu-metamorph-star-wide"]
+    assert wide["method"] == "metamorph-star" and wide["run"].startswith("metamorph-star-wide-")
+    assert abs(wide["parameters"] / cards["ft-cpu"]["parameters"] - 1) < 0.10
+    folder = pretrained.resolve_pretrained("pretrained:ft-cpu-metamorph-star-wide")
+    policy = yaml.safe_load((folder / "config.yaml").read_text())["policy"]
+    assert (policy["d_model"], policy["ff_dim"]) == (128, 336)
 
 
 @pytest.mark.parametrize("name", SHIPPED)
 def test_every_shipped_controller_is_slim_and_names_no_machine_path(name):
+    import yaml
+
+    from modumorph.policies.actor_critic import trainable_parameters
     from modumorph.policies.presets import METHODS
+    from modumorph.runs.train_config import config_from_saved
 
     folder = pretrained.resolve_pretrained(f"pretrained:{name}")
     card = pretrained.read_card(folder)
     assert card["name"] == name and card["method"] in METHODS
+    cfg = config_from_saved(yaml.safe_load((folder / "config.yaml").read_text()))
+    assert card["parameters"] == trainable_parameters(cfg.policy)
     assert card["training_suite"] == "unimal-100/train" and card["held_out"] == "unimal-100/test"
     zero_shot = card["scores"]["zero_shot"]
     assert zero_shot["complete"] and zero_shot["num_robots"] == 102  # the published test split
+    assert zero_shot["num_distinct_unseen"] == 86  # and its distinct robots unseen in training
+    assert zero_shot["suite_mean_distinct_unseen"] > 0
     for text in (json.dumps(card), (folder / "config.yaml").read_text()):
         assert "/work" not in text and "/home" not in text and "/tmp" not in text
     ckpt = torch.load(folder / "checkpoint.pt", map_location="cpu", weights_only=True)

@@ -62,6 +62,9 @@ def zero_shot_scores(path: Path, checkpoint: dict) -> dict:
         "suite_mean": data.get("suite_mean"),
         "suite_std_over_robots": data.get("suite_std_over_robots"),
         "num_robots": data.get("num_robots"),
+        # the zero-shot score proper: each distinct robot once, training robots left out
+        "suite_mean_distinct_unseen": data.get("suite_mean_distinct_unseen"),
+        "num_distinct_unseen": data.get("num_distinct_unseen"),
         "complete": data.get("complete"),
         "protocol": protocol.get("description") if isinstance(protocol, dict) else protocol,
     }
@@ -104,7 +107,11 @@ def run_list(args) -> int:
         score = ("no zero-shot score" if row["zero_shot"] is None else
                  f"zero-shot {row['zero_shot']} on {row['zero_shot_on']} "
                  f"({row['zero_shot_robots']} robots)")  # fmt: skip
+        if row["zero_shot"] is not None and row["zero_shot_distinct_unseen"] is not None:
+            score += (f", {row['zero_shot_distinct_unseen']} on its "
+                      f"{row['distinct_unseen_robots']} distinct robots unseen in training")  # fmt: skip
         commit = (row["commit"] or "unknown")[:12]
-        print(f"{row['name']}  {row['method']} on {row['task']}, {budget} on "
+        size = f" ({row['parameters']:,} parameters)" if row.get("parameters") else ""
+        print(f"{row['name']}  {row['method']}{size} on {row['task']}, {budget} on "
               f"{row['training_suite']}; {score}; commit {commit}")  # fmt: skip
     return 0

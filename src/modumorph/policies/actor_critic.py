@@ -223,3 +223,9 @@ class ActorCritic(nn.Module):
     ) -> Tensor:
         """The critic alone (to bootstrap returns), (B,); ``obs`` as in :meth:`act`."""
         return self._value(self._input(obs, robot_ids, dropout_seeds))
+
+
+def trainable_parameters(cfg: PolicyConfig) -> int:
+    """How many trainable parameters the policy ``cfg`` describes (its size, as tables and
+    cards report it; the observation normalizer's statistics are not parameters)."""
+    return sum(p.numel() for p in ActorCritic(cfg).parameters() if p.requires_grad)

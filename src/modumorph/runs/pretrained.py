@@ -106,6 +106,7 @@ def pack_pretrained(
 ) -> Packed:
     """Write ``root/NAME/`` (config, slim checkpoint, card) from the run in ``run_dir``;
     the folder appears whole or not at all."""
+    from modumorph.policies.actor_critic import trainable_parameters
     from modumorph.policies.normalize import with_normalizer
     from modumorph.robots.suites import held_out_split
     from modumorph.runs.checkpoint import first_non_finite, load_checkpoint, save_checkpoint
@@ -139,6 +140,7 @@ def pack_pretrained(
         "method": cfg.method,
         "task": cfg.task,
         "seed": cfg.seed,
+        "parameters": trainable_parameters(cfg.policy),
         "iteration": int(state.get("iteration", 0)),
         "env_steps": int(state.get("env_steps", 0)),
         "source_commit": commit,
@@ -203,14 +205,21 @@ def describe(name: str, card: dict) -> dict:
     return {
         "name": f"{PREFIX}{name}",
         "method": card.get("method"),
+        "parameters": card.get("parameters"),
         "task": card.get("task"),
         "env_steps": card.get("env_steps"),
         "training_suite": card.get("training_suite"),
-        "zero_shot": None if mean is None else round(float(mean), 1),
+        "zero_shot": _rounded(mean),
         "zero_shot_on": card.get("held_out") if mean is not None else None,
         "zero_shot_robots": zero_shot.get("num_robots"),
+        "zero_shot_distinct_unseen": _rounded(zero_shot.get("suite_mean_distinct_unseen")),
+        "distinct_unseen_robots": zero_shot.get("num_distinct_unseen"),
         "commit": card.get("source_commit"),
     }
+
+
+def _rounded(x: object) -> float | None:
+    return round(float(x), 1) if isinstance(x, int | float) else None
 
 
 def _absolute(spec: str, run_dir: Path) -> str:

@@ -12,11 +12,10 @@ def parameter_count(config_yaml: Path) -> int:
     """Trainable parameters of the policy a run's ``config.yaml`` describes."""
     import yaml
 
-    from modumorph.policies.actor_critic import ActorCritic
+    from modumorph.policies.actor_critic import trainable_parameters
     from modumorph.runs.train_config import config_from_saved
 
-    cfg = config_from_saved(yaml.safe_load(config_yaml.read_text()))
-    return sum(p.numel() for p in ActorCritic(cfg.policy).parameters() if p.requires_grad)
+    return trainable_parameters(config_from_saved(yaml.safe_load(config_yaml.read_text())).policy)
 
 
 def machine_info(config_yaml: Path) -> dict[str, Any]:
