@@ -98,3 +98,15 @@ def test_mlp_follows_the_paper_three_hidden_layers():
     assert n_params(mlp) == 592_420
     docs = (Path(__file__).resolve().parents[2] / "docs" / "policies.md").read_text()
     assert "| mlp | ft | 297,752 | 294,668 | 592,420 | 592,420 | 0 |" in docs
+
+
+def test_the_cpu_presets_sizes_are_the_ones_the_docs_state():
+    """The cpu preset's small policy (2 layers, FF 128): ModuMorph 622,211 parameters,
+    MetaMorph* 140,867 (the study's table and docs/policies.md say so)."""
+    from pathlib import Path
+
+    counts = {m: n_params(make_policy(m, size="small", num_layers=2, ff_dim=128))
+              for m in ("modumorph", "metamorph-star")}  # fmt: skip
+    assert counts == {"modumorph": 622_211, "metamorph-star": 140_867}
+    text = (Path(__file__).resolve().parents[2] / "docs" / "policies.md").read_text()
+    assert "622,211 parameters for ModuMorph" in text and "140,867 for MetaMorph" in text
