@@ -116,6 +116,9 @@ def test_run_trains_evaluates_and_records_every_run_of_the_plan(grid):
     assert incline.startswith("| Incline (256 steps of the paper's 100M) | – | – | **")
     assert "Welch's t-test p =" in table
     assert "8 episodes" not in table and "1 episodes per robot (the paper: 64)" in table
+    # one episode per robot has no spread to measure: no standard error claimed
+    assert "standard error" not in table
+    assert all(r["zero_shot_episode_se"] is None for r in summary)
     for folder in ("ft", "incline"):
         assert (grid.docs / folder / "curves.png").is_file()
         assert (grid.docs / folder / "table.md").is_file()
@@ -286,6 +289,18 @@ def test_the_table_ranks_only_cells_of_two_seeds_or_more():
                if line.startswith("| FT ("))  # fmt: skip
     cells = [c.strip() for c in row.split("|")[2:-1]]
     assert cells == ["110 ± 8", "900 (1 of 3 seeds)", "**320 ± 16**"]
+
+
+def test_the_episode_noise_of_a_score_is_its_standard_error_over_episodes():
+    from modumorph.study.results import noise_note, episode_se
+
+    # robot a: variance 2 over 2 episodes (1.0); robot b: no spread; sqrt(1.0) / 2 robots
+    ev = {"robots": {"a": {"returns": [1.0, 3.0]}, "b": {"returns": [5.0, 5.0, 5.0, 5.0]}}}
+    assert episode_se(ev) == pytest.approx(0.5, rel=1e-9)
+    assert episode_se({"robots": {"a": {"returns": [1.0]}}}) is None  # one episode: no spread
+    runs = [{"zero_shot_episode_se": 3.14}, {"zero_shot_episode_se": 7.7}, {}]
+    assert "a standard error of 3.1-7.7 on a run's score" in noise_note(runs)
+    assert noise_note([{}]) == ""
 
 
 def test_the_wide_control_is_within_10_percent_of_modumorph():

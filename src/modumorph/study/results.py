@@ -103,6 +103,7 @@ def run_summary(plan: Plan, places: Places, r: StudyRun) -> dict[str, Any]:
         "train_length_final": figures.last_fraction_mean(curve.training_length),
         "train_fall_fraction_final": figures.last_fraction_mean(curve.training_falls),
         "zero_shot_mean": ev["suite_mean"], "zero_shot_robots": ev["num_robots"],
+        "zero_shot_episode_se": episode_se(ev),
         "zero_shot_distinct_unseen": distinct_unseen_mean(
             rec / "evaluation" / ZERO_SHOT / "returns.json", plan
         ),
@@ -115,6 +116,18 @@ def run_summary(plan: Plan, places: Places, r: StudyRun) -> dict[str, Any]:
         **{k: info.get(k) for k in ("parameters", "precision", "cpu_model", "cpu_flags",
                                     "commits")},
     }  # fmt: skip
+
+
+def episode_se(evaluation: dict) -> float | None:
+    """The standard error of a suite mean that comes from sampling few episodes per robot:
+    sqrt(sum over robots of var_i / n_i) / robots, var_i each robot's sample variance over
+    its n_i episodes: about how far more episodes (the paper's 64) could move the score.
+    The seeds' spread is another matter. None with fewer than 2 episodes of a robot."""
+    robots = [r.get("returns") or [] for r in (evaluation.get("robots") or {}).values()]
+    if not robots or min(len(r) for r in robots) < 2:
+        return None
+    total = sum(float(np.var(r, ddof=1)) / len(r) for r in robots)
+    return math.sqrt(total) / len(robots)
 
 
 def distinct_unseen_mean(returns_json: Path, plan: Plan) -> float | None:
@@ -195,6 +208,18 @@ def paper_table(plan: Plan, summary: Sequence[dict], score: str) -> str:
     return "\n".join(lines) + "\n"
 
 
+def noise_note(summary: Sequence[dict]) -> str:
+    """How much of a run's score is episode sampling: the range of the runs' standard errors."""
+    se = [r["zero_shot_episode_se"] for r in summary if r.get("zero_shot_episode_se") is not None]
+    if not se:
+        return ""
+    spread = f"{min(se):.1f}-{max(se):.1f}" if len(se) > 1 else f"{se[0]:.1f}"
+    return (
+        f"; sampling that few episodes puts a standard error of {spread} on a run's "
+        "score, about how far more episodes could move it"
+    )
+
+
 def comparisons(plan: Plan, summary: Sequence[dict], score: str) -> list[str]:
     """ModuMorph against each other arm per task (MetaMorph* and its variants first),
     Welch's t-test."""
@@ -248,9 +273,9 @@ def collect(plan: Plan, places: Places) -> list[dict]:
     write_text_atomic(docs / "status.md", "\n".join(status) + "\n")
     parts = [f"# The study's table ({len(done)} of {len(plan.runs())} runs recorded)", "",
              f"Zero-shot return on the test robots, mean ± std over seeds (ddof 0); "
-             f"{plan.episodes} episodes per robot (the paper: {PAPER_EPISODES}). Bold: best "
-             "in its row; underlined: not significantly different from the best (Welch's "
-             "t-test, p >= 0.05, at least 2 seeds each).", ""]  # fmt: skip
+             f"{plan.episodes} episodes per robot (the paper: {PAPER_EPISODES}){noise_note(summary)}"
+             ". Bold: best in its row; underlined: not significantly different from the best "
+             "(Welch's t-test, p >= 0.05, at least 2 seeds each).", ""]  # fmt: skip
     for score, what in SCORES:
         parts += [f"## Zero-shot on {what}", "", paper_table(plan, summary, score)]
         parts += comparisons(plan, summary, score) + [""]
