@@ -292,7 +292,7 @@ def test_the_table_ranks_only_cells_of_two_seeds_or_more():
 
 
 def test_the_episode_noise_of_a_score_is_its_standard_error_over_episodes():
-    from modumorph.study.results import noise_note, episode_se
+    from modumorph.study.results import episode_se, noise_note
 
     # robot a: variance 2 over 2 episodes (1.0); robot b: no spread; sqrt(1.0) / 2 robots
     ev = {"robots": {"a": {"returns": [1.0, 3.0]}, "b": {"returns": [5.0, 5.0, 5.0, 5.0]}}}
