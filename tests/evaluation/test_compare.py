@@ -122,6 +122,11 @@ def test_single_seed_has_no_test_and_says_so():
     assert row["p_value_vs_best"] == "" and row["test"] == "fewer than 2 seeds"
     mixed = build_table(_scores({"ft": {"fa": [10.0], "modumorph": [12.0, 13.0]}}))
     assert "No significance test (fewer than 2 seeds) for: FA on FT" in to_markdown(mixed)
+    # a single seed above entries of several is not ranked: neither best nor tied
+    high = build_table(_scores({"ft": {"fa": [20.0], "modumorph": [12.0, 13.0]}}))
+    assert high.cells[("modumorph", "ft")].best and not high.cells[("fa", "ft")].best
+    assert not high.cells[("fa", "ft")].not_different
+    assert "No significance test (fewer than 2 seeds) for: FA on FT" in to_markdown(high)
 
 
 def test_duplicates_and_mixed_protocols_are_refused():

@@ -324,7 +324,9 @@ def _mark(cells, groups, task: str, alpha: float, by: str) -> list[str]:
     column = {g: cells[(g, task)].values for g in groups if (g, task) in cells}
     if not column:
         return []
-    marks: Marks = mark_best(column, alpha)
+    # a one-seed entry has no spread to test: while others have seeds, it is not ranked
+    ranked = {g: v for g, v in column.items() if len(v) >= 2} or column
+    marks: Marks = mark_best(ranked, alpha)
     untested = []
     for g in column:
         cell = cells[(g, task)]
@@ -334,8 +336,10 @@ def _mark(cells, groups, task: str, alpha: float, by: str) -> list[str]:
             cell.p_value = test.p
             cell.not_different = marks.not_different(g)
             cell.test_note = test.reason
-            if not test.testable:
-                untested.append(f"{label(by, g)} on {TASK_LABELS.get(task, task)}")
+        elif g not in ranked:
+            cell.test_note = "fewer than 2 seeds"
+        if g != marks.best and (test is None or not test.testable):
+            untested.append(f"{label(by, g)} on {TASK_LABELS.get(task, task)}")
     return untested
 
 
