@@ -10,6 +10,7 @@ import dataclasses
 import json
 import math
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -17,6 +18,7 @@ import time
 from pathlib import Path
 from types import SimpleNamespace
 
+import numpy as np
 import pytest
 import yaml
 
@@ -164,7 +166,9 @@ def test_a_second_run_trains_nothing_and_another_plan_is_refused(grid, capfd):
     assert study("study", "run", "--out", grid.out, "--docs", grid.docs) == 0
     out = capfd.readouterr().out
     assert ran_commands(out) == []
-    assert [line for line in out.splitlines() if line] == [f"{k}: done" for k in RUNS]
+    assert [line for line in out.splitlines() if line] == [f"{k}: done" for k in RUNS] + [
+        f"{len(RUNS)} of {len(RUNS)} runs recorded; 0 env steps left to train"
+    ]
     assert {f: f.stat().st_mtime_ns for f in grid.out.rglob("metrics.csv")} == stamps
     other = plan_file(grid.out.parent / "other.json", tiny_plan(grid, steps=128))
     saved = (grid.out / "study.json").read_text()
@@ -211,7 +215,8 @@ def test_status_and_collect(grid, tmp_path, capfd):
     capfd.readouterr()
     assert study("study", "status", "--out", grid.out, "--docs", tmp_path / "docs") == 0
     lines = capfd.readouterr().out.splitlines()
-    assert lines == [f"{k}: trained, not evaluated" for k in RUNS]  # nothing recorded there
+    assert lines[:-1] == [f"{k}: trained, not evaluated" for k in RUNS]  # nothing recorded there
+    assert lines[-1] == f"0 of {len(RUNS)} runs recorded; 0 env steps left to train"
     out = tmp_path / "out"  # a run under way: how far its metrics go
     run = out / "ft" / "runs" / "modumorph-s1409"
     run.mkdir(parents=True)
@@ -225,6 +230,18 @@ def test_status_and_collect(grid, tmp_path, capfd):
         "checkpoint)",
         "ft/metamorph-star-s1409: to do",
     ]
+    # one record gone and no run of it here: its steps are left, at the recorded runs' pace
+    docs3 = tmp_path / "docs3"
+    shutil.copytree(grid.docs, docs3)
+    shutil.rmtree(docs3 / RUNS[0].replace("/", "/runs/", 1))  # its record
+    assert study("study", "status", "--out", tmp_path / "out3", "--docs", docs3) == 0
+    paces = [float(np.median([float(row["steps_per_s"]) for row in
+                              csv.DictReader(open(docs3 / k.replace("/", "/runs/", 1) /
+                                                  "metrics.csv"))]))
+             for k in RUNS[1:]]  # fmt: skip
+    last = capfd.readouterr().out.splitlines()[-1]
+    assert last.startswith(f"{len(RUNS) - 1} of {len(RUNS)} runs recorded; 256 env steps left")
+    assert f"median pace of {np.median(paces):,.0f} env steps/s" in last
     (grid.docs / "table.md").unlink()
     assert study("study", "collect", "--out", grid.out, "--docs", grid.docs) == 0
     assert "MetaMorph* wide" in (grid.docs / "table.md").read_text()

@@ -79,7 +79,51 @@ def run_study(args) -> int:
         results.collect(study, places)
     for r in study.runs():
         print(f"{r.key}: {state(study, places, r)}")
+    print(remaining(study, places))
     return 0
+
+
+def remaining(study, places) -> str:
+    """How much of the grid is left: runs recorded, env steps still to train, and the run-hours
+    that takes at the median pace (env steps/s) of the recorded runs."""
+    import numpy as np
+
+    from modumorph.errors import ModumorphError
+    from modumorph.evaluation import figures
+    from modumorph.study import driver, results
+
+    runs = study.runs()
+    done = [r for r in runs if driver.is_recorded(places, r)]
+    left = 0
+    for r in runs:
+        run = places.run(r)
+        if r in done or (run / driver.TRAINED).is_file():
+            continue
+        try:
+            logged = figures.read_curve(run).env_steps if (run / "checkpoint.pt").is_file() else ()
+        except ModumorphError:
+            logged = ()
+        left += max(0, r.cell.steps - (int(logged[-1]) if len(logged) else 0))
+    paces = []
+    for r in done:
+        speed = results.metrics_column(places.record(r) / "metrics.csv", "steps_per_s")
+        speed = speed[np.isfinite(speed)]
+        if speed.size:
+            paces.append(float(np.median(speed)))
+    steps = f"{left / 1e6:,.1f}M" if left >= 1e6 else f"{left:,}"
+    text = f"{len(done)} of {len(runs)} runs recorded; {steps} env steps left to train"
+    if left and paces:
+        pace = float(np.median(paces))
+        text += (f", about {_duration(left / pace)} of training for one run at a time at the "
+                 f"recorded runs' median pace of {pace:,.0f} env steps/s (evaluations not "
+                 "counted)")  # fmt: skip
+    return text
+
+
+def _duration(seconds: float) -> str:
+    if seconds < 90:
+        return f"{seconds:.0f} s"
+    return f"{seconds / 60:.0f} min" if seconds < 5400 else f"{seconds / 3600:,.0f} hours"
 
 
 def state(study, places, r) -> str:

@@ -71,7 +71,7 @@ SCORES = (("zero_shot_mean", "all test files (the published split, comparable wi
            "duplicates"))  # fmt: skip
 
 
-def _metrics_column(path: Path, name: str) -> np.ndarray:
+def metrics_column(path: Path, name: str) -> np.ndarray:
     with open(path, newline="") as f:
         rows = list(csv.DictReader(f))
     out = []
@@ -92,8 +92,8 @@ def run_summary(plan: Plan, places: Places, r: StudyRun) -> dict[str, Any]:
     ev = json.loads((rec / "evaluation" / ZERO_SHOT / "returns.json").read_text())
     info = json.loads((rec / INFO).read_text()) if (rec / INFO).is_file() else {}
     cfg = yaml.safe_load((rec / "config.yaml").read_text())
-    kl = _metrics_column(rec / "metrics.csv", "approx_kl")
-    stops = _metrics_column(rec / "metrics.csv", "early_stop_epoch")
+    kl = metrics_column(rec / "metrics.csv", "approx_kl")
+    stops = metrics_column(rec / "metrics.csv", "early_stop_epoch")
     return {
         "run": r.key, "group": r.cell.folder, "arm": r.arm.name, "method": r.arm.method,
         "task": r.cell.task, "seed": r.seed,
