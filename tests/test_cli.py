@@ -216,7 +216,7 @@ def test_train_ends_with_the_per_robot_curve_and_the_command_that_renders_it(tmp
     assert main(["train", "--preset", "smoke", "--robots", str(tmp_path / "s" / "train"),
                  "--out", str(run_dir), "--no-progress", "--steps", "512"]) == 0  # fmt: skip
     lines = capsys.readouterr().out.strip().splitlines()
-    curve, where, zero_shot, watch = lines[-4:]
+    curve, where, zero_shot, unseen, watch = lines[-5:]
     with open(run_dir / "metrics.csv", newline="") as f:
         ret = np.array([float(r["robot_return"]) for r in csv.DictReader(f)])
     ret = ret[np.isfinite(ret)]
@@ -225,7 +225,8 @@ def test_train_ends_with_the_per_robot_curve_and_the_command_that_renders_it(tmp
     assert f"{np.mean(ret[:k]):.1f} in the first fifth" in curve
     assert f"{np.mean(ret[-k:]):.1f} in the last" in curve and "ending in a fall" in curve
     assert where.startswith(f"curve: {run_dir / 'metrics.csv'}")
-    assert zero_shot.startswith("zero-shot on 1 held-out robots")
+    assert zero_shot.startswith("zero-shot on 1 held-out file (")
+    assert unseen.startswith("distinct unseen robots: ") and "0 files of training robots" in unseen
     assert watch.startswith("watch it: modumorph render ")
     argv = shlex.split(watch.removeprefix("watch it: modumorph "))
     assert main([*argv, "--steps", "4", "--width", "64", "--height", "48"]) == 0

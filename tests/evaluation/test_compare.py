@@ -184,6 +184,31 @@ def test_compare_command_on_run_directories(tmp_path, capsys):
     assert "no evaluation named 'nope'" in capsys.readouterr().err
 
 
+def test_the_same_protocol_in_other_words_compares_and_another_protocol_does_not(tmp_path):
+    """Runs are compared by their protocol's fields: a file whose description was written in
+    other words (an earlier wording of the same protocol) is not "evaluated differently"."""
+    from modumorph.evaluation.compare import compare_runs
+
+    runs = []
+    for seed, value in zip((1409, 1410), (10.0, 12.0), strict=True):
+        for method in ("modumorph", "metamorph-star"):
+            run = fake_run(tmp_path / f"{method}-{seed}", checkpoint=False, method=method,
+                           seed=seed)  # fmt: skip
+            _evaluation(run, "test_paper", [value, value + 2.0])
+            runs.append(run)
+    returns = runs[0] / "evaluation" / "test_paper" / "returns.json"
+    data = json.loads(returns.read_text())
+    data["protocol"]["description"] = "paper: 2 episodes per robot, in older words"
+    returns.write_text(json.dumps(data))
+    table = compare_runs([str(r) for r in runs], "method", "test_paper", 0.05, 0)
+    assert "in older words" not in table.signatures["ft"]
+    assert "(the paper's is 64)" in table.signatures["ft"]
+    data["protocol"]["episodes"] = 3  # another protocol: refused
+    returns.write_text(json.dumps(data))
+    with pytest.raises(ModumorphError, match="evaluated differently"):
+        compare_runs([str(r) for r in runs], "method", "test_paper", 0.05, 0)
+
+
 def test_the_default_is_the_evaluation_on_the_runs_own_test_split(tmp_path, capsys):
     """Without --eval, a run with a test split scores on it, whatever else it was evaluated
     on and however recently; an incomplete evaluation there is never used."""

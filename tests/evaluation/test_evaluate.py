@@ -137,6 +137,16 @@ def test_protocol_description_and_tag():
     assert isinstance(RobotResult("x", [1.0], [1]).mean, float)
 
 
+def test_every_protocol_that_departs_from_the_papers_64_episodes_says_so():
+    assert "(the paper's is 64)" in make_protocol("published").describe()
+    assert "(the paper's is 64)" in make_protocol("paper", episodes=8).describe()
+    mixed = make_protocol("published", episodes=8).describe()
+    assert "(the published script's is 32, the paper's 64)" in mixed
+    assert "paper's is" not in make_protocol("paper").describe()
+    at_64 = make_protocol("published", episodes=64).describe()
+    assert "(the published script's is 32)" in at_64 and "paper's" not in at_64
+
+
 # -- a real tiny run --------------------------------------------------------------------------
 
 
@@ -325,7 +335,8 @@ def test_falls_are_waived_on_ft_and_vt_only_as_the_published_script(name, tmp_pa
         recorded = read_evaluation(ev.path)["protocol"]
         assert recorded["ends_on_fall"] is expected and recorded["falls_waived_on"] == ["ft", "vt"]
         words = "episodes end on falls" if expected else "no fall termination"
-        own = {"paper": "the paper's is 64", "published": "the published script's is 32"}[name]
+        own = {"paper": "the paper's is 64",
+               "published": "the published script's is 32, the paper's 64"}[name]  # fmt: skip
         assert recorded["description"].startswith(f"{name}: 1 episode per robot ({own}), "
                                                   f"sampled actions, {words} (published rule")  # fmt: skip
     assert (

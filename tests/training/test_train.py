@@ -305,6 +305,7 @@ def test_training_evaluates_on_its_own_suites_test_split(tmp_path, monkeypatch, 
     class Result:
         robot_means = {"r": 1.0}
         path = tmp_path
+        split = identity = None
 
     def spy(loaded, suite, protocol, workers=2, *args, **kwargs):
         calls.append((suite.root, protocol))

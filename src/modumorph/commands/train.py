@@ -197,8 +197,9 @@ def _open_run(plan: ResolvedRun, no_eval: bool, dist) -> RunDir | None:
 
 def _evaluate(plan: ResolvedRun, run: RunDir) -> None:
     """Zero-shot on the held-out suite, written like ``modumorph evaluate`` would."""
-    from modumorph.evaluation.evaluate import evaluate_run
+    from modumorph.evaluation.evaluate import evaluate_run, split_line
     from modumorph.evaluation.loading import load_run_policy
+    from modumorph.evaluation.unseen import overlap_warning
     from modumorph.evaluation.zero_shot import make_protocol
 
     cfg, spec = plan.config, plan.eval_suite
@@ -212,5 +213,11 @@ def _evaluate(plan: ResolvedRun, run: RunDir) -> None:
     workers = 0 if cfg.deterministic else cfg.workers
     result = evaluate_run(load_run_policy(run.path), suite, protocol, workers=workers)
     mean = float(np.mean(list(result.robot_means.values())))
-    print(f"zero-shot on {len(suite)} held-out robots ({protocol.describe(cfg.task)}): "
+    files = f"{len(suite)} held-out {'file' if len(suite) == 1 else 'files'}"
+    print(f"zero-shot on {files} ({protocol.describe(cfg.task)}): "
           f"mean return {mean:.1f} (details: {result.path})")  # fmt: skip
+    if result.split is not None:
+        print(split_line(result.split))
+        warning = overlap_warning(result.identity) if result.identity is not None else None
+        if warning is not None:
+            print(f"modumorph: {warning}", file=sys.stderr, flush=True)

@@ -85,12 +85,25 @@ def _load(path: Path, name: str) -> tuple[float, str, bool, str, str]:
         except (OSError, ValueError, KeyError, TypeError) as exc:
             raise ModumorphError(f"{path}: unreadable evaluation ({exc})") from None
     data = read_evaluation(path)
-    protocol = data["protocol"]["description"]
+    protocol = _protocol_words(data["protocol"], data.get("task"))
     signature = f"{protocol} on {data.get('suite_name')} ({data['num_robots']} robots)"
     status = f"{data['num_evaluated']} of {data['num_robots']} robots"
     mean = data["suite_mean"]
     mean = float("nan") if mean is None else float(mean)
     return mean, signature, data["complete"], status, str(data.get("suite", ""))
+
+
+def _protocol_words(recorded: dict, task: str | None) -> str:
+    """The recorded protocol described by its fields in today's words, so that two
+    evaluations under the same protocol compare equal whatever words their files were
+    written with."""
+    from modumorph.evaluation.zero_shot import EvalProtocol
+
+    try:
+        protocol = EvalProtocol.from_dict(recorded)
+    except (TypeError, ValueError):
+        return str(recorded.get("description", recorded))
+    return protocol.describe(task if "ends_on_fall" in recorded else None)
 
 
 def own_test_suites(cfg) -> list[Path]:

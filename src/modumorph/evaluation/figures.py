@@ -8,7 +8,8 @@ from tests, threads and headless machines alike (rendering is Agg's).
 Inputs:
 
 * training curves: :func:`read_curve` on each run directory (``config.yaml`` + ``metrics.csv``,
-  columns ``env_steps`` and ``mean_return``), grouped by the ``method`` of their config;
+  columns ``env_steps`` and ``robot_return`` where logged, else ``mean_return``), grouped by
+  the ``method`` of their config;
 * the variants grid: ``{method: {parameter: [score of each seed]}}``, optionally keyed by task
   first (``{task: {method: {parameter: [...]}}}``, one row per task), as in ``fig:eval_variation``;
 * attention / action correlation: :mod:`.analysis` results;
@@ -85,12 +86,12 @@ class RunCurve:
     single_robot: bool
     env_steps: np.ndarray
     mean_return: np.ndarray  # NaN where no episode ended in an iteration
-    # Per iteration as logged, NaN where the column is absent (older runs) or empty:
+    # Per iteration as logged, NaN where the column is absent from metrics.csv or empty:
     mean_length: np.ndarray | None = None
     fall_fraction: np.ndarray | None = None  # of the episodes that ended, those that fell
     wall_s: np.ndarray | None = None  # training wall-clock at the end of the iteration
     # The per-robot statistics (each robot's last 10 episodes, then the mean over robots;
-    # see ``training.trainer.robot_curve``), NaN throughout for runs of older versions:
+    # see ``training.trainer.robot_curve``), NaN throughout for a metrics.csv without them:
     robot_return: np.ndarray | None = None
     robot_length: np.ndarray | None = None
     robot_fall_fraction: np.ndarray | None = None

@@ -78,7 +78,7 @@ def load_run_policy(run_dir: str | Path) -> LoadedRun:
     state = load_checkpoint(ckpt_path)
     if not isinstance(state.get("model"), dict):
         raise ModumorphError(f"{ckpt_path}: not a training checkpoint (no 'model' entry)")
-    # Checkpoints of older versions keep the normaliser's statistics beside the model.
+    # A checkpoint with an 'obs_norm' entry keeps the normaliser's statistics beside the model.
     model = with_normalizer(state["model"], state.get("obs_norm"), str(ckpt_path))
     if "obs_norm.mean" not in model:
         raise ModumorphError(f"{ckpt_path}: not a training checkpoint (no 'obs_norm' entry)")

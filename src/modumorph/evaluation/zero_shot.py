@@ -105,11 +105,16 @@ class EvalProtocol:
         return f"no fall termination ({rule})"
 
     def describe(self, task: str | None = None) -> str:
-        """The protocol in words; a count of episodes other than the protocol's own says so
-        (the paper's is 64 per robot, the published script's 32)."""
+        """The protocol in words; a count of episodes other than the paper's 64 per robot
+        says so (and other than the published script's 32 under its name)."""
+        paper = PROTOCOL_EPISODES["paper"]
         own = PROTOCOL_EPISODES.get(self.name)
-        whose = {"paper": "the paper's", "published": "the published script's"}.get(self.name)
-        departs = f" ({whose} is {own})" if own and own != self.episodes else ""
+        notes = []
+        if self.name == "published" and own != self.episodes:
+            notes.append(f"the published script's is {own}")
+        if self.episodes != paper:
+            notes.append(f"the paper's is {paper}" if not notes else f"the paper's {paper}")
+        departs = f" ({', '.join(notes)})" if notes else ""
         return (
             f"{self.name}: {_plural(self.episodes, 'episode')} per robot{departs}, "
             f"{'deterministic (mean) actions' if self.deterministic else 'sampled actions'}, "

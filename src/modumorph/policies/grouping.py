@@ -286,7 +286,7 @@ class Tokens:
         In place into the zeros (``index_copy_``): the out-of-place form first clones the
         zeros, one more pass over the padded tensor (9 MB for MetaMorph*'s query, key and
         value of a 1,024-sample minibatch). The zeros need no gradient, so autograd keeps
-        only the source's (``index_select`` of the gradient), as before. Rows past the R
+        only the source's (``index_select`` of the gradient). Rows past the R
         real ones (:meth:`padded_rows`) are left out."""
         if self.rows is not None:
             t = t[: self.index.shape[0]]

@@ -26,8 +26,9 @@ from pathlib import Path
 from modumorph.errors import ModumorphError
 from modumorph.robots.morphology import Morphology, load_morphology
 
-# v2: robots selected to stand and fall like Unimal-100's (robots/selection.py); v1 was the
-# first 100 unselected draws of each seed. A new version never reuses an old cache.
+# The cache folder's version (default-suite-v2): robots selected to stand and fall like
+# Unimal-100's (robots/selection.py), not the first 100 unselected draws of each seed (v1).
+# Other robots take a new version, so a cache of other robots is never reused.
 DEFAULT_SUITE_VERSION = "v2"
 
 

@@ -8,9 +8,8 @@ number of seeds. The plan is saved as ``study.json`` beside the results; a later
 with a different plan in the same place is refused, so a grid never changes mid-way.
 
 ``default_plan()`` is the paper's evidence at CPU scale: the capacity control, the rest of
-the FT row, the four other environments, a rerun of the FT runs whose checkpoints a fresh
-machine no longer has (their variants need a checkpoint), and last FA and HN on the four
-other environments.
+the FT row, the four other environments, a rerun of the first FT cell (checkpoints are not
+kept in git, and its variants need one), and last FA and HN on the four other environments.
 
 Only the order of a study may change once it has begun: a ``--plan`` that holds the saved
 plan's cells in another order is taken (every run and its config stay as they are; what runs
@@ -148,9 +147,9 @@ def default_plan() -> Plan:
             Cell("incline", base),
             Cell("obstacles", base),
             Cell("exploration", base),
-            # the first cell's checkpoints are gone: retrained for their variants (ModuMorph
-            # against MetaMorph*, the variants' first comparison), and to show that the code
-            # of the day reproduces the first result
+            # the first cell again: checkpoints are not kept in git, and its variants (ModuMorph
+            # against MetaMorph*, the variants' first comparison) need one; the rerun also
+            # shows whether the first result reproduces
             Cell("ft", base, group="ft-rerun", variants=True),
             Cell("vt", ("fa", "hn")),
             Cell("incline", ("fa", "hn")),

@@ -323,7 +323,7 @@ def write_variants(plan: Plan, places: Places, task: str, runs: list[VariantRun]
     label = TASK_LABELS.get(task, task)
     what = ("" if v is None else
             f"{v.per_parameter} variants per parameter of {v.robots} training robots drawn "
-            f"with seed {v.seed} (`modumorph robots vary {plan.robots} --seed {v.seed} "
+            f"with seed {v.seed} (`modumorph robots vary {plan.robots} --out DIR --seed {v.seed} "
             f"--variants {v.per_parameter} --count {v.robots}`; made by the library's "
             f"generator the paper's way, not the official variant files), {v.episodes} "
             f"episodes of at most {v.episode_steps} steps per robot. ")  # fmt: skip

@@ -124,7 +124,7 @@ class EpisodeLog:
 
     def load_state_dict(self, state: dict) -> None:
         self.returns = list(state.get("episode_returns", []))
-        self.windows = {  # absent in checkpoints of older versions: starts afresh
+        self.windows = {  # a checkpoint without 'robot_window' starts the windows afresh
             int(rid): deque((Episode(*e) for e in eps), maxlen=ROBOT_WINDOW)
             for rid, eps in state.get("robot_window", {}).items()
         }

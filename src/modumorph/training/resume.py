@@ -50,7 +50,7 @@ def checked_model(
             )
     if list(state.get("robots", [])) != list(robots):
         raise ModumorphError("checkpoint was trained on a different robot suite")
-    saved = state.get("config")  # absent in checkpoints of older versions
+    saved = state.get("config")  # a checkpoint without a 'config' entry skips this check
     if isinstance(saved, dict):
         changed = config_changes(saved, resume_config(cfg))
         if changed:
@@ -59,7 +59,7 @@ def checked_model(
                 f"{config}: changed since the checkpoint was written ({changed[0]}{more}); "
                 "restore it to resume, or start a new run with the new settings"
             )
-    # Checkpoints of older versions keep the normaliser beside the model: map them.
+    # A checkpoint with an 'obs_norm' entry keeps the normaliser beside the model: map it.
     model = with_normalizer(state["model"], state.get("obs_norm"), "checkpoint")
     problem = weights_problem(policy.state_dict(), model)
     if problem is not None:
