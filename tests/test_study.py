@@ -115,7 +115,12 @@ def test_run_trains_evaluates_and_records_every_run_of_the_plan(grid):
     assert "| FT, paper | " in table and "1490 ± 59" in table
     incline = next(line for line in table.splitlines() if line.startswith("| Incline ("))
     # MetaMorph* and the wide control are planned nowhere on incline: "–", not a score
-    assert incline.startswith("| Incline (256 steps of the paper's 100M) | – | – | **")
+    assert incline.startswith("| Incline (256 steps of the paper's 100M): all ")
+    assert incline.split("|")[2:4] == [" – ", " – "] and incline.split("|")[4].startswith(" **")
+    # beside it, the distinct unseen robots of the same runs
+    rows = table.splitlines()
+    assert rows[rows.index(incline) + 1].startswith("| Incline: ")
+    assert "distinct unseen test robots |" in rows[rows.index(incline) + 1]
     assert "Welch's t-test p =" in table
     assert "8 episodes" not in table and "1 episodes per robot (the paper: 64)" in table
     # one episode per robot has no spread to measure: no standard error claimed
@@ -302,10 +307,25 @@ def test_the_table_ranks_only_cells_of_two_seeds_or_more():
               "fa": [900.0]}  # fmt: skip
     summary = [{"task": "ft", "group": "ft", "arm": arm, "score": v, "parameters": 1}
                for arm, values in scores.items() for v in values]  # fmt: skip
-    row = next(line for line in paper_table(plan, summary, "score").splitlines()
+    row = next(line for line in paper_table(plan, summary, ("score",)).splitlines()
                if line.startswith("| FT ("))  # fmt: skip
     cells = [c.strip() for c in row.split("|")[2:-1]]
     assert cells == ["110 ± 8", "900 (1 of 3 seeds)", "**320 ± 16**"]
+
+
+def test_a_test_split_that_overlaps_training_is_named_under_the_table():
+    from modumorph.study.results import overlap_note, score_words
+
+    runs = [{"zero_shot_files_in_training": 5, "zero_shot_robots": 102,
+             "zero_shot_num_distinct": 90, "zero_shot_num_distinct_unseen": 86}] * 2  # fmt: skip
+    note = overlap_note(runs)
+    assert note.startswith("Warning: the test split overlaps training: 5 of its 102 files are "
+                           "training robots and 12 repeat another file's robot")  # fmt: skip
+    assert "\n" not in note
+    assert score_words("zero_shot_mean", runs) == "all 102 test files"
+    assert score_words("zero_shot_distinct_unseen", runs) == "86 distinct unseen test robots"
+    clean = [{**runs[0], "zero_shot_files_in_training": 0}]
+    assert overlap_note(clean) == "" and overlap_note([]) == ""
 
 
 def test_the_episode_noise_of_a_score_is_its_standard_error_over_episodes():

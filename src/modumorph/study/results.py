@@ -66,9 +66,9 @@ PAPER = {
 }  # fmt: skip
 PAPER_STEPS = {name: spec.paper_steps for name, spec in TASKS.items()}
 PAPER_EPISODES = 64
-SCORES = (("zero_shot_mean", "all test files (the published split, comparable with the paper)"),
-          ("zero_shot_distinct_unseen", "distinct test robots that no training robot "
-           "duplicates"))  # fmt: skip
+SCORES = ("zero_shot_mean", "zero_shot_distinct_unseen")
+"""The two zero-shot scores of every table, side by side: the published split's files (the
+paper's, comparable with its numbers) and the distinct test robots no training robot is."""
 
 
 def metrics_column(path: Path, name: str) -> np.ndarray:
@@ -104,9 +104,7 @@ def run_summary(plan: Plan, places: Places, r: StudyRun) -> dict[str, Any]:
         "train_fall_fraction_final": figures.last_fraction_mean(curve.training_falls),
         "zero_shot_mean": ev["suite_mean"], "zero_shot_robots": ev["num_robots"],
         "zero_shot_episode_se": episode_se(ev),
-        "zero_shot_distinct_unseen": distinct_unseen_mean(
-            rec / "evaluation" / ZERO_SHOT / "returns.json", plan
-        ),
+        **split_counts(rec / "evaluation" / ZERO_SHOT / "returns.json", plan),
         "episodes_per_robot": plan.episodes,
         "kl_threshold": (cfg.get("ppo") or {}).get("kl_threshold"),
         "kl_early_stops": int(np.sum(np.isfinite(stops) & (stops >= 0))),
@@ -130,19 +128,25 @@ def episode_se(evaluation: dict) -> float | None:
     return math.sqrt(total) / len(robots)
 
 
-def distinct_unseen_mean(returns_json: Path, plan: Plan) -> float | None:
-    """Suite mean over the distinct test robots that no training robot duplicates (files of
-    one body averaged first): from the identity the evaluation recorded, else by comparing
-    the robot files (when the suites are on this machine); None when neither is possible."""
+def split_counts(returns_json: Path, plan: Plan) -> dict[str, Any]:
+    """The suite mean over the distinct test robots that no training robot duplicates (files
+    of one body averaged first) and the split's counts: from the identity the evaluation
+    recorded, else by comparing the robot files (when the suites are on this machine); Nones
+    when neither is possible."""
     from modumorph.errors import ModumorphError
     from modumorph.evaluation.unseen import zero_shot_means
 
     for training in (None, plan.robots):
         try:
-            return float(zero_shot_means(returns_json, training)["distinct_unseen"])
+            m = zero_shot_means(returns_json, training)
         except ModumorphError:
             continue
-    return None
+        return {"zero_shot_distinct_unseen": float(m["distinct_unseen"]),
+                "zero_shot_num_distinct_unseen": m["n_distinct_unseen"],
+                "zero_shot_num_distinct": m["n_distinct"],
+                "zero_shot_files_in_training": m["n_in_training"]}  # fmt: skip
+    return {"zero_shot_distinct_unseen": None, "zero_shot_num_distinct_unseen": None,
+            "zero_shot_num_distinct": None, "zero_shot_files_in_training": None}  # fmt: skip
 
 
 def _fmt(x: float | None, decimals: int = 0) -> str:
@@ -160,52 +164,105 @@ def arm_legend(plan: Plan, headings: dict[str, str] | None = None) -> Legend:
     return Legend(variants, labels)
 
 
-def paper_table(plan: Plan, summary: Sequence[dict], score: str) -> str:
-    """The paper's Table 1 layout for one score of the main (non-rerun) groups."""
+def _only(values) -> Any:
+    """The one value of ``values`` (None when there are none or they differ)."""
+    found = {v for v in values if v is not None}
+    return found.pop() if len(found) == 1 else None
+
+
+def score_words(score: str, rows: Sequence[dict]) -> str:
+    """What a score is, with the counts of the runs' test split when they agree."""
+    if score == "zero_shot_mean":
+        n = _only(r.get("zero_shot_robots") for r in rows)
+        return f"all {n} test files" if n else "all test files"
+    if score == "zero_shot_distinct_unseen":
+        n = _only(r.get("zero_shot_num_distinct_unseen") for r in rows)
+        return f"{n} distinct unseen test robots" if n else "distinct unseen test robots"
+    return ""
+
+
+def paper_table(plan: Plan, summary: Sequence[dict], scores: Sequence[str] = SCORES) -> str:
+    """The paper's Table 1 layout of the main (non-rerun) groups: per environment a row per
+    score, side by side, then the paper's row."""
     legend = arm_legend(plan, TABLE_HEADINGS)
     arms = legend.ordered(a for c in plan.cells for a in c.arms)
     planned = {(c.task, a): c for c in plan.cells if c.folder == c.task for a in c.arms}
-    head = "| Environment (budget) | " + " | ".join(legend.label(a) for a in arms) + " |"
+    head = "| Environment (budget): test robots | " + \
+        " | ".join(legend.label(a) for a in arms) + " |"  # fmt: skip
     lines = [head, "|---" + "|---:" * len(arms) + "|"]
     for task in [t for t in TASK_ORDER if any(c.task == t for c in plan.cells)]:
-        samples = {a: [r[score] for r in summary if r["task"] == task and r["arm"] == a
-                       and r["group"] == task and r[score] is not None]
-                   for a in arms}  # fmt: skip
-        full = {a: v for a, v in samples.items() if len(v) >= 2}
-        marks = mark_best(full) if full else None
-        cells = []
-        for a in arms:
-            v = samples[a]
-            if (task, a) not in planned:
-                cells.append("–")
-                continue
-            if not v:
-                cells.append("not run")
-                continue
-            m, s = mean_std(v)
-            text = f"{m:,.0f} ± {s:,.0f}" if len(v) > 1 else f"{m:,.0f}"  # one seed: no spread
-            if marks is not None and a == marks.best:
-                text = f"**{text}**"
-            elif marks is not None and marks.not_different(a):
-                text = f"<ins>{text}</ins>"
-            if len(v) < len(plan.seeds):
-                text += f" ({len(v)} of {len(plan.seeds)} seeds)"
-            cells.append(text)
+        rows = [r for r in summary if r["task"] == task and r["group"] == task]
         steps = max((c.steps for c in plan.cells if c.task == task), default=0)
         budget = f"{steps / 1e6:g}M" if steps >= 1e6 else f"{steps:,} steps"
-        label = f"{TASK_LABELS.get(task, task)} ({budget} of the paper's " \
-            f"{PAPER_STEPS[task] / 1e6:g}M)"  # fmt: skip
-        lines.append(f"| {label} | " + " | ".join(cells) + " |")
+        name = TASK_LABELS.get(task, task)
+        for i, score in enumerate(scores):
+            words = score_words(score, rows)
+            label = f"{name} ({budget} of the paper's {PAPER_STEPS[task] / 1e6:g}M)" \
+                if i == 0 else name  # fmt: skip
+            label += f": {words}" if words else ""
+            cells = _score_cells(plan, rows, task, arms, score, planned)
+            lines.append(f"| {label} | " + " | ".join(cells) + " |")
         paper = [("{} ± {}".format(*PAPER[task][a]) if a in PAPER.get(task, {}) else "–")
                  for a in arms]  # fmt: skip
-        lines.append(f"| {TASK_LABELS.get(task, task)}, paper | " + " | ".join(paper) + " |")
+        lines.append(f"| {name}, paper | " + " | ".join(paper) + " |")
     params = []
     for a in arms:
         counts = sorted({r["parameters"] for r in summary if r["arm"] == a and r["task"] == "ft"
                          and r.get("parameters")})  # fmt: skip
-        params.append(" / ".join(f"{c:,}" for c in counts) if counts else "–")
+        params.append(" / ".join(f"{c:,}" for c in counts) if counts else
+                      "not run" if ("ft", a) in planned else "–")  # fmt: skip
     lines.append("| parameters (FT) | " + " | ".join(params) + " |")
     return "\n".join(lines) + "\n"
+
+
+def _score_cells(plan: Plan, rows: Sequence[dict], task: str, arms: Sequence[str], score: str,
+                 planned: dict) -> list[str]:  # fmt: skip
+    """One row of the table: mean ± std over seeds per arm, best in bold, Welch ties
+    underlined among arms of 2 or more seeds, "not run" where a planned cell has no run."""
+    samples = {a: [r[score] for r in rows if r["arm"] == a and r.get(score) is not None]
+               for a in arms}  # fmt: skip
+    full = {a: v for a, v in samples.items() if len(v) >= 2}
+    marks = mark_best(full) if full else None
+    cells = []
+    for a in arms:
+        v = samples[a]
+        if (task, a) not in planned:
+            cells.append("–")
+            continue
+        if not v:
+            cells.append("not run")
+            continue
+        m, s = mean_std(v)
+        text = f"{m:,.0f} ± {s:,.0f}" if len(v) > 1 else f"{m:,.0f}"  # one seed: no spread
+        if marks is not None and a == marks.best:
+            text = f"**{text}**"
+        elif marks is not None and marks.not_different(a):
+            text = f"<ins>{text}</ins>"
+        if len(v) < len(plan.seeds):
+            text += f" ({len(v)} of {len(plan.seeds)} seeds)"
+        cells.append(text)
+    return cells
+
+
+def overlap_note(summary: Sequence[dict]) -> str:
+    """The one-line warning under a table whose test split overlaps training, from the
+    runs' records; empty when no run's test robots are training robots."""
+    shared = [r for r in summary if r.get("zero_shot_files_in_training")]
+    if not shared:
+        return ""
+    seen = _only(r["zero_shot_files_in_training"] for r in shared)
+    files = _only(r.get("zero_shot_robots") for r in shared)
+    distinct = _only(r.get("zero_shot_num_distinct") for r in shared)
+    if seen is None or files is None:
+        return ("Warning: the test robots of some runs are training robots; the distinct "
+                "unseen rows leave them out.")  # fmt: skip
+    repeats = f" and {files - distinct} repeat another file's robot" \
+        if distinct is not None and files > distinct else ""  # fmt: skip
+    return (
+        f"Warning: the test split overlaps training: {seen} of its {files} files are "
+        f"training robots{repeats} ([../unimal100.md](../unimal100.md)); the distinct "
+        "unseen rows leave the training robots out and count each robot once."
+    )
 
 
 def noise_note(summary: Sequence[dict]) -> str:
@@ -222,7 +279,7 @@ def noise_note(summary: Sequence[dict]) -> str:
 
 def comparisons(plan: Plan, summary: Sequence[dict], score: str) -> list[str]:
     """ModuMorph against each other arm per task (MetaMorph* and its variants first),
-    Welch's t-test."""
+    Welch's t-test, on the test robots ``score`` names."""
     legend = arm_legend(plan, TABLE_HEADINGS)
     out = []
     for task in TASK_ORDER:
@@ -235,7 +292,9 @@ def comparisons(plan: Plan, summary: Sequence[dict], score: str) -> list[str]:
             if len(a) < 2 or len(b) < 2:
                 continue
             w = welch(a, b)
-            out.append(f"- {TASK_LABELS[task]}: ModuMorph {np.mean(a):,.1f} vs "
+            words = score_words(score, rows)
+            out.append(f"- {TASK_LABELS[task]}{', ' + words if words else ''}: ModuMorph "
+                       f"{np.mean(a):,.1f} vs "
                        f"{legend.label(other)} {np.mean(b):,.1f}, Welch's t-test "
                        f"p = {w.p:.3g} ({len(a)} and {len(b)} seeds)")  # fmt: skip
     return out
@@ -274,11 +333,17 @@ def collect(plan: Plan, places: Places) -> list[dict]:
     parts = [f"# The study's table ({len(done)} of {len(plan.runs())} runs recorded)", "",
              f"Zero-shot return on the test robots, mean ± std over seeds (ddof 0); "
              f"{plan.episodes} episodes per robot (the paper: {PAPER_EPISODES}){noise_note(summary)}"
-             ". Bold: best in its row; underlined: not significantly different from the best "
-             "(Welch's t-test, p >= 0.05, at least 2 seeds each).", ""]  # fmt: skip
-    for score, what in SCORES:
-        parts += [f"## Zero-shot on {what}", "", paper_table(plan, summary, score)]
-        parts += comparisons(plan, summary, score) + [""]
+             ". Per environment, the scores on all test files (the published split, "
+             "comparable with the paper) and on the distinct test robots that no training "
+             "robot is, side by side. Bold: best in its row; underlined: not significantly "
+             "different from the best (Welch's t-test, p >= 0.05, at least 2 seeds each); "
+             "–: not in the study's plan.", ""]  # fmt: skip
+    parts += ["## Zero-shot on the test robots", "", paper_table(plan, summary)]
+    warning = overlap_note(summary)
+    parts += [warning, ""] if warning else []
+    for score in SCORES:
+        parts += comparisons(plan, summary, score)
+    parts += [""]
     reruns = [r for r in summary if r["group"] != r["task"]]
     if reruns:
         parts += ["## Reruns", "", group_table(reruns)]
@@ -326,7 +391,8 @@ def write_variants(plan: Plan, places: Places, task: str, runs: list[VariantRun]
             f"with seed {v.seed} (`modumorph robots vary {plan.robots} --out DIR --seed {v.seed} "
             f"--variants {v.per_parameter} --count {v.robots}`; made by the library's "
             f"generator the paper's way, not the official variant files), {v.episodes} "
-            f"episodes of at most {v.episode_steps} steps per robot. ")  # fmt: skip
+            f"episodes of at most {v.episode_steps} steps per robot (the paper's zero-shot "
+            f"protocol: {PAPER_EPISODES}). ")  # fmt: skip
     parts = [f"# {label}: zero-shot on the kinematics and dynamics variants", "",
              what + "Which robots and their digest: [../variants.json](../variants.json). "
              "Runs: " + ", ".join(f"{r.method}-s{r.seed}" for r in runs) + ".", ""]  # fmt: skip
