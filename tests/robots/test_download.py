@@ -421,5 +421,7 @@ def test_variants_by_name_need_the_download(tmp_path):
     with pytest.raises(ModumorphError, match="modumorph robots download unimal-100"):
         open_variants("unimal-100")
     install(str(make_archive(tmp_path / "a.zip", limit=1, variants=False)))
-    with pytest.raises(ModumorphError, match="the installed archive had no kinematics robots"):
+    with pytest.raises(ModumorphError, match="the installed archive had no kinematics robots"
+                       r".*; install an archive that has them with: modumorph robots download "
+                       "unimal-100 --from PATH_OR_URL$"):  # fmt: skip
         open_variants("unimal-100")

@@ -134,6 +134,25 @@ def test_output_is_whole_or_nothing(tmp_path, monkeypatch):
     assert names == ["tiny_a_density_0.xml", "tiny_b_density_0.xml"]
 
 
+def test_the_staging_folder_of_a_killed_write_is_removed_by_the_next(tmp_path):
+    """SIGKILL leaves a write's staging folder behind; the next write of the same output
+    removes it, and never the staging folder of a writer that is still running."""
+    import os
+    import subprocess
+    import sys
+
+    suite = _suite(tmp_path / "in", {"tiny_a": TINY_XML})
+    gone = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"],
+                          capture_output=True, text=True, check=True)  # fmt: skip
+    killed = tmp_path / f".out.{gone.stdout.strip()}.k3x9.tmp"
+    live = tmp_path / f".out.{os.getppid()}.a1b2.tmp"  # the pytest runner's parent: alive
+    for folder in (killed, live):
+        (folder / "kinematics").mkdir(parents=True)
+    VS.vary_suite(suite, tmp_path / "out", variants=1, parameters=["gear"])
+    assert not killed.exists() and live.is_dir()
+    assert sorted(p.name for p in tmp_path.iterdir()) == [live.name, "in", "out"]
+
+
 def test_an_output_folder_with_other_files_is_refused(tmp_path):
     suite = _suite(tmp_path / "in", {"tiny": TINY_XML})
     mine = tmp_path / "mine"

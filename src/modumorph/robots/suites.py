@@ -197,7 +197,9 @@ def benchmark_split_dir(spec: str, root: Path | None = None) -> Path:
                              f"{DOWNLOAD_COMMAND} (or add --from PATH for a local copy)")  # fmt: skip
     if split not in manifest.get("splits", {}):
         raise ModumorphError(f"{spec}: the installed archive had no {split} robots "
-                             f"(installed: {', '.join(manifest.get('splits', {}))})")  # fmt: skip
+                             f"(installed: {', '.join(manifest.get('splits', {}))}); install "
+                             f"an archive that has them with: {DOWNLOAD_COMMAND} --from "
+                             "PATH_OR_URL")  # fmt: skip
     return benchmark_root(root) / split
 
 

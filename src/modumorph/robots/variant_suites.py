@@ -139,7 +139,9 @@ def vary_suite(
     out_dir = Path(out_dir).expanduser()
     _check_target(out_dir)
     make_folder(out_dir.parent, str(out_dir.parent), "the parent of the output folder")
-    tmp = Path(tempfile.mkdtemp(prefix=f".{out_dir.name}.", suffix=".tmp", dir=out_dir.parent))
+    _remove_stale(out_dir)
+    tmp = Path(tempfile.mkdtemp(prefix=f".{out_dir.name}.{os.getpid()}.", suffix=".tmp",
+                                dir=out_dir.parent))  # fmt: skip
     try:
         os.chmod(tmp, 0o755)  # mkdtemp makes owner-only folders; suites are meant to be shared
         groups = [g for g in GROUPS if set(GROUPS[g]) & set(params)]
@@ -270,6 +272,21 @@ def _check_target(out_dir: Path) -> None:
             f"{out_dir}: holds {other[0]}, which robots vary did not write; it replaces its "
             "output folder whole, so choose a new --out"
         )
+
+
+def _remove_stale(out_dir: Path) -> None:
+    """Remove the staging folders of earlier writes of ``out_dir`` whose process is gone (a
+    write killed with SIGKILL leaves its ``.<name>.<pid>.*.tmp``); a live writer's stays."""
+    for path in out_dir.parent.glob(f".{out_dir.name}.*.tmp"):
+        pid = path.name[len(out_dir.name) + 2 :].split(".", 1)[0]
+        if not pid.isdigit() or int(pid) == os.getpid():
+            continue
+        try:
+            os.kill(int(pid), 0)
+        except ProcessLookupError:
+            shutil.rmtree(path, ignore_errors=True)
+        except (PermissionError, OverflowError):
+            continue  # alive under another user, or not a pid
 
 
 def _replace(tmp: Path, out_dir: Path) -> None:
