@@ -276,3 +276,6 @@ def test_compare_scores_the_distinct_unseen_robots_beside_all(tmp_path, capsys):
     assert lines[0] == "| Method | FT (all 2) | FT (distinct unseen 1) |"
     assert lines[2] == "| FA | **1060.5 ± 50.5** | **21.0 ± 1.0** |"  # gen-3-0 only
     assert lines[3] == "| FA+HN | 555.5 ± 50.5 | 11.0 ± 1.0 |"
+    assert ("- Warning (FT): 1 of the 2 evaluation files are training robots; the all column "
+            "is not a zero-shot score there, the distinct unseen column leaves them out.") \
+        in lines  # fmt: skip

@@ -56,6 +56,8 @@ class RunScore:
     distinct_unseen: float | None = None  # the mean over the distinct unseen robots
     n_all: int | None = None  # files scored
     n_distinct_unseen: int | None = None  # distinct unseen robots scored
+    n_in_training: int | None = None  # files that are training robots of the run
+    n_distinct: int | None = None  # distinct robots among the files
 
 
 def _group_value(cfg, key: str) -> str:
@@ -187,8 +189,9 @@ def run_score(run_dir: str | Path, evaluation: str | None = None, by: str = "met
                     *split)  # fmt: skip
 
 
-def _split(path: Path, cfg) -> tuple[float | None, int | None, int | None]:
-    """(distinct-unseen mean, files, distinct unseen robots) of an evaluation: as recorded, or
+def _split(path: Path, cfg) -> tuple:
+    """(distinct-unseen mean, files, distinct unseen robots, files that are training robots,
+    distinct robots) of an evaluation: as recorded, or
     computed from its robot files and the run's training suite; Nones when neither can be
     (the training command's summary, robot files that are not here)."""
     import numpy as np
@@ -206,10 +209,11 @@ def _split(path: Path, cfg) -> tuple[float | None, int | None, int | None]:
     if identity is None:
         identity = _identity(data.get("suite"), cfg.robots)
         if identity is None:
-            return None, len(means), None
+            return None, len(means), None, None, None
     split = split_means(means, identity)
     unseen = split["distinct_unseen"] if split["n_distinct_unseen"] else None
-    return unseen, split["n_all"], split["n_distinct_unseen"]
+    return (unseen, split["n_all"], split["n_distinct_unseen"], split["n_in_training"],
+            split["n_distinct"])  # fmt: skip
 
 
 _IDENTITIES: dict[tuple[str, str], object] = {}  # one fingerprinting per suite pair and process
@@ -389,7 +393,30 @@ def _notes(table: Table, untested: list[str]) -> list[str]:
         else:
             which = "evaluations " + ", ".join(f"{s.run.name}: {s.evaluation}" for s in scores)
         notes.append(f"{TASK_LABELS.get(task, task)}: {which}, {table.signatures[task]}.")
+        warning = _overlap(TASK_LABELS.get(task, task), scores)
+        if warning:
+            notes.append(warning)
     return notes
+
+
+def _overlap(task: str, scores: Sequence[RunScore]) -> str | None:
+    """The one-line warning of a task whose evaluation robots include training robots."""
+    shared = [s for s in scores if s.n_in_training]
+    if not shared:
+        return None
+    seen = {s.n_in_training for s in shared}
+    files = {s.n_all for s in shared}
+    distinct = {s.n_distinct for s in shared}
+    if len(seen) == 1 and len(files) == 1 and len(distinct) == 1 and None not in distinct:
+        k, n, d = seen.pop(), files.pop(), distinct.pop()
+        repeats = f" and {n - d} repeat another file's robot" if n > d else ""
+        what = f"{k} of the {n} evaluation files are training robots{repeats}"
+    else:
+        what = "the evaluation files include training robots"
+    return (
+        f"Warning ({task}): {what}; the all column is not a zero-shot score there, "
+        "the distinct unseen column leaves them out."
+    )
 
 
 # -- formats --------------------------------------------------------------------------------
