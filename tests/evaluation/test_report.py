@@ -54,6 +54,9 @@ def _add_evaluations(run: Path, robots: list[Path]) -> None:
         {"format": "modumorph-evaluation/1", "name": "held_out", "suite_name": "test",
          "protocol": {"description": "2 episodes per robot"}, "num_robots": 2,
          "num_evaluated": 2, "complete": True, "suite_mean": 5.0, "suite_std_over_robots": 1.0,
+         "suite_mean_distinct_unseen": 4.0, "num_distinct_unseen": 1,
+         "identity": {"n_files": 2, "n_distinct": 2, "n_distinct_unseen": 1,
+                      "n_files_in_training": 1},
          "robots": {n: {"mean": 4.0 + 2 * i, "std": 0.0, "returns": [4.0 + 2 * i]}
                     for i, n in enumerate(names)}}))  # fmt: skip
     with open(ev / "held_out" / "robots.csv", "w", newline="") as fh:
@@ -103,6 +106,8 @@ def test_report_sections_and_files(built):
     assert "mlp has no attention" in page
     assert "synergy (mean |off-diagonal action correlation|)" in page
     assert "2 episodes per robot" in page and "0.80" in page and "table.csv" in page
+    assert "<td>4 (1 robot)</td>" in page  # the distinct unseen score
+    assert "warning: held_out: 1 of its 2 robots are training robots; its suite mean is not" in page
     assert [s.name for s in result.runs] == ["fa-run", "mm-run", "sr-run"]
     for section in result.runs:
         assert section.synergy is not None and 0 <= section.synergy.mean <= 1

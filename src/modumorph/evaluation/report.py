@@ -214,12 +214,12 @@ def _zero_shot(path: Path, out: Path, root: Path) -> str:
 
 def _evaluations(ev: Path, out: Path, root: Path) -> str:
     """Every ``returns.json`` (format ``modumorph-evaluation/1``) below ``evaluation/``."""
-    rows, charts, links = [], [], []
+    rows, charts, links, warnings = [], [], [], []
     for path in sorted(ev.rglob("returns.json")):
         data = _read_json(path)
         name = path.parent.relative_to(ev).as_posix()
         if data is None or data.get("format") != EVAL_FORMAT:
-            rows.append((name, "", "", "unknown format", "", ""))
+            rows.append((name, "", "", "unknown format", "", "", ""))
             continue
         robots = data.get("robots") if isinstance(data.get("robots"), dict) else {}
         means = {str(k): _num(v.get("mean")) for k, v in robots.items() if isinstance(v, dict)}
@@ -229,8 +229,15 @@ def _evaluations(ev: Path, out: Path, root: Path) -> str:
         desc = proto.get("description", "") if isinstance(proto, dict) else str(proto or "")
         score = f"{_fmt(mean)} ± {_fmt(std)}" if np.isfinite(mean) else "n/a"
         done = f"{data.get('num_evaluated', len(means))} / {data.get('num_robots', '?')}"
-        rows.append((name, data.get("suite_name", ""), done, score,
+        unseen = _num(data.get("suite_mean_distinct_unseen"))
+        n_unseen = data.get("num_distinct_unseen")
+        distinct = (f"{_fmt(unseen)} ({n_unseen} robot{'' if n_unseen == 1 else 's'})"
+                    if np.isfinite(unseen) else "n/a")  # fmt: skip
+        rows.append((name, data.get("suite_name", ""), done, score, distinct,
                      "yes" if data.get("complete") else "no", desc))  # fmt: skip
+        warning = _overlap_note(name, data.get("identity"))
+        if warning:
+            warnings.append(warning)
         if 0 < len(means) <= BAR_CHART_ROBOTS:
             fig = figures.plot_robot_returns(
                 means, out / f"eval_{_slug(name)}", title=f"{name}: mean return per robot"
@@ -241,10 +248,27 @@ def _evaluations(ev: Path, out: Path, root: Path) -> str:
                 links.append(_copy(extra, ev, out, root))
     if not rows:
         return ""
-    header = ("evaluation", "suite", "robots", "suite mean ± std over robots", "complete",
-              "protocol")  # fmt: skip
+    header = ("evaluation", "suite", "robots", "suite mean ± std over robots",
+              "distinct unseen robots", "complete", "protocol")  # fmt: skip
     files = f"<p>files: {' · '.join(links)}</p>" if links else ""
-    return "<h4>evaluations</h4>" + _table(header, rows) + "".join(charts) + files
+    notes = "".join(f'<p class="note">{_e(w)}</p>' for w in warnings)
+    return "<h4>evaluations</h4>" + _table(header, rows) + notes + "".join(charts) + files
+
+
+def _overlap_note(name: str, identity) -> str | None:
+    """The warning of an evaluation whose robots include training robots (its recorded
+    ``identity``), else None."""
+    if not isinstance(identity, dict) or not identity.get("n_files_in_training"):
+        return None
+    files, distinct = identity.get("n_files"), identity.get("n_distinct")
+    repeats = (f" and {files - distinct} repeat another file's robot"
+               if isinstance(files, int) and isinstance(distinct, int) and files > distinct
+               else "")  # fmt: skip
+    return (
+        f"warning: {name}: {identity['n_files_in_training']} of its {files} robots are "
+        f"training robots{repeats}; its suite mean is not a zero-shot score, the distinct "
+        "unseen column leaves them out"
+    )
 
 
 def _variant_tables(ev: Path, out: Path, root: Path) -> str:
