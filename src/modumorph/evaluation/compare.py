@@ -298,7 +298,8 @@ def build_table(scores: Sequence[RunScore], by: str = "method", alpha: float = 0
         if key in seen:
             raise ModumorphError(
                 f"compare: {seen[key]} and {s.run} are both {by} {s.group} on {s.task} with "
-                f"seed {s.seed}"
+                f"seed {s.seed}; compare them apart, or group by the setting in which they "
+                "differ (e.g. --by policy.d_model)"
             )
         seen[key] = s.run
     signatures: dict[str, str] = {}
