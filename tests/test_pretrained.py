@@ -204,6 +204,16 @@ def test_pack_prints_the_size_and_replaces_with_force(trained, tmp_path, capsys)
     assert sorted(p.name for p in tmp_path.iterdir()) == ["tiny"]
     card = json.loads((tmp_path / "tiny" / "card.json").read_text())
     assert card["source_commit"] == pretrained.source_commit()  # the code at hand by default
+    assert card["commit_of"] == "packing" and "trained_at_commits" not in card
+    # a run of the study driver says which commits trained it: the card takes the last
+    (trained["run"] / "study_commits.txt").write_text("aaa1 workers=2\nbbb2 workers=1\n")
+    try:
+        assert main([*args, "--force"]) == 0
+    finally:
+        (trained["run"] / "study_commits.txt").unlink()
+    card = json.loads((tmp_path / "tiny" / "card.json").read_text())
+    assert card["source_commit"] == "bbb2" and card["commit_of"] == "training"
+    assert card["trained_at_commits"] == ["aaa1", "bbb2"]
 
 
 def test_pack_refuses_an_evaluation_of_another_checkpoint(trained, tmp_path, capsys):

@@ -42,7 +42,9 @@ def register(subparsers) -> None:
     pack.add_argument("--name", required=True, help="the controller's name (pretrained:NAME)")
     pack.add_argument("--zero-shot", metavar="EVALUATION", type=Path,
                       help="an evaluation of this checkpoint (returns.json or its folder)")  # fmt: skip
-    pack.add_argument("--commit", help="the commit that trained it (default: this source tree's)")
+    pack.add_argument("--commit", help="the commit that trained it (default: the last one the "
+                      "study driver recorded in the run, else this source tree's, recorded "
+                      "as the packing's)")  # fmt: skip
     pack.add_argument("--root", type=Path, help="where to write NAME/ (default: the package's)")
     pack.add_argument("--force", action="store_true", help="replace an existing NAME")
     pack.set_defaults(handler=run_pack)
@@ -71,7 +73,7 @@ def zero_shot_scores(path: Path, checkpoint: dict) -> dict:
 
 
 def run_pack(args) -> int:
-    from modumorph.runs.pretrained import pack_pretrained, source_commit
+    from modumorph.runs.pretrained import pack_pretrained, source_commit, training_commits
 
     scores = {}
     if args.zero_shot is not None:
@@ -79,8 +81,13 @@ def run_pack(args) -> int:
 
         checkpoint = load_run_policy(args.run_dir).checkpoint
         scores["zero_shot"] = zero_shot_scores(args.zero_shot, checkpoint)
-    packed = pack_pretrained(args.run_dir, args.name, args.root, scores,
-                             args.commit or source_commit(), args.force)  # fmt: skip
+    trained = training_commits(args.run_dir)
+    if args.commit or trained:
+        commit, of = args.commit or trained[-1], "training"
+    else:  # the run does not say which code trained it: the code at hand, said so
+        commit, of = source_commit(), "packing"
+    packed = pack_pretrained(args.run_dir, args.name, args.root, scores, commit, args.force,
+                             commit_of=of, trained_at=trained)  # fmt: skip
     size = packed.checkpoint_bytes / 1e6
     was = (Path(args.run_dir) / "checkpoint.pt").stat().st_size / 1e6
     print(f"wrote {packed.path} (checkpoint.pt {size:.2f} MB, the run's {was:.2f} MB; training "
@@ -111,6 +118,11 @@ def run_list(args) -> int:
             score += (f", {row['zero_shot_distinct_unseen']} on its "
                       f"{row['distinct_unseen_robots']} distinct robots unseen in training")  # fmt: skip
         commit = (row["commit"] or "unknown")[:12]
+        trained_at = row.get("trained_at_commits") or []
+        if row.get("commit_of") == "packing":
+            commit += (f" (of the packing; trained on {', '.join(c[:12] for c in trained_at)})"
+                       if trained_at else " (of the packing; the run does not record the "
+                       "commit that trained it)")  # fmt: skip
         size = f" ({row['parameters']:,} parameters)" if row.get("parameters") else ""
         print(f"{row['name']}  {row['method']}{size} on {row['task']}, {budget} on "
               f"{row['training_suite']}; {score}; commit {commit}")  # fmt: skip

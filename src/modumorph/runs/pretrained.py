@@ -21,6 +21,7 @@ import os
 import re
 import shutil
 import tempfile
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -103,9 +104,12 @@ def pack_pretrained(
     scores: dict | None = None,
     commit: str | None = None,
     force: bool = False,
+    commit_of: str = "training",
+    trained_at: Sequence[str] = (),
 ) -> Packed:
     """Write ``root/NAME/`` (config, slim checkpoint, card) from the run in ``run_dir``;
-    the folder appears whole or not at all."""
+    the folder appears whole or not at all. ``commit_of`` says whose commit ``commit`` is
+    (``training`` or ``packing``); ``trained_at``: every commit the training ran on."""
     from modumorph.policies.actor_critic import trainable_parameters
     from modumorph.policies.normalize import with_normalizer
     from modumorph.robots.suites import held_out_split
@@ -144,6 +148,8 @@ def pack_pretrained(
         "iteration": int(state.get("iteration", 0)),
         "env_steps": int(state.get("env_steps", 0)),
         "source_commit": commit,
+        "commit_of": commit_of,
+        **({"trained_at_commits": list(trained_at)} if trained_at else {}),
         # Names only, never a path of the machine that packed it: a suite name users can
         # resolve, else the folder's name (the config keeps the path evaluation needs).
         "training_suite": named or Path(robots).name,
@@ -178,6 +184,23 @@ def pack_pretrained(
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
     return Packed(target, (target / CHECKPOINT).stat().st_size, card)
+
+
+def training_commits(run_dir: str | Path) -> list[str]:
+    """The commits a run trained on, in order, as the study driver records them in the run
+    (each start or resume); empty for a run trained outside the study."""
+    from modumorph.study.driver import COMMITS
+
+    try:
+        lines = (Path(run_dir) / COMMITS).read_text(encoding="utf-8").splitlines()
+    except OSError:
+        return []
+    out: list[str] = []
+    for line in lines:
+        commit = line.split(" ", 1)[0].strip()
+        if commit and commit not in out:
+            out.append(commit)
+    return out
 
 
 def source_commit(repo: Path | None = None) -> str | None:
@@ -215,6 +238,8 @@ def describe(name: str, card: dict) -> dict:
         "zero_shot_distinct_unseen": _rounded(zero_shot.get("suite_mean_distinct_unseen")),
         "distinct_unseen_robots": zero_shot.get("num_distinct_unseen"),
         "commit": card.get("source_commit"),
+        "commit_of": card.get("commit_of"),
+        "trained_at_commits": card.get("trained_at_commits"),
     }
 
 
