@@ -27,7 +27,7 @@ from pathlib import Path
 
 from modumorph.errors import ModumorphError
 from modumorph.fileio import write_text_atomic
-from modumorph.runs.run_dir import CHECKPOINT, CONFIG, RunDir
+from modumorph.runs.run_dir import CHECKPOINT, CONFIG, STUDY_COMMITS, RunDir
 from modumorph.typed_config import save_yaml
 
 PREFIX = "pretrained:"
@@ -189,10 +189,8 @@ def pack_pretrained(
 def training_commits(run_dir: str | Path) -> list[str]:
     """The commits a run trained on, in order, as the study driver records them in the run
     (each start or resume); empty for a run trained outside the study."""
-    from modumorph.study.driver import COMMITS
-
     try:
-        lines = (Path(run_dir) / COMMITS).read_text(encoding="utf-8").splitlines()
+        lines = (Path(run_dir) / STUDY_COMMITS).read_text(encoding="utf-8").splitlines()
     except OSError:
         return []
     out: list[str] = []

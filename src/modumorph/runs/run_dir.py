@@ -35,6 +35,7 @@ CONFIG = "config.yaml"
 CHECKPOINT = "checkpoint.pt"
 OPTIONS = "run.json"
 LOCK = "run.lock"
+STUDY_COMMITS = "study_commits.txt"  # the commit of each start or resume by the study driver
 RUN_FILES = (CONFIG, CHECKPOINT, "metrics.csv", "metrics.jsonl", "tb", "evaluation", OPTIONS)
 
 # Locks this process holds: {lock file: [fd, users]}. flock conflicts between two open files of

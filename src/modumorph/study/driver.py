@@ -28,6 +28,7 @@ from pathlib import Path
 
 from modumorph.errors import ModumorphError
 from modumorph.fileio import write_text_atomic
+from modumorph.runs.run_dir import STUDY_COMMITS
 
 from .machine import machine_info
 from .plan import Plan, StudyRun
@@ -38,7 +39,7 @@ RECORD_FILES = ("config.yaml", "metrics.csv")
 EVAL_FILES = ("returns.json", "returns.csv", "robots.csv")
 VARIANT_FILES = ("variants.json", "variants.csv")
 TRAINED = "study_trained"
-COMMITS = "study_commits.txt"
+COMMITS = STUDY_COMMITS
 INFO = "run_info.json"
 
 
