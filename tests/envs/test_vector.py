@@ -274,6 +274,20 @@ def _trace(envs: MultiRobotVectorEnv, steps: int, nan_every: int = 0) -> list[np
     return out
 
 
+def test_slots_of_one_robot_reset_together_keep_their_envs():
+    """Two slots of one robot reset at once (a block of an evaluation, envs truncated at
+    the same step) reuse their own env objects: no env is closed and compiled again."""
+    envs = MultiRobotVectorEnv(make_dummy, 3, 2, in_process=True)
+    envs.reset(options={"robot_ids": [2, 2]})
+    built = envs.envs_built
+    envs.reset_envs([0, 1], [2, 2], [5, 6])
+    envs.reset(seed=1, options={"robot_ids": [2, 2]})
+    assert envs.envs_built == built
+    envs.reset_envs([0, 1], [1, 2], [7, 8])  # robot 1 is new: one build
+    assert envs.envs_built == built + 1
+    envs.close()
+
+
 def test_bounded_env_cache_evicts_and_changes_nothing_else():
     unbounded = MultiRobotVectorEnv(make_dummy, 6, 2, in_process=True)
     bounded = MultiRobotVectorEnv(make_dummy, 6, 2, in_process=True, max_cached_envs=3)

@@ -131,3 +131,16 @@ def test_the_real_controller_on_real_robots_gives_the_same_returns_batched():
     expected = run(batch=1)
     _assert_same(run(batch=2), expected)
     _assert_same(run(batch=3, workers=2), expected)
+
+
+@pytest.mark.parametrize(
+    ("episodes", "most", "slots"),
+    [(80, 32, 27), (40, 32, 20), (64, 32, 32), (5, 32, 5), (204, 32, 30), (1, 1, 1)],
+)
+def test_batched_slots_spread_the_episodes_over_the_fewest_rounds(episodes, most, slots):
+    """As many rounds as ``most`` slots would take, each as full as the others."""
+    from modumorph.evaluation.zero_shot import even_slots
+
+    assert even_slots(episodes, most) == slots
+    rounds = -(-episodes // most)
+    assert slots <= most and -(-episodes // slots) == rounds

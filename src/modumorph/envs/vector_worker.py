@@ -197,14 +197,32 @@ class _EnvSlots:
             self.proprio_rows = proprio[self.span]
 
     def reset(self, items: Sequence[tuple[int, int, int]]) -> int:
-        """Reset ``(slot, robot, seed)`` items (old envs go back to the pool first);
-        returns the number of envs built so far."""
+        """Reset ``(slot, robot, seed)`` items; returns the number of envs built so far.
+
+        The items' old envs serve the items of the same robot first, and only the rest go
+        back to the pool. Why: the pool keeps ``keep`` free envs per robot, so when several
+        slots of one robot end at the same step (a block of an evaluation, envs truncated
+        together in training), handing them all back before taking would close all but one
+        and compile the others again."""
+        released: dict[int, list[gym.Env]] = {}
         for slot, _, _ in items:
             if slot in self.active:
                 robot, env = self.active.pop(slot)
-                self.pool.give(robot, env)
+                released.setdefault(robot, []).append(env)
+        try:
+            self._reset_items(items, released)
+        finally:
+            for robot, envs in released.items():
+                for env in envs:
+                    self.pool.give(robot, env)
+        return self.pool.built
+
+    def _reset_items(
+        self, items: Sequence[tuple[int, int, int]], released: dict[int, list[gym.Env]]
+    ) -> None:
         for slot, robot, seed in items:
-            env = self.pool.take(robot, slot)
+            spare = released.get(robot)
+            env = spare.pop(0) if spare else self.pool.take(robot, slot)
             self.active[slot] = (robot, env)
             self.steppers[slot] = _stepper(env)
             self._bind_batch(slot, env)
@@ -219,7 +237,6 @@ class _EnvSlots:
                     buf[...] = obs[key]
             except Exception as exc:
                 raise _EnvFailure(slot, robot, "reset", _one_line(exc)) from exc
-        return self.pool.built
 
     def preload(self, robots: Sequence[int], copies: int = 1) -> int:
         """Build envs until each robot has ``copies`` (in use + free); returns envs built so far."""

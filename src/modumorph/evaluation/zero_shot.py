@@ -209,6 +209,15 @@ def default_batch(protocol: EvalProtocol) -> int:
     return max(1, protocol.envs_per_robot // protocol.block)
 
 
+def even_slots(episodes: int, most: int) -> int:
+    """Env slots of a batched evaluation of ``episodes`` episodes, at most ``most``: the
+    fewest that run them in as many rounds as ``most`` slots would. Why: every slot steps
+    until the last episode ends, so with episodes of equal length (FT's 1,000 steps) 80
+    episodes in 32 slots step 96 slot-episodes (the last round half idle), in 27 slots 81."""
+    rounds = -(-episodes // most)
+    return -(-episodes // rounds)
+
+
 def evaluate_robots(
     policy: Actor,
     obs_norm: ObsNormalizer,
@@ -238,7 +247,7 @@ def evaluate_robots(
     loop = EpisodeLoop(policy, obs_norm)  # one per evaluation: its per-slot cache serves all
     queue = None if batch == 1 else EpisodeQueue(names, protocol, todo)
     sampler = EvalSampler(len(names), None if queue is None else queue.upcoming)
-    slots = protocol.block if queue is None else min(batch * protocol.block, len(queue))
+    slots = protocol.block if queue is None else even_slots(len(queue), batch * protocol.block)
     per_worker = -(-slots // max(1, workers))
     envs = MultiRobotVectorEnv(
         make_env, len(names), slots, sampler, num_workers=workers, seed=protocol.seed,
