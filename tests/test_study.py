@@ -319,8 +319,8 @@ def test_a_test_split_that_overlaps_training_is_named_under_the_table():
     runs = [{"zero_shot_files_in_training": 5, "zero_shot_robots": 102,
              "zero_shot_num_distinct": 90, "zero_shot_num_distinct_unseen": 86}] * 2  # fmt: skip
     note = overlap_note(runs)
-    assert note.startswith("Warning: the test split overlaps training: 5 of its 102 files are "
-                           "training robots and 12 repeat another file's robot")  # fmt: skip
+    assert note.startswith("Warning: the test split overlaps training: 5 of the 102 evaluation "
+                           "files are training robots and 12 repeat another file's robot")  # fmt: skip
     assert "\n" not in note
     assert score_words("zero_shot_mean", runs) == "all 102 test files"
     assert score_words("zero_shot_distinct_unseen", runs) == "86 distinct unseen test robots"

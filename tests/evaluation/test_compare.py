@@ -279,3 +279,14 @@ def test_compare_scores_the_distinct_unseen_robots_beside_all(tmp_path, capsys):
     assert ("- Warning (FT): 1 of the 2 evaluation files are training robots; the all column "
             "is not a zero-shot score there, the distinct unseen column leaves them out.") \
         in lines  # fmt: skip
+
+
+def test_every_overlap_warning_says_it_in_one_wording():
+    from modumorph.evaluation.unseen import overlap_phrase
+
+    assert overlap_phrase(5, 102, 90, "unimal-100/train") == (
+        "5 of the 102 evaluation files are training robots (of unimal-100/train) and 12 "
+        "repeat another file's robot"
+    )
+    assert overlap_phrase(1, 2, 2) == "1 of the 2 evaluation files are training robots"
+    assert overlap_phrase(3, None, None) == "3 of the evaluation files are training robots"

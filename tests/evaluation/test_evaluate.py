@@ -441,8 +441,10 @@ def test_training_robots_and_duplicates_are_recorded_and_scored_apart(tmp_path, 
     assert main(args) == 0
     captured = capsys.readouterr()
     warnings = [line for line in captured.err.splitlines() if "warning" in line]
-    assert len(warnings) == 1 and warnings[0].startswith("modumorph: warning: 1 of the 4 ")
-    assert "1 files repeat another file's robot" in warnings[0]
+    assert len(warnings) == 1 and warnings[0].startswith(
+        "modumorph: warning: 1 of the 4 evaluation files are training robots (of "
+    )
+    assert " and 1 repeat another file's robot; " in warnings[0]
     data = read_evaluation(run / "evaluation" / "test_paper_e1_t5")
     robots = data["robots"]
     assert {n: (r["duplicate_of"], r["in_training"]) for n, r in robots.items()} == {

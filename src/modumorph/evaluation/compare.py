@@ -26,12 +26,14 @@ import math
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import NamedTuple
 
 from modumorph.envs.tasks import TASK_NAMES, TASKS
 from modumorph.errors import ModumorphError
 from modumorph.evaluation.evaluate import list_evaluations, read_evaluation
 from modumorph.evaluation.legend import Legend
 from modumorph.evaluation.stats import Marks, mark_best, mean_std
+from modumorph.evaluation.unseen import overlap_phrase
 from modumorph.policies.presets import METHODS
 from modumorph.runs.run_dir import RunDir
 from modumorph.typed_config import to_dict
@@ -186,14 +188,24 @@ def run_score(run_dir: str | Path, evaluation: str | None = None, by: str = "met
         )
     split = _split(found[name], cfg)
     return RunScore(run.path, _group_value(cfg, by), cfg.task, cfg.seed, name, score, signature,
-                    *split)  # fmt: skip
+                    split.distinct_unseen, split.n_all, split.n_distinct_unseen,
+                    split.n_in_training, split.n_distinct)  # fmt: skip
 
 
-def _split(path: Path, cfg) -> tuple:
-    """(distinct-unseen mean, files, distinct unseen robots, files that are training robots,
-    distinct robots) of an evaluation: as recorded, or
-    computed from its robot files and the run's training suite; Nones when neither can be
-    (the training command's summary, robot files that are not here)."""
+class _Split(NamedTuple):
+    """How an evaluation's files divide: :class:`RunScore`'s fields of the same names."""
+
+    distinct_unseen: float | None
+    n_all: int
+    n_distinct_unseen: int | None
+    n_in_training: int | None
+    n_distinct: int | None
+
+
+def _split(path: Path, cfg) -> _Split:
+    """The split of an evaluation: as recorded, or computed from its robot files and the
+    run's training suite; Nones when neither can be (the training command's summary, robot
+    files that are not here)."""
     import numpy as np
 
     from modumorph.evaluation.unseen import recorded_identity, split_means
@@ -209,11 +221,11 @@ def _split(path: Path, cfg) -> tuple:
     if identity is None:
         identity = _identity(data.get("suite"), cfg.robots)
         if identity is None:
-            return None, len(means), None, None, None
+            return _Split(None, len(means), None, None, None)
     split = split_means(means, identity)
     unseen = split["distinct_unseen"] if split["n_distinct_unseen"] else None
-    return (unseen, split["n_all"], split["n_distinct_unseen"], split["n_in_training"],
-            split["n_distinct"])  # fmt: skip
+    return _Split(unseen, split["n_all"], split["n_distinct_unseen"], split["n_in_training"],
+                  split["n_distinct"])  # fmt: skip
 
 
 _IDENTITIES: dict[tuple[str, str], object] = {}  # one fingerprinting per suite pair and process
@@ -409,9 +421,7 @@ def _overlap(task: str, scores: Sequence[RunScore]) -> str | None:
     files = {s.n_all for s in shared}
     distinct = {s.n_distinct for s in shared}
     if len(seen) == 1 and len(files) == 1 and len(distinct) == 1 and None not in distinct:
-        k, n, d = seen.pop(), files.pop(), distinct.pop()
-        repeats = f" and {n - d} repeat another file's robot" if n > d else ""
-        what = f"{k} of the {n} evaluation files are training robots{repeats}"
+        what = overlap_phrase(seen.pop(), files.pop(), distinct.pop())
     else:
         what = "the evaluation files include training robots"
     return (

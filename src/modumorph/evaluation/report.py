@@ -45,6 +45,7 @@ from .analysis import (
     suite_synergy,
     training_robot_paths,
 )
+from .unseen import overlap_phrase
 from .video import write_filmstrip, write_gif
 
 CSV_ROWS = 40  # rows of an evaluation CSV shown in the page (the file itself is linked)
@@ -261,12 +262,13 @@ def _overlap_note(name: str, identity) -> str | None:
     if not isinstance(identity, dict) or not identity.get("n_files_in_training"):
         return None
     files, distinct = identity.get("n_files"), identity.get("n_distinct")
-    repeats = (f" and {files - distinct} repeat another file's robot"
-               if isinstance(files, int) and isinstance(distinct, int) and files > distinct
-               else "")  # fmt: skip
+    what = overlap_phrase(
+        identity["n_files_in_training"],
+        files if isinstance(files, int) else None,
+        distinct if isinstance(distinct, int) else None,
+    )
     return (
-        f"warning: {name}: {identity['n_files_in_training']} of its {files} robots are "
-        f"training robots{repeats}; its suite mean is not a zero-shot score, the distinct "
+        f"warning: {name}: {what}; its suite mean is not a zero-shot score, the distinct "
         "unseen column leaves them out"
     )
 

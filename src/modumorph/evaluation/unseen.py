@@ -76,18 +76,30 @@ def split_means(robot_means: Mapping[str, float], identity: SuiteIdentity) -> di
     }
 
 
+def overlap_phrase(
+    in_training: int, files: int | None, distinct: int | None, training: str | None = None
+) -> str:
+    """How an evaluation suite overlaps training, in the one wording every output uses:
+    "5 of the 102 evaluation files are training robots (of unimal-100/train) and 12 repeat
+    another file's robot" (the parenthesis with ``training``; the repeats when ``distinct``
+    robots are fewer than ``files``)."""
+    whole = "the evaluation files" if files is None else f"the {files} evaluation files"
+    of = f" (of {training})" if training else ""
+    repeats = (f" and {files - distinct} repeat another file's robot"
+               if files is not None and distinct is not None and files > distinct else "")  # fmt: skip
+    return f"{in_training} of {whole} are training robots{of}{repeats}"
+
+
 def overlap_warning(identity: SuiteIdentity) -> str | None:
     """One line when the evaluation suite overlaps the training suite, else None."""
     seen = identity.overlaps_training
     if not seen:
         return None
-    dup = len(identity.names) - len(identity.bodies)
-    twice = f" and {dup} files repeat another file's robot" if dup else ""
+    what = overlap_phrase(len(seen), len(identity.names), len(identity.bodies), identity.training)
     return (
-        f"warning: {len(seen)} of the {len(identity.names)} evaluation robots are training "
-        f"robots of {identity.training}{twice}; the suite mean over all files is not a "
-        f"zero-shot score; {len(identity.distinct_unseen)} distinct unseen robots are scored "
-        "apart (suite_mean_distinct_unseen in returns.json)"
+        f"warning: {what}; the suite mean over all files is not a zero-shot score; "
+        f"{len(identity.distinct_unseen)} distinct unseen robots are scored apart "
+        "(suite_mean_distinct_unseen in returns.json)"
     )
 
 

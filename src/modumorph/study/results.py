@@ -32,6 +32,7 @@ from modumorph.envs.tasks import TASKS
 from modumorph.evaluation import figures
 from modumorph.evaluation.legend import Legend
 from modumorph.evaluation.stats import mark_best, mean_std, welch
+from modumorph.evaluation.unseen import overlap_phrase
 from modumorph.evaluation.variants import (
     TABLE_METHOD_ORDER,
     VariantRun,
@@ -256,12 +257,10 @@ def overlap_note(summary: Sequence[dict]) -> str:
     if seen is None or files is None:
         return ("Warning: the test robots of some runs are training robots; the distinct "
                 "unseen rows leave them out.")  # fmt: skip
-    repeats = f" and {files - distinct} repeat another file's robot" \
-        if distinct is not None and files > distinct else ""  # fmt: skip
     return (
-        f"Warning: the test split overlaps training: {seen} of its {files} files are "
-        f"training robots{repeats} ([../unimal100.md](../unimal100.md)); the distinct "
-        "unseen rows leave the training robots out and count each robot once."
+        f"Warning: the test split overlaps training: {overlap_phrase(seen, files, distinct)} "
+        "([../unimal100.md](../unimal100.md)); the distinct unseen rows leave the training "
+        "robots out and count each robot once."
     )
 
 
