@@ -107,7 +107,10 @@ def test_report_sections_and_files(built):
     assert "synergy (mean |off-diagonal action correlation|)" in page
     assert "2 episodes per robot" in page and "0.80" in page and "table.csv" in page
     assert "<td>4 (1 robot)</td>" in page  # the distinct unseen score
-    assert "warning: held_out: 1 of the 2 evaluation files are training robots; its suite mean is not" in page
+    assert (
+        "warning: held_out: 1 of the 2 evaluation files are training robots; its suite mean is not"
+        in page
+    )
     assert [s.name for s in result.runs] == ["fa-run", "mm-run", "sr-run"]
     for section in result.runs:
         assert section.synergy is not None and 0 <= section.synergy.mean <= 1
