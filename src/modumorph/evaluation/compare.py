@@ -188,8 +188,7 @@ def run_score(run_dir: str | Path, evaluation: str | None = None, by: str = "met
         )
     split = _split(found[name], cfg)
     return RunScore(run.path, _group_value(cfg, by), cfg.task, cfg.seed, name, score, signature,
-                    split.distinct_unseen, split.n_all, split.n_distinct_unseen,
-                    split.n_in_training, split.n_distinct)  # fmt: skip
+                    **split._asdict())  # fmt: skip
 
 
 class _Split(NamedTuple):

@@ -39,7 +39,6 @@ RECORD_FILES = ("config.yaml", "metrics.csv")
 EVAL_FILES = ("returns.json", "returns.csv", "robots.csv")
 VARIANT_FILES = ("variants.json", "variants.csv")
 TRAINED = "study_trained"
-COMMITS = STUDY_COMMITS
 INFO = "run_info.json"
 
 
@@ -181,7 +180,7 @@ def train(plan: Plan, places: Places, r: StudyRun, slots: Slots, log: Path | Non
     share = slots.train_overrides(plan)
     # each stretch of training: the code it ran on and its share of the machine (a resume's
     # workers and threads are not written into config.yaml)
-    with open(run / COMMITS, "a") as f:
+    with open(run / STUDY_COMMITS, "a") as f:
         f.write(" ".join([_commit(), *share]) + "\n")
     if (run / "checkpoint.pt").is_file():
         code = modumorph("train", "--resume", str(run), "--no-progress", *share, log=log)
@@ -264,7 +263,8 @@ def record(places: Places, r: StudyRun) -> None:
             if (src / f).is_file():
                 (tmp / "evaluation" / name).mkdir(parents=True, exist_ok=True)
                 shutil.copy2(src / f, tmp / "evaluation" / name / f)
-    stretches = (run / COMMITS).read_text().splitlines() if (run / COMMITS).is_file() else []
+    commits = run / STUDY_COMMITS
+    stretches = commits.read_text().splitlines() if commits.is_file() else []
     info = {"run": r.key, "arm": r.arm.name, "method": r.arm.method, "task": r.cell.task,
             "seed": r.seed, "overrides": [*r.arm.overrides],
             "commits": [line.split()[0] for line in stretches if line.strip()],
