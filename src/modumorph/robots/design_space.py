@@ -1,7 +1,7 @@
 """The UNIMAL design space: its allowed values, and a checker for any loaded robot.
 
-The constants are DERL's ``config.py`` defaults after its ``sample_from_range`` rule
-(design-space spec 1.1); the generator and the mutation operators draw from them, and
+The constants are DERL's ``config.py`` defaults after its ``sample_from_range`` rule;
+the generator and the mutation operators draw from them, and
 :func:`check` tells whether a robot file - generated, real or hand-edited - lies inside the
 space. Each check is explained in ``docs/robots_generator.md``.
 
@@ -174,7 +174,7 @@ def _site_pos(model: mujoco.MjModel, name: str) -> np.ndarray | None:
 
 
 def _check_attachment(model: mujoco.MjModel, b: int, u: np.ndarray) -> list[str]:
-    """The limb grows from the torso centre or a parent limb's mid/btm site (spec 1.2)."""
+    """The limb grows from the torso centre or a parent limb's mid/btm site."""
     parent = model.body_parentid[b]
     pname = model.body(parent).name
     if pname == "torso/0":
@@ -193,7 +193,7 @@ def _check_attachment(model: mujoco.MjModel, b: int, u: np.ndarray) -> list[str]
 
 
 def _check_limb_sites(model, b: int, u: np.ndarray, h: float, strict: bool) -> list[str]:
-    """mid at r + h/2, btm at r + h (far cap centre), btm_pos at the tip 2r + h (spec 1.2)."""
+    """mid at r + h/2, btm at r + h (far cap centre), btm_pos at the tip 2r + h."""
     name = model.body(b).name
     k = name.split("/", 1)[1]
     r = LIMB_RADIUS
@@ -247,7 +247,7 @@ def _check_joints(morph: Morphology, model: mujoco.MjModel) -> list[str]:
 
 
 def _check_axis(model: mujoco.MjModel, j: int) -> list[str]:
-    """x/y joint axes are the x/y columns of the capsule frame (spec 1.5)."""
+    """x/y joint axes are the x/y columns of the capsule frame."""
     name = model.joint(j).name
     b = model.jnt_bodyid[j]
     g = model.body_geomadr[b]
@@ -344,7 +344,7 @@ def _check_height(model: mujoco.MjModel, data: mujoco.MjData, strict: bool) -> l
 
 
 def _check_contacts(model: mujoco.MjModel, data: mujoco.MjData, strict: bool) -> list[str]:
-    """No self-overlap at qpos0 with filterparent enabled (the training setting, spec 1.6).
+    """No self-overlap at qpos0 with filterparent enabled (the training setting).
 
     Capsules that merely touch (distance 0 up to float noise, common in UNIMALs) do not
     count; see ``genome.contacts``.

@@ -48,7 +48,7 @@ def generate_genome(
 ) -> Genome:
     """A new random genome with at least T limbs, T drawn uniformly from ``limb_counts``.
 
-    The default is DERL's {2..8} (spec 2.2); a tuple with repeated entries weights the draw
+    The default is DERL's {2..8}; a tuple with repeated entries weights the draw
     (the default suite uses Unimal-100's limb-count histogram, see ``selection``).
     """
     while True:

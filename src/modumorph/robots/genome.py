@@ -4,10 +4,10 @@ DERL keeps a robot as an lxml tree plus a pickled state dict and edits the tree 
 Here the genome is a small immutable tree of :class:`LimbGene` (parent site, orientation,
 length, joints) and everything in the MJCF is *derived* from it, so a mutation only has to
 change the genome and every position, axis and motor stays consistent. The JSON form of the
-genome is DERL's ``unimal_init`` state (spec 4) with explicit units, written into each
+genome is DERL's ``unimal_init`` state with explicit units, written into each
 robot's metadata so that robots can be mutated after a round trip through files.
 
-Geometry (spec 1.2): bodies carry no rotation; a limb with direction u = sph(1, theta, phi)
+Geometry (docs/robots_generator.md, Geometry): bodies carry no rotation; a limb with direction u = sph(1, theta, phi)
 grown from site S of a parent of radius p_r sits at ``S + sph(p_r)``, its capsule runs from
 the body origin to ``sph(r + h)``, and its hinges are anchored at ``-sph(r)``. Every vector is
 rounded to 2 decimals as DERL's ``sph2cart`` does; vectors with theta > 180 are computed as the
@@ -60,7 +60,7 @@ def capsule_frame(end: Vec) -> np.ndarray:
     """Rotation MuJoCo gives a capsule ``fromto = 0 -> end``: +z points from ``end`` back to 0.
 
     It is the minimal rotation taking +z onto -end (``mju_quatZ2Vec``); DERL writes its x and
-    y columns as the joint axes, with 4 decimals (spec 1.5).
+    y columns as the joint axes, with 4 decimals.
     """
     v = -np.asarray(end, dtype=np.float64)
     v /= np.linalg.norm(v)
@@ -305,7 +305,7 @@ def build_spec(
     torso_z: float = 0.0,
     excludes: tuple[tuple[str, str], ...] = (),
 ) -> mujoco.MjSpec:
-    """The robot as an ``MjSpec``, element order as in DERL's files (spec 3.1, 3.3).
+    """The robot as an ``MjSpec``, element order as in DERL's files.
 
     ``collision_only`` keeps just bodies, joints and geoms (masses, CoM and contacts are
     unchanged) for the many validity checks of ``grow_limb``; it implies ``visual=False``.
@@ -355,7 +355,7 @@ def build_spec(
 
 
 def _add_torso_extras(spec: mujoco.MjSpec, torso, genome: Genome, cls: dict) -> None:
-    """Camera and sites of the torso, after its geom (spec 3.1)."""
+    """Camera and sites of the torso, after its geom."""
     cam = torso.add_camera(name="side", pos=[0, -7, 2], mode=mujoco.mjtCamLight.mjCAMLIGHT_TRACKCOM)
     cam.alt.type = mujoco.mjtOrientation.mjORIENTATION_XYAXES
     cam.alt.xyaxes = [1, 0, 0, 0, 1, 2]
@@ -402,7 +402,7 @@ def _add_limb(bodies: dict, genome: Genome, limb: LimbGene, cls: dict, collision
 
 
 def _add_sensors(spec: mujoco.MjSpec, order: list[LimbGene]) -> None:
-    """IMU, subtree angular momentum, then one touch sensor per body (spec 3.3).
+    """IMU, subtree angular momentum, then one touch sensor per body.
 
     The order fixes the ``sensordata`` layout the observation code slices.
     """

@@ -1,4 +1,4 @@
-"""DERL's mutation operators (spec 2.3, 2.5) on genomes and on generated robots.
+"""DERL's mutation operators (docs/robots_generator.md, Mutation operators) on genomes and on generated robots.
 
 Each ``*_genome`` operator is a pure function ``(genome, rng) -> genome``: it draws from the
 explicit ``np.random.Generator`` only and returns a new genome, leaving the input untouched.

@@ -2,9 +2,9 @@
 
 Real Unimal-100 files are DERL's ``unimal.xml`` template with the robot pasted into it, so a
 generated file must carry the same compiler/option/size settings, default classes, materials,
-textures and visual section, or the same joint would get different damping or armature
-(design-space spec 1.5-1.7, 3.2). The values below are those of the benchmark files (whose
-visual section differs from today's DERL template, spec 3.5), checked against them by
+textures and visual section, or the same joint would get different damping or armature.
+The values below are those of the benchmark files (whose
+visual section differs from today's DERL template), checked against them by
 ``tests/robots/test_generate.py``.
 
 ``visual=False`` leaves out materials, textures, the light and the visual section (and the
