@@ -124,6 +124,24 @@ def test_bad_inputs_give_one_line_errors(f1_path, tmp_path):
         load_morphology(xml)
 
 
+def test_loading_skips_builtin_textures_but_keeps_them_for_rendering(f1_path, tmp_path):
+    morph = load_morphology(f1_path)
+    assert morph.xml.count("<texture") == 8  # the text is kept whole
+    from modumorph.envs.unimal_env import UnimalEnv
+
+    assert UnimalEnv(morph, "ft", render_mode="rgb_array").model.ntex == 8
+
+    robot = tmp_path / "image.xml"  # a texture from a file is still compiled at load
+    xml = f1_path.read_text().replace(
+        "<asset>", '<asset><texture name="photo" type="2d" file="missing.png"/>', 1
+    )
+    robot.write_text(xml)
+    with pytest.raises(RobotFileError) as err:
+        load_morphology(robot)
+    msg = str(err.value)
+    assert str(robot) in msg and "missing.png" in msg and "\n" not in msg
+
+
 def _robot_with_include(folder, f1_path):
     """F1 split in two: the robot file includes its <actuator> block from a sibling file."""
     import re

@@ -209,11 +209,27 @@ def morphology_from_xml(
     where = source if source is not None else f"<robot {name}>"
     try:
         spec = mujoco.MjSpec.from_string(xml)
+        drop_builtin_textures(spec)
         model = spec.compile()
     except Exception as exc:  # mujoco raises ValueError with a multi-line message
         first = " ".join(str(exc).split()) or type(exc).__name__  # all of it: line numbers
         raise RobotFileError(where, f"malformed MJCF ({first})") from None
     return _from_model(model, xml, name, where, metadata or {}, source)
+
+
+def drop_builtin_textures(spec: mujoco.MjSpec) -> None:
+    """Remove ``spec``'s procedural (builtin) textures and the materials' references to them.
+
+    The UNIMAL template's checker and flat textures are generated pixel by pixel at compile
+    time: about 60 % of a robot's compile, for images that no morphology value reads. Textures
+    loaded from files stay, so a missing image is still an error when the robot is loaded.
+    """
+    builtin = [t for t in spec.textures if t.builtin != mujoco.mjtBuiltin.mjBUILTIN_NONE]
+    names = {t.name for t in builtin}
+    for material in spec.materials:
+        material.textures = ["" if n in names else n for n in material.textures]
+    for texture in builtin:
+        spec.delete(texture)
 
 
 def _read_metadata(meta_path: Path) -> dict:
