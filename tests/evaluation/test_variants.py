@@ -180,6 +180,22 @@ def test_a_method_of_one_seed_is_not_ranked_beside_methods_of_three(tmp_path):
     assert "among methods" not in table_markdown(alone)
 
 
+def test_a_planned_method_without_runs_shows_as_not_run(tmp_path):
+    from modumorph.evaluation.variants import table_latex, table_markdown, variant_table
+
+    runs = [("fa", seed, _variant_run(tmp_path, "fa", i, seed))
+            for i, seed in enumerate((1409, 1410, 1411))]  # fmt: skip
+    table = variant_table(runs, expected=["modumorph", "metamorph-star", "fa"])
+    assert table.methods == ["modumorph", "metamorph-star", "fa"]
+    assert table.cells[("fa", "gear")].best and not table.modumorph_vs_star
+    md = table_markdown(table).splitlines()
+    assert md[2] == "| ModuMorph (FA+HN) | not run | not run |"
+    assert md[3] == "| MetaMorph* | not run | not run |"
+    assert md[4] == "| FA | **20.0 ± 8.2** | **296.7 ± 24.9** |"
+    assert "over 3 training seeds" in md[-1] and "once both have runs" in md[-1]
+    assert r"ModuMorph (FA+HN) & not run & not run \\" in table_latex(table)
+
+
 def test_variant_table_refuses_what_it_cannot_compare(tmp_path):
     from modumorph.evaluation.variants import variant_table
 

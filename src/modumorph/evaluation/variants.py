@@ -49,6 +49,7 @@ from modumorph.robots.variations import GROUPS, NAME_ALIASES, PARAMETERS, parse_
 
 FORMAT = "modumorph-variants/1"
 VARIANTS_JSON = "variants.json"
+NOT_RUN = "not run"  # a method of the plan without a variants evaluation yet
 VARIANTS_CSV = "variants.csv"
 
 
@@ -291,10 +292,12 @@ def variant_table(
     alpha: float = 0.05,
     ddof: int = 0,
     legend: Legend | None = None,
+    expected: Sequence[str] = (),
 ) -> VariantTable:
     """The per-parameter table of ``runs`` (``VariantRun`` or (method, seed, run_dir[, name])).
     A run's method may name a variant of a method in ``legend``: its rows sort after that
-    method's and carry its label.
+    method's and carry its label. A method of ``expected`` without a run gets a row of
+    ``not run``, so that a table of a study under way never hides a method by leaving it out.
 
     ``value``: ``score`` (mean return over the variant robots, the paper's figure) or ``ratio``
     (that score over the same robots unvaried). The best per parameter is the highest mean;
@@ -319,7 +322,7 @@ def variant_table(
         sources[key] = _variants_json(run)
         per_run[key] = _parameter_values(sources[key], value)
     legend = legend or Legend()
-    methods = legend.ordered({k[0] for k in per_run}, TABLE_METHOD_ORDER)
+    methods = legend.ordered({k[0] for k in per_run} | set(expected), TABLE_METHOD_ORDER)
     found = {p for values in per_run.values() for p in values}
     parameters = [p for p in PARAMETERS if p in found] + sorted(found - set(PARAMETERS))
     cells: dict[tuple[str, str], ParameterCell] = {}
@@ -390,7 +393,9 @@ def table_markdown(table: VariantTable, decimals: int = 1) -> str:
     for m in table.methods:
         row = [table.legend.label(m)]
         for p in table.parameters:
-            row.append(_cell_text(table.cells.get((m, p)), decimals, " ± ", "**{}**", "<u>{}</u>"))
+            cell = table.cells.get((m, p))
+            row.append(NOT_RUN if not _has_runs(table, m) else
+                       _cell_text(cell, decimals, " ± ", "**{}**", "<u>{}</u>"))  # fmt: skip
         lines.append("| " + " | ".join(row) + " |")
     if table.modumorph_vs_star:
         row = ["p (ModuMorph vs MetaMorph*)"]
@@ -410,7 +415,8 @@ def table_latex(table: VariantTable, decimals: int = 1) -> str:
         for p in table.parameters:
             text = _cell_text(table.cells.get((m, p)), decimals, r"\pm", r"\bf{{{}}}",
                               r"\underline{{{}}}")  # fmt: skip
-            row.append(text if text == "--" else f"${text}$")
+            text = NOT_RUN if not _has_runs(table, m) else text
+            row.append(text if text in ("--", NOT_RUN) else f"${text}$")
         lines.append(" & ".join(row) + r" \\")
     if table.modumorph_vs_star:
         lines.append(r"\midrule")
@@ -418,6 +424,10 @@ def table_latex(table: VariantTable, decimals: int = 1) -> str:
         lines.append(" & ".join(["$p$ (ModuMorph vs MetaMorph$^*$)", *cells]) + r" \\")
     lines += [r"\bottomrule", r"\end{tabular}"]
     return "\n".join(lines) + "\n"
+
+
+def _has_runs(table: VariantTable, method: str) -> bool:
+    return any(k[0] == method for k in table.sources)
 
 
 def _cell_text(cell: ParameterCell | None, d: int, pm: str, bold: str, under: str) -> str:
@@ -439,10 +449,14 @@ def _table_note(table: VariantTable) -> str:
     what = "mean return over the variant robots" if table.value == "score" else \
         "score over the same robots unvaried"  # fmt: skip
     among = " among methods with 2 or more seeds" if len(counts) > 1 and counts[0] == 1 else ""
-    return (f"Mean ± std (ddof={table.ddof}) over {'/'.join(map(str, counts))} training "
-            f"seed(s) of each run's {what}; bold: best per parameter{among}; underlined: not "
-            f"significantly different from the best (Welch's t-test, p >= {table.alpha:g}); "
-            "p: Welch's t-test of ModuMorph against MetaMorph* over seeds.")  # fmt: skip
+    seeds = " or ".join(map(str, counts)) + (" training seed" if counts == [1] else
+                                              " training seeds")  # fmt: skip
+    p = ("p: Welch's t-test of ModuMorph against MetaMorph* over seeds" if
+         table.modumorph_vs_star else "the p-value of ModuMorph against MetaMorph* comes "
+         "once both have runs")  # fmt: skip
+    return (f"Mean ± std (ddof={table.ddof}) over {seeds} of each run's {what}; bold: best "
+            f"per parameter{among}; underlined: not significantly different from the best "
+            f"(Welch's t-test, p >= {table.alpha:g}); {p}.")  # fmt: skip
 
 
 def plot_variant_table(table: VariantTable, stem: str | Path, title: str | None = None):

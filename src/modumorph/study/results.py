@@ -388,17 +388,25 @@ def write_variants(plan: Plan, places: Places, task: str, runs: list[VariantRun]
     what = ("" if v is None else
             f"{v.per_parameter} variants per parameter of {v.robots} training robots drawn "
             f"with seed {v.seed} (`modumorph robots vary {plan.robots} --out DIR --seed {v.seed} "
-            f"--variants {v.per_parameter} --count {v.robots}`; made by the library's "
+            f"--variants {v.per_parameter} --robots-count {v.robots}`; made by the library's "
             f"generator the paper's way, not the official variant files), {v.episodes} "
             f"episodes of at most {v.episode_steps} steps per robot (the paper's zero-shot "
             f"protocol: {PAPER_EPISODES}). ")  # fmt: skip
+    planned = list(dict.fromkeys((r.arm.name, r.seed) for r in plan.runs()
+                                 if r.cell.variants and r.cell.task == task))  # fmt: skip
+    pending = [k for k in planned if k not in {(r.method, r.seed) for r in runs}]
+    waiting = ("" if not pending else " Not evaluated yet (rows of `not run`): "
+               + ", ".join(f"{m}-s{s}" for m, s in pending) + ".")  # fmt: skip
     parts = [f"# {label}: zero-shot on the kinematics and dynamics variants", "",
              what + "Which robots and their digest: [../variants.json](../variants.json). "
-             "Runs: " + ", ".join(f"{r.method}-s{r.seed}" for r in runs) + ".", ""]  # fmt: skip
+             "Runs: " + ", ".join(f"{r.method}-s{r.seed}" for r in runs) + "." + waiting,
+             ""]  # fmt: skip
     tables = {}
+    expected = list(dict.fromkeys(m for m, _ in planned))
     for value, heading in (("score", "Mean return over the variant robots"),
                            ("ratio", "Score as a fraction of the same robots unvaried")):  # fmt: skip
-        tables[value] = variant_table(runs, value=value, legend=arm_legend(plan))
+        tables[value] = variant_table(runs, value=value, legend=arm_legend(plan),
+                                      expected=expected)  # fmt: skip
         parts += [f"## {heading}", "", table_markdown(tables[value], 2 if value == "ratio"
                                                       else 0)]  # fmt: skip
     parts.append("![variants](variants.png)")
