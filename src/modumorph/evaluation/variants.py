@@ -476,6 +476,9 @@ def plot_variant_table(table: VariantTable, stem: str | Path, title: str | None 
         for i, method in enumerate(table.methods):
             cell = table.cells.get((method, parameter))
             if cell is None:
+                if not _has_runs(table, method):  # planned, not run: say so in its slot
+                    ax.text(i, 0, f" {table.legend.label(method)}: {NOT_RUN}", rotation=90,
+                            ha="center", va="bottom", fontsize=7, color="0.4")  # fmt: skip
                 continue
             v = np.asarray(cell.values)
             bar = ax.bar(i, cell.mean, yerr=cell.std if v.size > 1 else None, capsize=3,
@@ -487,6 +490,7 @@ def plot_variant_table(table: VariantTable, stem: str | Path, title: str | None 
         ax.set_title(parameter if test is None else f"{parameter}\np = {_p_text(test)}",
                      fontsize=9)  # fmt: skip
         ax.set_xticks([])
+        ax.set_xlim(-0.6, len(table.methods) - 0.4)
         ax.grid(axis="y", alpha=0.3)
     axes[0].set_ylabel("return" if table.value == "score" else "return / unvaried")
     fig.legend([handles[m] for m in table.methods if m in handles],
