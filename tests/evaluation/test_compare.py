@@ -14,7 +14,8 @@ from scipy import stats as sps
 
 from modumorph.commands import main
 from modumorph.errors import ModumorphError
-from modumorph.evaluation.compare import RunScore, build_table, to_csv, to_latex, to_markdown
+from modumorph.evaluation.compare import RunScore, build_table
+from modumorph.evaluation.compare_formats import to_csv, to_latex, to_markdown
 from modumorph.evaluation.evaluate import Evaluation, write_files
 from modumorph.evaluation.stats import mark_best, mean_std, suite_mean, welch
 from modumorph.evaluation.zero_shot import RobotResult, make_protocol

@@ -247,7 +247,8 @@ def json_summary(ev) -> dict:
 
 
 def run_compare(args) -> int:
-    from modumorph.evaluation.compare import compare_runs, render
+    from modumorph.evaluation.compare import compare_runs
+    from modumorph.evaluation.compare_formats import render
     from modumorph.fileio import write_text_atomic
 
     if not 0 < args.alpha < 1:
