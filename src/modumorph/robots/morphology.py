@@ -227,7 +227,10 @@ def drop_builtin_textures(spec: mujoco.MjSpec) -> None:
     builtin = [t for t in spec.textures if t.builtin != mujoco.mjtBuiltin.mjBUILTIN_NONE]
     names = {t.name for t in builtin}
     for material in spec.materials:
-        material.textures = ["" if n in names else n for n in material.textures]
+        roles = material.textures  # indexed: iterating an MjStringVec is 20x slower
+        used = [roles[i] for i in range(len(roles))]
+        if names.intersection(used):
+            material.textures = ["" if n in names else n for n in used]
     for texture in builtin:
         spec.delete(texture)
 
