@@ -85,7 +85,7 @@ def add_course_hfield(spec, name, nrow, ncol, x_start, y_start, divs, elevation)
     """One hfield whose vertex (r, c) sits at the centre of height-grid cell (r, c) of a course
     starting at (x_start, y_start). Its content is written after compile (``write_hfield``):
     MuJoCo normalises compile-time data to [0, 1], so a placeholder is given here."""
-    placeholder = np.zeros(nrow * ncol)
+    placeholder = [0.0] * (nrow * ncol)  # one shared float, not a list made by tolist()
     placeholder[0] = 1.0
     half_x = (ncol - 1) / (2 * divs)
     half_y = (nrow - 1) / (2 * divs)
@@ -94,7 +94,7 @@ def add_course_hfield(spec, name, nrow, ncol, x_start, y_start, divs, elevation)
         nrow=nrow,
         ncol=ncol,
         size=[half_x, half_y, float(elevation), HFIELD_BASE],
-        userdata=placeholder.tolist(),
+        userdata=placeholder,
     )
     cx = x_start + ncol / (2 * divs)
     cy = y_start + nrow / (2 * divs)
