@@ -72,6 +72,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--json", action="store_true")
     add_record_flag(p)
     args = p.parse_args(argv)
+    from modumorph.errors import ModumorphError
     from modumorph.robots.suites import resolve_suite
 
     name = args.robots
@@ -79,7 +80,7 @@ def main(argv: list[str] | None = None) -> int:
         try:
             suite = resolve_suite("unimal-100/train")
             name = "unimal-100/train"
-        except Exception:
+        except ModumorphError:  # not installed
             suite, name = resolve_suite("default"), "default"
     else:
         suite = resolve_suite(name)
