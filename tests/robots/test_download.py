@@ -10,6 +10,7 @@ from __future__ import annotations
 import http.server
 import io
 import json
+import shutil
 import struct
 import threading
 import time
@@ -31,8 +32,11 @@ from modumorph.robots.download import (
 )
 from modumorph.robots.suites import (
     held_out_split,
+    open_recorded_suite,
     resolve_robot,
     resolve_suite,
+    suite_label,
+    variants_label,
 )
 from tests.conftest import UNIMALS, shared_suite
 
@@ -109,6 +113,23 @@ def test_install_by_path_gives_the_named_suites(full_archive, cache):
     assert not (done.root / "train" / "unimal_init").exists()
     assert install(str(full_archive)).already  # a second call fetches nothing
     assert [p.name for p in cache.iterdir()] == ["unimal-100"]  # no temporary folder left
+
+
+def test_records_name_installed_suites_so_they_read_back_on_any_machine(tmp_path, cache):
+    assert open_recorded_suite("unimal-100/test") is None  # not installed: no suite, no error
+    done = install(str(make_archive(tmp_path / "u.zip", limit=3)))
+    assert suite_label(done.root / "test") == "unimal-100/test"
+    assert suite_label(str(done.root / "train" / ".." / "train")) == "unimal-100/train"
+    assert suite_label("unimal-100/train") == "unimal-100/train"  # a name stays a name
+    assert variants_label(done.root) == "unimal-100"
+    back = open_recorded_suite("unimal-100/test")
+    assert back is not None and back.root == done.root / "test" and len(back) == 3
+    # A folder of no installed suite is named by its absolute path; a gone one reads as None.
+    mine = shutil.copytree(done.root / "test", tmp_path / "mine")
+    assert suite_label(mine) == str(mine.resolve())
+    assert open_recorded_suite(str(mine)).names == back.names
+    assert open_recorded_suite(str(tmp_path / "gone")) is None
+    assert variants_label(tmp_path) == str(tmp_path.resolve())
 
 
 def test_archive_without_variants_installs_train_and_test_and_says_so(tmp_path):

@@ -34,6 +34,7 @@ from modumorph.evaluation.legend import Legend
 from modumorph.evaluation.stats import Marks, mark_best, mean_std
 from modumorph.evaluation.unseen import overlap_phrase
 from modumorph.policies.presets import METHODS
+from modumorph.robots.suites import suite_label
 from modumorph.runs.run_dir import RunDir
 from modumorph.typed_config import to_dict
 
@@ -145,7 +146,8 @@ def _default_evaluation(run: Path, cfg, found: dict[str, Path]) -> str:
         raise ModumorphError(f"{run}: no complete evaluation (has: {names})")
     own = own_test_suites(cfg)
     if own:
-        mine = [n for n in complete if loaded[n][4] and Path(loaded[n][4]).resolve() in own]
+        labels = {suite_label(p) for p in own}
+        mine = [n for n in complete if loaded[n][4] and suite_label(loaded[n][4]) in labels]
         where = f"its test split {own[0]}"
     else:
         mine, where = complete, "it"
@@ -231,15 +233,16 @@ _IDENTITIES: dict[tuple[str, str], object] = {}  # one fingerprinting per suite 
 
 def _identity(suite_dir: str | None, training: str | None):
     from modumorph.evaluation.unseen import evaluation_identity, training_suite
-    from modumorph.robots.suites import open_suite
+    from modumorph.robots.suites import open_recorded_suite
 
     key = (str(suite_dir), str(training))
     if key not in _IDENTITIES:
         train = training_suite(training)
         ident = None
-        if suite_dir and Path(suite_dir).is_dir() and train is not None:
+        suite = open_recorded_suite(suite_dir)
+        if suite is not None and train is not None:
             try:
-                ident = evaluation_identity(open_suite(suite_dir), train, str(training))
+                ident = evaluation_identity(suite, train, str(training))
             except ModumorphError:
                 ident = None
         _IDENTITIES[key] = ident

@@ -43,7 +43,7 @@ from modumorph.evaluation.zero_shot import (
 )
 from modumorph.fileio import write_text_atomic
 from modumorph.robots.identity import SuiteIdentity
-from modumorph.robots.suites import Suite
+from modumorph.robots.suites import Suite, suite_label
 
 FORMAT = "modumorph-evaluation/1"
 RETURNS_JSON = "returns.json"
@@ -364,7 +364,7 @@ def evaluate_run(
         "task": loaded.task,
         "train_seed": loaded.seed,
         "checkpoint": loaded.checkpoint,
-        "suite": str(suite.root.resolve()),
+        "suite": suite_label(suite.root),
         "suite_name": suite.root.name,
     }
     directory = loaded.evaluations / header["name"]

@@ -22,6 +22,7 @@ from modumorph.robots.suites import (
     DEFAULT_SUITE_VERSION,
     Suite,
     cache_dir,
+    open_recorded_suite,
     open_suite,
     resolve_suite,
 )
@@ -126,11 +127,10 @@ def zero_shot_means(
             f"{_where(returns_json)}: records no identity of its robots; pass the run's "
             "training suite"
         )
-    suite_dir = data.get("suite")
-    if not suite_dir or not Path(suite_dir).is_dir():
-        raise ModumorphError(f"{_where(returns_json)}: its suite {suite_dir} is not here, so "
-                             "its robots cannot be compared by content")  # fmt: skip
-    suite = open_suite(suite_dir)
+    suite = open_recorded_suite(data.get("suite"))
+    if suite is None:
+        raise ModumorphError(f"{_where(returns_json)}: its suite {data.get('suite')} is not "
+                             "here, so its robots cannot be compared by content")  # fmt: skip
     names = tuple(n for n in suite.names if n in means) or suite.names
     train = (training_suite if isinstance(training_suite, Suite)
              else resolve_suite(training_suite))  # fmt: skip

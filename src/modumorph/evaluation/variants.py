@@ -43,7 +43,14 @@ from modumorph.evaluation.stats import (
 )
 from modumorph.evaluation.zero_shot import EvalProtocol, check_tokens
 from modumorph.fileio import write_text_atomic
-from modumorph.robots.suites import Suite, benchmark_variants_dir, open_suite, resolve_suite
+from modumorph.robots.suites import (
+    Suite,
+    benchmark_variants_dir,
+    open_suite,
+    resolve_suite,
+    suite_label,
+    variants_label,
+)
 from modumorph.robots.variant_suites import read_manifest
 from modumorph.robots.variations import GROUPS, NAME_ALIASES, PARAMETERS, parse_variant_name
 
@@ -192,8 +199,8 @@ def evaluate_variants(
         "train_seed": loaded.seed,
         "checkpoint": loaded.checkpoint,
         "protocol": protocol.to_dict(),
-        "variants": str(variants.root.resolve()),
-        "originals": str(originals.root.resolve()),
+        "variants": variants_label(variants.root),
+        "originals": suite_label(originals.root),
     }
     record = read_manifest(variants.root)  # robots vary's vary.json; none for official folders
     if record is not None:

@@ -203,6 +203,48 @@ def benchmark_split_dir(spec: str, root: Path | None = None) -> Path:
     return benchmark_root(root) / split
 
 
+def suite_label(root: str | Path) -> str:
+    """How records name a suite folder: its name when it is an installed one
+    (``unimal-100/test``, ``default:train``), else its absolute path. A name reads back on any
+    machine (:func:`open_recorded_suite`); a cache path would name only this one. A name
+    stays a name, so labels of old and new records compare equal."""
+    if isinstance(root, str) and is_named_suite(root):
+        return root
+    path = Path(root).expanduser().resolve()
+    for split in BENCHMARK_SPLITS:
+        if path == (benchmark_root() / split).resolve():
+            return f"{BENCHMARK}/{split}"
+    default = (cache_dir() / f"default-suite-{DEFAULT_SUITE_VERSION}").resolve()
+    if path.parent == default and path.name in ("train", "test"):
+        return "default" if path.name == "train" else "default:test"
+    return str(path)
+
+
+def variants_label(root: str | Path) -> str:
+    """How records name a variants folder: ``unimal-100`` for the installed official
+    variants, else its absolute path."""
+    path = Path(root).expanduser().resolve()
+    return BENCHMARK if path == benchmark_root().resolve() else str(path)
+
+
+def open_recorded_suite(label: str | None) -> Suite | None:
+    """The suite a record names (a :func:`suite_label` or a folder), or None when it is not
+    on this machine (a name not installed, a folder that is gone): readers fall back on what
+    the record itself holds."""
+    if not label:
+        return None
+    try:
+        if is_named_suite(label):
+            if label.startswith(BENCHMARK + "/"):
+                return open_suite(benchmark_split_dir(label))  # never builds anything
+            split = "test" if label == "default:test" else "train"
+            target = cache_dir() / f"default-suite-{DEFAULT_SUITE_VERSION}" / split
+            return open_suite(target) if (target / "xml").is_dir() else None
+        return open_suite(label) if Path(label).expanduser().is_dir() else None
+    except ModumorphError:
+        return None
+
+
 def benchmark_variants_dir(spec: str | Path) -> Path:
     """A variants folder (``kinematics/`` and ``dynamics/`` inside) for ``evaluate --variants``:
     ``unimal-100`` -> the installed benchmark's official variants; anything else as given."""
