@@ -290,8 +290,10 @@ def test_the_default_plan_puts_the_capacity_control_and_the_ft_row_first():
     assert {k.split("/")[1].rsplit("-s", 1)[0] for k in keys[9:18]} == {"metamorph", "fa", "hn"}
     tasks = [k.split("/")[0] for k in keys[18:]]
     assert tasks[:6] == ["vt"] * 6 and tasks[6:12] == ["incline"] * 6
-    # the reruns (the variants of the first result) come before FA and HN off FT
-    assert tasks[24:30] == ["ft-rerun"] * 6
+    # the reruns (the variants of the first result) come after two more environments, before
+    # obstacles, exploration, and FA and HN off FT
+    assert tasks[12:18] == ["ft-rerun"] * 6
+    assert tasks[18:24] == ["obstacles"] * 6 and tasks[24:30] == ["exploration"] * 6
     assert {k.split("/")[1].rsplit("-s", 1)[0] for k in keys[48:]} == {"fa", "hn"}
     assert all(r.cell.variants for r in plan.runs() if r.cell.task == "ft")
     assert study_plan.from_json(study_plan.to_json(plan), "x") == plan

@@ -19,8 +19,8 @@ from modumorph.errors import ConfigError
 
 EPILOG = """The built-in plan trains, in this order: ModuMorph and MetaMorph* on FT, the capacity
 control (MetaMorph* widened to ModuMorph's parameter count), MetaMorph, FA and HN on FT,
-then MetaMorph* and ModuMorph on vt, incline, obstacles and exploration, then ModuMorph and
-MetaMorph* on FT again (group ft-rerun), then FA and HN on the four other environments, 3 seeds
+then MetaMorph* and ModuMorph on vt and incline, then on FT again (group ft-rerun), then on
+obstacles and exploration, then FA and HN on the four other environments, 3 seeds
 each at 5M steps; each FT run is also evaluated on kinematics and dynamics variants of 20
 training robots. Stop it at any time; the same command resumes. --plan with the saved plan's
 cells in another order reorders a study that has begun."""

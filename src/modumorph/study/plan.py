@@ -145,12 +145,13 @@ def default_plan() -> Plan:
             Cell("ft", ("metamorph", "fa", "hn"), variants=True),  # the rest of the FT row
             Cell("vt", base),
             Cell("incline", base),
-            Cell("obstacles", base),
-            Cell("exploration", base),
             # the first cell again: checkpoints are not kept in git, and its variants (ModuMorph
             # against MetaMorph*, the variants' first comparison) need one; the rerun also
-            # shows whether the first result reproduces
+            # shows whether the first result reproduces. It comes once two more environments
+            # are complete, before the last two
             Cell("ft", base, group="ft-rerun", variants=True),
+            Cell("obstacles", base),
+            Cell("exploration", base),
             Cell("vt", ("fa", "hn")),
             Cell("incline", ("fa", "hn")),
             Cell("obstacles", ("fa", "hn")),
