@@ -315,6 +315,22 @@ def test_the_table_ranks_only_cells_of_two_seeds_or_more():
     assert cells == ["110 ± 8", "900 (1 of 3 seeds)", "**320 ± 16**"]
 
 
+def test_the_table_gives_parameter_counts_per_environment_where_they_differ():
+    """The height map of vt changes the counts: vt gets its own row; incline, of the same
+    counts as FT, shares FT's; an environment without runs has none."""
+    from modumorph.study.results import paper_table
+
+    cells = tuple(study_plan.Cell(t, ("modumorph", "metamorph-star"))
+                  for t in ("ft", "incline", "vt", "obstacles"))  # fmt: skip
+    counts = {"ft": (622, 141), "incline": (622, 141), "vt": (1884, 346)}
+    summary = [{"task": t, "group": t, "arm": arm, "score": 1.0, "parameters": n}
+               for t, (mm, ms) in counts.items()
+               for arm, n in (("modumorph", mm), ("metamorph-star", ms))]  # fmt: skip
+    rows = [line for line in paper_table(study_plan.Plan(cells=cells), summary, ("score",))
+            .splitlines() if line.startswith("| parameters")]  # fmt: skip
+    assert rows == ["| parameters (FT, Incline) | 141 | 622 |", "| parameters (VT) | 346 | 1,884 |"]
+
+
 def test_a_test_split_that_overlaps_training_is_named_under_the_table():
     from modumorph.study.results import overlap_note, score_words
 

@@ -206,14 +206,27 @@ def paper_table(plan: Plan, summary: Sequence[dict], scores: Sequence[str] = SCO
         paper = [("{} ± {}".format(*PAPER[task][a]) if a in PAPER.get(task, {}) else "–")
                  for a in arms]  # fmt: skip
         lines.append(f"| {name}, paper | " + " | ".join(paper) + " |")
-    params = []
-    for a in arms:
-        counts = sorted({r["parameters"] for r in summary if r["arm"] == a and r["task"] == "ft"
-                         and r.get("parameters")})  # fmt: skip
-        params.append(" / ".join(f"{c:,}" for c in counts) if counts else
-                      "not run" if ("ft", a) in planned else "–")  # fmt: skip
-    lines.append("| parameters (FT) | " + " | ".join(params) + " |")
+    lines += _parameter_rows(summary, arms, planned)
     return "\n".join(lines) + "\n"
+
+
+def _parameter_rows(summary: Sequence[dict], arms: Sequence[str], planned: dict) -> list[str]:
+    """Every arm's parameter count, a row per environment with runs (FT always): the
+    height-map branch of vt and obstacles changes the counts. Environments of the same counts
+    share a row."""
+    rows: dict[tuple[str, ...], list[str]] = {}
+    for task in TASK_ORDER:
+        recorded = [r for r in summary if r["task"] == task and r.get("parameters")]
+        if task != "ft" and not recorded:
+            continue
+        cells = []
+        for a in arms:
+            counts = sorted({r["parameters"] for r in recorded if r["arm"] == a})
+            cells.append(" / ".join(f"{c:,}" for c in counts) if counts else
+                         "not run" if (task, a) in planned else "–")  # fmt: skip
+        rows.setdefault(tuple(cells), []).append(TASK_LABELS.get(task, task))
+    return [f"| parameters ({', '.join(tasks)}) | " + " | ".join(cells) + " |"
+            for cells, tasks in rows.items()]  # fmt: skip
 
 
 def _score_cells(plan: Plan, rows: Sequence[dict], task: str, arms: Sequence[str], score: str,
