@@ -331,6 +331,37 @@ def test_the_table_gives_parameter_counts_per_environment_where_they_differ():
     assert rows == ["| parameters (FT, Incline) | 141 | 622 |", "| parameters (VT) | 346 | 1,884 |"]
 
 
+def test_a_rerun_is_shown_beside_its_first_runs_with_welchs_test():
+    from modumorph.study.reruns import rerun_table
+
+    def row(group, arm, seed, score):
+        return {
+            "group": group,
+            "task": "ft",
+            "arm": arm,
+            "seed": seed,
+            "zero_shot_mean": score,
+            "zero_shot_distinct_unseen": score - 10,
+            "train_return_final": float("nan"),
+        }
+
+    first = {"modumorph": [300.0, 320.0, 340.0], "metamorph-star": [100.0, 110.0, 120.0]}
+    again = {"modumorph": [310.0, 330.0, 350.0], "metamorph-star": [900.0, 910.0, 920.0]}
+    summary = [row(g, arm, 1409 + i, v) for g, scores in (("ft", first), ("ft-rerun", again))
+               for arm, values in scores.items() for i, v in enumerate(values)]  # fmt: skip
+    table = rerun_table(summary, {"modumorph": "ModuMorph", "metamorph-star": "MM*"}.get)
+    lines = table.splitlines()
+    mm = next(x for x in lines if x.startswith("| ModuMorph | zero-shot, all test files"))
+    assert "| 300, 320, 340 (320 ± 16) | 310, 330, 350 (330 ± 16) | 0.57 |" in mm
+    star = next(x for x in lines if x.startswith("| MM* | zero-shot, all test files"))
+    assert star.endswith("| 6.5e-08 |")  # a rerun far from its first runs shows as different
+    train = next(x for x in lines if x.startswith("| ModuMorph | training return"))
+    assert train.endswith("| – | – | – |")  # no finite values: no cell, no test
+    alone = next(x for x in lines if x.startswith("- ft-rerun, ModuMorph vs MM*"))
+    assert "zero-shot, all test files p = 2.9e-05" in alone
+    assert rerun_table([r for r in summary if r["group"] == "ft"]) == ""
+
+
 def test_a_test_split_that_overlaps_training_is_named_under_the_table():
     from modumorph.study.results import overlap_note, score_words
 

@@ -44,6 +44,7 @@ from modumorph.fileio import write_text_atomic
 
 from .driver import INFO, VARIANTS, ZERO_SHOT, Places, has_variants, is_recorded
 from .plan import Plan, StudyRun
+from .reruns import rerun_table
 
 TASK_ORDER = tuple(TASKS)  # the paper's row order
 TASK_LABELS = {name: spec.label for name, spec in TASKS.items()}
@@ -358,7 +359,12 @@ def collect(plan: Plan, places: Places) -> list[dict]:
     parts += [""]
     reruns = [r for r in summary if r["group"] != r["task"]]
     if reruns:
-        parts += ["## Reruns", "", group_table(reruns)]
+        parts += [
+            "## Reruns",
+            "",
+            group_table(reruns),
+            rerun_table(summary, arm_legend(plan, TABLE_HEADINGS).label),
+        ]
     for task, runs in variant_runs(plan, places).items():
         parts += [f"## {TASK_LABELS.get(task, task)}: zero-shot on the variants", "",
                   f"{len(runs)} runs evaluated; the table and figure: [{task}/variants.md]"
