@@ -237,6 +237,21 @@ def test_the_default_is_the_evaluation_on_the_runs_own_test_split(tmp_path, caps
     assert run_score(run).evaluation == "own"
 
 
+def test_the_parts_of_a_variants_evaluation_are_not_a_zero_shot_score(tmp_path):
+    """A run without a test split, evaluated on other robots and on variants, scores on the
+    other robots: the variants' kinematics/, dynamics/ and originals/ are not candidates."""
+    from modumorph.evaluation.compare import run_score
+
+    run = fake_run(tmp_path / "run", checkpoint=False)
+    _evaluation(run, "my_test_paper", [10.0, 20.0])
+    for group in ("kinematics", "dynamics", "originals"):
+        _evaluation(run, f"variants/{group}", [1.0, 1.0])
+    (run / "evaluation" / "variants" / "variants.json").write_text("{}")
+    score = run_score(run)
+    assert score.evaluation == "my_test_paper" and score.score == 15.0
+    assert run_score(run, "variants/originals").score == 1.0  # still there when named
+
+
 def test_the_training_commands_zero_shot_json_is_read(tmp_path):
     import json
 

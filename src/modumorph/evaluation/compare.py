@@ -179,8 +179,9 @@ def run_score(run_dir: str | Path, evaluation: str | None = None, by: str = "met
                 f"{run.path}: no evaluation named {evaluation!r} (has: {', '.join(sorted(found))})"
             )
         name = evaluation
-    else:
-        name = _default_evaluation(run.path, cfg, found)
+    else:  # the parts of a variants evaluation are not zero-shot scores of the run
+        zero_shot = {n: p for n, p in found.items() if not (p.parent / "variants.json").is_file()}
+        name = _default_evaluation(run.path, cfg, zero_shot or found)
     score, signature, complete_flag, status, _ = _load(found[name], name)
     if not complete_flag:
         raise ModumorphError(
