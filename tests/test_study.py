@@ -219,8 +219,11 @@ def test_a_fresh_out_with_the_same_docs_skips_the_recorded_runs(grid, tmp_path, 
 def test_status_and_collect(grid, tmp_path, capfd):
     capfd.readouterr()
     assert study("study", "status", "--out", grid.out, "--docs", tmp_path / "docs") == 0
-    lines = capfd.readouterr().out.splitlines()
+    printed = capfd.readouterr()
+    lines = printed.out.splitlines()
     assert lines[:-1] == [f"{k}: trained, not evaluated" for k in RUNS]  # nothing recorded there
+    assert f"{tmp_path / 'docs'} holds no records of this study; pass --docs" in printed.err
+    assert not (tmp_path / "docs").exists()  # a status writes nothing
     assert lines[-1] == f"0 of {len(RUNS)} runs recorded; 0 env steps left to train"
     out = tmp_path / "out"  # a run under way: how far its metrics go
     run = out / "ft" / "runs" / "modumorph-s1409"

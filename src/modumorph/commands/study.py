@@ -13,6 +13,7 @@ the plan saved in ``study.json``.
 from __future__ import annotations
 
 import signal
+import sys
 from pathlib import Path
 
 from modumorph.errors import ConfigError
@@ -63,7 +64,7 @@ def run_study(args) -> int:
             asked = plan.read_plan(args.plan)
         elif not exists:
             asked = plan.default_plan()
-    study = plan.load_or_save(args.out, docs, asked)
+    study = plan.load_or_save(args.out, docs, asked, save=args.study_command != "status")
     if args.study_command == "run":
         from modumorph.envs.vector import usable_cpus
 
@@ -80,6 +81,9 @@ def run_study(args) -> int:
     for r in study.runs():
         print(f"{r.key}: {state(study, places, r)}")
     print(remaining(study, places))
+    if not (docs / plan.PLAN_FILE).is_file():
+        print(f"note: {docs} holds no records of this study; pass --docs where `modumorph "
+              "study run` writes them", file=sys.stderr)  # fmt: skip
     return 0
 
 

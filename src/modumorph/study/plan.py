@@ -244,9 +244,10 @@ def reordered(a: Plan, b: Plan) -> bool:
     return same_rest and Counter(a.cells) == Counter(b.cells)
 
 
-def load_or_save(out: Path, docs: Path, asked: Plan | None) -> Plan:
+def load_or_save(out: Path, docs: Path, asked: Plan | None, save: bool = True) -> Plan:
     """The plan of ``out`` (or of ``docs``), checked against the one asked for; saved in
-    both. An asked plan that only reorders the saved one's cells replaces it."""
+    both unless not ``save`` (a status only reads). An asked plan that only reorders the
+    saved one's cells replaces it."""
     saved = None
     for where in (out / PLAN_FILE, docs / PLAN_FILE):
         if where.is_file():
@@ -259,6 +260,6 @@ def load_or_save(out: Path, docs: Path, asked: Plan | None) -> Plan:
     plan = asked or saved
     if plan is None:
         raise ConfigError(f"{out}: no {PLAN_FILE}; start the study with `modumorph study run`")
-    for where in (out, docs):
+    for where in (out, docs) if save else ():
         write_plan(plan, where / PLAN_FILE)
     return plan
