@@ -115,12 +115,7 @@ def own_test_suites(cfg) -> list[Path]:
     training suite's test split (:func:`~modumorph.robots.suites.held_out_split`, the rule
     training's own evaluation uses). Resolved without building anything (the embedded
     default suite is not generated just to compare)."""
-    from modumorph.robots.suites import (
-        DEFAULT_SUITE_VERSION,
-        cache_dir,
-        held_out_split,
-        resolve_suite,
-    )
+    from modumorph.robots.suites import default_suite_dir, held_out_split, resolve_suite
 
     spec = held_out_split(cfg.robots) if cfg.eval_robots == "auto" else cfg.eval_robots
     if not spec:
@@ -128,7 +123,7 @@ def own_test_suites(cfg) -> list[Path]:
     spec = str(spec)
     if spec == "default" or spec.startswith("default:"):
         split = spec.split(":", 1)[1] if ":" in spec else "train"
-        return [(cache_dir() / f"default-suite-{DEFAULT_SUITE_VERSION}" / split).resolve()]
+        return [(default_suite_dir() / split).resolve()]
     try:
         return [resolve_suite(spec).root.resolve()]
     except ModumorphError:

@@ -19,9 +19,8 @@ from modumorph.errors import ModumorphError
 from modumorph.evaluation.stats import body_mean
 from modumorph.robots.identity import SuiteIdentity, fingerprint_files, suite_identity
 from modumorph.robots.suites import (
-    DEFAULT_SUITE_VERSION,
     Suite,
-    cache_dir,
+    default_suite_dir,
     open_recorded_suite,
     open_suite,
     resolve_suite,
@@ -38,7 +37,7 @@ def training_suite(spec: str | Path | None, names: tuple[str, ...] = ()) -> Suit
         if isinstance(spec, str) and (text == "default" or text.startswith("default:")):
             # read from the cache, never built here: what is not there was not trained on here
             split = text.split(":", 1)[1] if ":" in text else "train"
-            suite = open_suite(cache_dir() / f"default-suite-{DEFAULT_SUITE_VERSION}" / split)
+            suite = open_suite(default_suite_dir() / split)
         else:
             suite = resolve_suite(spec)
     except ModumorphError:

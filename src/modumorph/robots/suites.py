@@ -99,13 +99,18 @@ def cache_dir() -> Path:
     return base.expanduser()
 
 
+def default_suite_dir(root: Path | None = None) -> Path:
+    """The folder of the embedded suite's splits in the cache (built or not)."""
+    return (root or cache_dir()) / f"default-suite-{DEFAULT_SUITE_VERSION}"
+
+
 def default_suite(split: str = "train", root: Path | None = None) -> Suite:
     """The embedded generated suite, built into the cache on first use (a few seconds)."""
     from modumorph.robots.selection import DEFAULT_SELECTION, LIMB_TARGETS
 
     if split not in DEFAULT_SELECTION:
         raise ModumorphError(f"unknown default split '{split}'; expected train or test")
-    base = (root or cache_dir()) / f"default-suite-{DEFAULT_SUITE_VERSION}"
+    base = default_suite_dir(root)
     target = base / split
     if not (target / "xml").is_dir():
         from modumorph.robots.generate import generate_suite
@@ -214,7 +219,7 @@ def suite_label(root: str | Path) -> str:
     for split in BENCHMARK_SPLITS:
         if path == (benchmark_root() / split).resolve():
             return f"{BENCHMARK}/{split}"
-    default = (cache_dir() / f"default-suite-{DEFAULT_SUITE_VERSION}").resolve()
+    default = default_suite_dir().resolve()
     if path.parent == default and path.name in ("train", "test"):
         return "default" if path.name == "train" else "default:test"
     return str(path)
@@ -238,7 +243,7 @@ def open_recorded_suite(label: str | None) -> Suite | None:
             if label.startswith(BENCHMARK + "/"):
                 return open_suite(benchmark_split_dir(label))  # never builds anything
             split = "test" if label == "default:test" else "train"
-            target = cache_dir() / f"default-suite-{DEFAULT_SUITE_VERSION}" / split
+            target = default_suite_dir() / split
             return open_suite(target) if (target / "xml").is_dir() else None
         return open_suite(label) if Path(label).expanduser().is_dir() else None
     except ModumorphError:
