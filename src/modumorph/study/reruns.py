@@ -13,9 +13,7 @@ from __future__ import annotations
 import math
 from collections.abc import Callable, Sequence
 
-import numpy as np
-
-from modumorph.evaluation.stats import welch
+from modumorph.evaluation.stats import mean_std, welch
 
 # score key -> what it is, in the order the table shows them
 SCORES = {
@@ -37,7 +35,7 @@ def _cell(values: dict[int, float]) -> str:
     if not values:
         return "–"
     v = [values[s] for s in sorted(values)]
-    spread = f" ({np.mean(v):,.0f} ± {np.std(v):,.0f})" if len(v) >= 2 else ""
+    spread = " ({:,.0f} ± {:,.0f})".format(*mean_std(v)) if len(v) >= 2 else ""
     return ", ".join(f"{x:,.0f}" for x in v) + spread
 
 
