@@ -469,3 +469,29 @@ def test_a_stopped_driver_lets_its_training_save_and_exits_with_one_line(grid, t
     assert "Traceback" not in stderr and "interrupted at iteration" in stdout + stderr
     assert (run / "checkpoint.pt").is_file() and not (run / "study_trained").exists()
     assert left == []
+
+
+def test_status_names_the_rerun_that_gives_a_run_its_variants(tmp_path):
+    """A recorded FT run without variants points at the later run of its arm and seed that
+    trains it again for them; a run with them, or on a task without variants, says done."""
+    from modumorph.study.driver import Places
+    from modumorph.study.plan import default_plan
+    from modumorph.study.results import _run_state
+
+    plan = default_plan()
+    places = Places(tmp_path / "out", tmp_path / "docs")
+    runs = {r.key: r for r in plan.runs()}
+    for key in ("ft/modumorph-s1409", "ft/hn-s1409", "vt/modumorph-s1409"):
+        ev = places.record(runs[key]) / "evaluation"
+        (ev / "study_test").mkdir(parents=True)
+        (ev / "study_test" / "returns.json").write_text('{"complete": true}')
+    varied = places.record(runs["ft/hn-s1409"]) / "evaluation" / "study_variants"
+    varied.mkdir()
+    (varied / "variants.json").write_text("{}")
+    state = {k: _run_state(plan, places, runs[k]) for k in runs}
+    assert state["ft/modumorph-s1409"] == (
+        "done, variants not done (ft-rerun/modumorph-s1409 trains it again for them)"
+    )
+    assert state["ft/hn-s1409"] == "done, variants done"
+    assert state["vt/modumorph-s1409"] == "done"
+    assert state["ft-rerun/modumorph-s1409"] == state["ft/fa-s1409"] == "to do"

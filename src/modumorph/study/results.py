@@ -330,18 +330,32 @@ def group_table(rows: Sequence[dict]) -> str:
     return "\n".join(lines) + "\n"
 
 
+def _run_state(plan: Plan, places: Places, r: StudyRun) -> str:
+    """A run's line in status.md; a run without its variants names the later run of the same
+    task, arm and seed (a rerun group) that trains it again for them, where the plan has one."""
+    if not is_recorded(places, r):
+        return "to do"
+    if plan.variants is None or not r.cell.variants:
+        return "done"
+    if has_variants(places, r):
+        return "done, variants done"
+    again = [x for x in plan.runs() if x.cell.folder != r.cell.folder and x.cell.variants
+             and (x.cell.task, x.arm.name, x.seed) == (r.cell.task, r.arm.name, r.seed)]  # fmt: skip
+    return "done, variants not done" + (f" ({again[0].key} trains it again for them)"
+                                        if again else "")  # fmt: skip
+
+
 def collect(plan: Plan, places: Places) -> list[dict]:
     """Rebuild every results file of ``places.docs`` from the records."""
     docs = places.docs
     done = [r for r in plan.runs() if is_recorded(places, r)]
     summary = [run_summary(plan, places, r) for r in done]
     write_text_atomic(docs / "summary.json", json.dumps(summary, indent=1) + "\n")
-    status = ["# Study status", ""]
+    status = ["# Study status", "",
+              f"{len(done)} of {len(plan.runs())} runs recorded, listed in the order the "
+              "driver trains them.", ""]  # fmt: skip
     for r in plan.runs():
-        state = "done" if is_recorded(places, r) else "to do"
-        if state == "done" and plan.variants is not None and r.cell.variants:
-            state += ", variants " + ("done" if has_variants(places, r) else "not done")
-        status.append(f"- {r.key}: {state}")
+        status.append(f"- {r.key}: {_run_state(plan, places, r)}")
     write_text_atomic(docs / "status.md", "\n".join(status) + "\n")
     parts = [f"# The study's table ({len(done)} of {len(plan.runs())} runs recorded)", "",
              f"Zero-shot return on the test robots, mean ± std over seeds (ddof 0); "
