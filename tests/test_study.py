@@ -495,3 +495,9 @@ def test_status_names_the_rerun_that_gives_a_run_its_variants(tmp_path):
     assert state["ft/hn-s1409"] == "done, variants done"
     assert state["vt/modumorph-s1409"] == "done"
     assert state["ft-rerun/modumorph-s1409"] == state["ft/fa-s1409"] == "to do"
+    from modumorph.commands.study import state as cli_state
+
+    assert cli_state(plan, places, runs["ft/modumorph-s1409"]) == (
+        "done (variants need the checkpoint, which is not on this machine; "
+        "ft-rerun/modumorph-s1409 trains it again for them)"
+    )

@@ -22,8 +22,9 @@ EPILOG = """The built-in plan trains, in this order: ModuMorph and MetaMorph* on
 control (MetaMorph* widened to ModuMorph's parameter count), MetaMorph, FA and HN on FT,
 then MetaMorph* and ModuMorph on vt and incline, then on FT again (group ft-rerun), then on
 obstacles and exploration, then FA and HN on the four other environments, 3 seeds
-each at 5M steps; each FT run is also evaluated on kinematics and dynamics variants of 20
-training robots. Stop it at any time; the same command resumes. --plan with the saved plan's
+each at 5M steps; each FT run, once trained, is also evaluated on kinematics and dynamics
+variants of 20 training robots (a recorded FT run whose checkpoint is gone gets them from its
+rerun in ft-rerun). Stop it at any time; the same command resumes. --plan with the saved plan's
 cells in another order reorders a study that has begun."""
 
 
@@ -131,13 +132,15 @@ def _duration(seconds: float) -> str:
 
 
 def state(study, places, r) -> str:
-    from modumorph.study import driver
+    from modumorph.study import driver, results
 
     if driver.is_recorded(places, r):
         if driver.variants_pending(study, places, r):
             return "done, variants to do"
         if study.variants is not None and r.cell.variants and not driver.has_variants(places, r):
-            return "done (variants need the checkpoint, which is not on this machine)"
+            again = results.rerun_for_variants(study, r)
+            return ("done (variants need the checkpoint, which is not on this machine"
+                    + (f"; {again} trains it again for them)" if again else ")"))  # fmt: skip
         return "done"
     run = places.run(r)
     if (run / driver.TRAINED).is_file():

@@ -331,18 +331,24 @@ def group_table(rows: Sequence[dict]) -> str:
 
 
 def _run_state(plan: Plan, places: Places, r: StudyRun) -> str:
-    """A run's line in status.md; a run without its variants names the later run of the same
-    task, arm and seed (a rerun group) that trains it again for them, where the plan has one."""
+    """A run's line in status.md; a run without its variants names the rerun that gives them."""
     if not is_recorded(places, r):
         return "to do"
     if plan.variants is None or not r.cell.variants:
         return "done"
     if has_variants(places, r):
         return "done, variants done"
+    again = rerun_for_variants(plan, r)
+    return "done, variants not done" + (f" ({again} trains it again for them)" if again else "")
+
+
+def rerun_for_variants(plan: Plan, r: StudyRun) -> str | None:
+    """The key of the later run of the same task, arm and seed (a rerun group) that is
+    evaluated on the variants, where the plan has one: a recorded run whose checkpoint is gone
+    gets its variants from it."""
     again = [x for x in plan.runs() if x.cell.folder != r.cell.folder and x.cell.variants
              and (x.cell.task, x.arm.name, x.seed) == (r.cell.task, r.arm.name, r.seed)]  # fmt: skip
-    return "done, variants not done" + (f" ({again[0].key} trains it again for them)"
-                                        if again else "")  # fmt: skip
+    return again[0].key if again else None
 
 
 def collect(plan: Plan, places: Places) -> list[dict]:
