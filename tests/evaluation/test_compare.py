@@ -17,7 +17,7 @@ from modumorph.errors import ModumorphError
 from modumorph.evaluation.compare import RunScore, build_table
 from modumorph.evaluation.compare_formats import to_csv, to_latex, to_markdown
 from modumorph.evaluation.evaluate import Evaluation, write_files
-from modumorph.evaluation.stats import mark_best, mean_std, suite_mean, welch
+from modumorph.evaluation.stats import fmt_number, mark_best, mean_std, suite_mean, welch
 from modumorph.evaluation.zero_shot import RobotResult, make_protocol
 from tests.evaluation import fake_run
 
@@ -47,6 +47,12 @@ def _scores(table: dict[str, dict[str, list[float]]],
         for m, values in cells.items()
         for i, (seed, v) in enumerate(zip((1409, 1410, 1411), values, strict=False))
     ]
+
+
+def test_numbers_in_tables_have_no_minus_sign_on_a_rounded_zero():
+    assert fmt_number(-0.4) == "0" and fmt_number(-0.04, 1) == "0.0"
+    assert fmt_number(-0.6) == "-1" and fmt_number(-1234.5) == "-1,234"
+    assert fmt_number(2014.0) == "2,014" and fmt_number(0.0) == "0"
 
 
 def test_welch_matches_scipy_and_decides_the_degenerate_cases():

@@ -16,6 +16,13 @@ from dataclasses import dataclass, field
 import numpy as np
 
 
+def fmt_number(x: float, decimals: int = 0) -> str:
+    """``x`` with thousands separators and ``decimals`` places, and no minus sign on a value
+    that rounds to zero ("-0" reads as a sign the number does not have)."""
+    text = f"{x:,.{decimals}f}"
+    return text[1:] if text.startswith("-") and round(x, decimals) == 0 else text
+
+
 def robot_means(returns: Mapping[str, Sequence[float]]) -> dict[str, float]:
     """{robot: mean return over its episodes}; a robot without episodes is an error."""
     out = {}

@@ -13,7 +13,7 @@ from __future__ import annotations
 import math
 from collections.abc import Callable, Sequence
 
-from modumorph.evaluation.stats import mean_std, welch
+from modumorph.evaluation.stats import fmt_number, mean_std, welch
 
 # score key -> what it is, in the order the table shows them
 SCORES = {
@@ -35,8 +35,8 @@ def _cell(values: dict[int, float]) -> str:
     if not values:
         return "–"
     v = [values[s] for s in sorted(values)]
-    spread = " ({:,.0f} ± {:,.0f})".format(*mean_std(v)) if len(v) >= 2 else ""
-    return ", ".join(f"{x:,.0f}" for x in v) + spread
+    spread = " ({} ± {})".format(*map(fmt_number, mean_std(v))) if len(v) >= 2 else ""
+    return ", ".join(fmt_number(x) for x in v) + spread
 
 
 def _p(a: dict[int, float], b: dict[int, float]) -> str:

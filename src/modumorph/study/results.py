@@ -31,7 +31,7 @@ import numpy as np
 from modumorph.envs.tasks import TASKS
 from modumorph.evaluation import figures
 from modumorph.evaluation.legend import Legend
-from modumorph.evaluation.stats import mark_best, mean_std, welch
+from modumorph.evaluation.stats import fmt_number, mark_best, mean_std, welch
 from modumorph.evaluation.unseen import overlap_phrase
 from modumorph.evaluation.variants import (
     TABLE_METHOD_ORDER,
@@ -152,7 +152,7 @@ def split_counts(returns_json: Path, plan: Plan) -> dict[str, Any]:
 
 
 def _fmt(x: float | None, decimals: int = 0) -> str:
-    return "–" if x is None or not math.isfinite(x) else f"{x:,.{decimals}f}"
+    return "–" if x is None or not math.isfinite(x) else fmt_number(x, decimals)
 
 
 def arm_legend(plan: Plan, headings: dict[str, str] | None = None) -> Legend:
@@ -248,7 +248,7 @@ def _score_cells(plan: Plan, rows: Sequence[dict], task: str, arms: Sequence[str
             cells.append("not run")
             continue
         m, s = mean_std(v)
-        text = f"{m:,.0f} ± {s:,.0f}" if len(v) > 1 else f"{m:,.0f}"  # one seed: no spread
+        text = f"{fmt_number(m)} ± {fmt_number(s)}" if len(v) > 1 else fmt_number(m)  # one seed
         if marks is not None and a == marks.best:
             text = f"**{text}**"
         elif marks is not None and marks.not_different(a):
