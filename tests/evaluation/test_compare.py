@@ -53,6 +53,9 @@ def test_numbers_in_tables_have_no_minus_sign_on_a_rounded_zero():
     assert fmt_number(-0.4) == "0" and fmt_number(-0.04, 1) == "0.0"
     assert fmt_number(-0.6) == "-1" and fmt_number(-1234.5) == "-1,234"
     assert fmt_number(2014.0) == "2,014" and fmt_number(0.0) == "0"
+    assert (
+        fmt_number(-0.04, 1, grouping=False) == "0.0" and fmt_number(-1234.5, 1, False) == "-1234.5"
+    )
 
 
 def test_welch_matches_scipy_and_decides_the_degenerate_cases():

@@ -14,6 +14,7 @@ from collections.abc import Callable
 
 from modumorph.errors import ModumorphError
 from modumorph.evaluation.compare import ALL, SPLITS, TASK_LABELS, UNSEEN, Cell, Table, label
+from modumorph.evaluation.stats import fmt_number
 
 
 def _decimals(table: Table, decimals: int | None) -> int:
@@ -49,9 +50,10 @@ def _col_label(table: Table, key, transpose: bool) -> str:
 
 def _number(cell: Cell, decimals: int, pm: str) -> str:
     """``mean ± std``; a single seed has no spread to show, so just the mean."""
+    mean = fmt_number(cell.mean, decimals, grouping=False)
     if len(cell.scores) == 1:
-        return f"{cell.mean:.{decimals}f}"
-    return f"{cell.mean:.{decimals}f}{pm}{cell.std:.{decimals}f}"
+        return mean
+    return f"{mean}{pm}{fmt_number(cell.std, decimals, grouping=False)}"
 
 
 def _missing(table: Table, r, c, transpose: bool, dash: str) -> str:

@@ -16,10 +16,11 @@ from dataclasses import dataclass, field
 import numpy as np
 
 
-def fmt_number(x: float, decimals: int = 0) -> str:
-    """``x`` with thousands separators and ``decimals`` places, and no minus sign on a value
-    that rounds to zero ("-0" reads as a sign the number does not have)."""
-    text = f"{x:,.{decimals}f}"
+def fmt_number(x: float, decimals: int = 0, grouping: bool = True) -> str:
+    """``x`` with ``decimals`` places (and thousands separators unless not ``grouping``), and
+    no minus sign on a value that rounds to zero ("-0" reads as a sign the number does not
+    have). Every table of scores formats its numbers here."""
+    text = f"{x:{',' if grouping else ''}.{decimals}f}"
     return text[1:] if text.startswith("-") and round(x, decimals) == 0 else text
 
 

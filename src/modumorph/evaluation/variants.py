@@ -36,6 +36,7 @@ from modumorph.evaluation.legend import Legend
 from modumorph.evaluation.stats import (
     ParameterScore,
     WelchResult,
+    fmt_number,
     mark_best,
     mean_std,
     variant_scores,
@@ -440,8 +441,9 @@ def _has_runs(table: VariantTable, method: str) -> bool:
 def _cell_text(cell: ParameterCell | None, d: int, pm: str, bold: str, under: str) -> str:
     if cell is None:
         return "--"
-    text = f"{cell.mean:.{d}f}" if len(cell.values) == 1 else \
-        f"{cell.mean:.{d}f}{pm}{cell.std:.{d}f}"  # fmt: skip
+    text = fmt_number(cell.mean, d, grouping=False)
+    if len(cell.values) > 1:
+        text += pm + fmt_number(cell.std, d, grouping=False)
     return bold.format(text) if cell.best else under.format(text) if cell.not_different else text
 
 
