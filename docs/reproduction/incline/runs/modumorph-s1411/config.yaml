@@ -1,0 +1,86 @@
+task: incline
+method: modumorph
+robots: unimal-100/train
+eval_robots: auto
+eval_episodes: 2
+eval_protocol: paper
+total_steps: 5000000
+seed: 1411
+policy_size: small
+num_tokens: 12
+workers: 1
+sampler: balanced
+checkpoint_every: 5
+deterministic: false
+bf16: true
+torch_threads: 1
+keep_freed_memory: true
+device: auto
+torso_start_pose: true
+global_batch: false
+dist_timeout_s: 1800.0
+ppo:
+  num_envs: 32
+  rollout_steps: 512
+  epochs: 3
+  minibatch_size: 2048
+  lr: 0.0003
+  adam_eps: 1.0e-05
+  weight_decay: 0.0
+  lr_schedule: cos
+  min_lr: 0.0
+  warmup_iters: 5
+  warmup_factor: 0.1
+  gamma: 0.99
+  gae_lambda: 0.95
+  clip_eps: 0.2
+  value_clip: 0.2
+  value_coef: 0.5
+  entropy_coef: 0.0
+  max_grad_norm: 0.5
+  kl_threshold: 0.05
+  kl_early_stop: true
+  kl_estimator: log_ratio
+  bootstrap_truncated: true
+  consistent_dropout: true
+  norm_padded_tokens: false
+  obs_clip: 10.0
+  reward_clip: 10.0
+policy:
+  method: modumorph
+  architecture: transformer
+  num_tokens: 12
+  obs_dim: 52
+  context_dim: 35
+  slots_per_token: 2
+  d_model: 64
+  num_layers: 2
+  num_heads: 2
+  ff_dim: 128
+  embed_scale: true
+  pos_embedding: false
+  embed_dropout: 0.0
+  decoder_dims: []
+  height_map: null
+  embed_init: 0.1
+  decoder_init: 0.01
+  fixed_attention: true
+  fa_context_dims:
+  - 64
+  - 64
+  - 64
+  hypernet_embed: true
+  hypernet_decoder: true
+  hn_context_dims:
+  - 64
+  - 64
+  node_wise_embed: false
+  node_wise_decoder: false
+  num_robots: 0
+  per_robot_cache: true
+  mlp_hidden_dims:
+  - 64
+  - 64
+  - 64
+  action_std: 0.9
+  learn_std: false
