@@ -116,6 +116,24 @@ def test_training_curves_seeds_methods_and_sr_levels(tmp_path, suite):
     check_figure(fig2)
 
 
+def test_training_curves_have_one_title_a_panel_and_steps_in_millions(tmp_path, suite):
+    suite_dir = suite[0].parent.parent
+    curve = figures.read_curve(make_run(tmp_path / "r", suite_dir))
+    one = figures.training_curves_figure([curve], title="ft: 5,000,000 steps per run")
+    (ax,) = one.axes
+    assert ax.get_title() == "" and one.get_suptitle() == "ft: 5,000,000 steps per run"
+    assert ax.get_xlabel() == "environment steps (millions)"
+    assert max(ax.get_lines()[0].get_xdata()) == pytest.approx(curve.env_steps.max() / 1e6)
+    # a title that does not name the task gets it; without a title the panel keeps it
+    named = figures.training_curves_figure([curve], title="run a: training curve")
+    assert named.get_suptitle() == "run a: training curve (ft)"
+    assert figures.training_curves_figure([curve]).axes[0].get_title() == "ft"
+    other = figures.read_curve(make_run(tmp_path / "vt", suite_dir, task="vt"))
+    two = figures.training_curves_figure([curve, other], title="two tasks")
+    assert [a.get_title() for a in two.axes] == ["ft", "vt"]
+    assert two.get_suptitle() == "two tasks"
+
+
 def test_seed_band_mean_and_std_on_common_grid():
     a = figures.RunCurve("a", "fa", "ft", 1, False, np.array([0.0, 10.0]), np.array([0.0, 10.0]))
     b = figures.RunCurve("b", "fa", "ft", 1, False, np.array([0.0, 5.0, 10.0]),

@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import csv
 import math
+import re
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -239,13 +240,33 @@ def plot_training_curves(
     legend: Legend | None = None,
 ) -> FigurePaths:
     """``fig:training_curves``: mean return vs env steps, one line (mean ± std band across
-    seeds) per method, one panel per task. ``legend`` names, colours and orders the lines
-    (a curve's ``method`` may name a variant of a method there).
+    seeds) per method, one panel per task, written to ``stem.png`` and ``stem.pdf``. The
+    arguments are :func:`training_curves_figure`'s."""
+    fig = training_curves_figure(
+        curves, sr_fair=sr_fair, sr_10m=sr_10m, smooth=smooth, title=title, legend=legend
+    )
+    return save_figure(fig, stem, panels=len(fig.axes))
+
+
+def training_curves_figure(
+    curves: Sequence[RunCurve],
+    *,
+    sr_fair: Sequence[RunCurve] = (),
+    sr_10m: Sequence[RunCurve] = (),
+    smooth: int = 1,
+    title: str | None = None,
+    legend: Legend | None = None,
+) -> Figure:
+    """The figure of :func:`plot_training_curves`. ``legend`` names, colours and orders the
+    lines (a curve's ``method`` may name a variant of a method there).
 
     Single-robot runs among ``curves`` (config ``robots`` is one ``.xml``) become horizontal
     SR-fair / SR-10M reference levels (by their step budget, < or >= 10M); runs passed via
     ``sr_fair`` / ``sr_10m`` are those levels whatever their config says. A level is the mean
     over its runs of each run's mean return over its last 10 % of iterations.
+
+    Each panel is titled by its task; a figure of one panel with a ``title`` has that one
+    line instead of two, with the task added where the title does not name it.
     """
     legend = legend or Legend()
     multi = [c for c in curves if c.sr_kind is None]
@@ -271,6 +292,7 @@ def plot_training_curves(
                 continue
             color = legend.color(method, i)
             label = f"{legend.label(method)} ({len(seeds)} seed{'s' if len(seeds) > 1 else ''})"
+            x = x / 1e6
             ax.plot(x, mean, color=color, label=label, lw=1.6, marker="o" if x.size == 1 else None)
             if len(seeds) > 1:
                 ax.fill_between(x, mean - std, mean + std, color=color, alpha=0.2, lw=0)
@@ -282,17 +304,20 @@ def plot_training_curves(
                     float(np.mean(vals)), color="black", ls=style, lw=1.2,
                     label=f"{name} ({len(vals)} run{'s' if len(vals) > 1 else ''})",
                 )  # fmt: skip
-        ax.set_title(task)
-        ax.set_xlabel("environment steps")
+        if len(tasks) > 1 or not title:
+            ax.set_title(task)
+        ax.set_xlabel("environment steps (millions)")
         # say which return: per robot (as the paper's curves) or over the episodes that ended
         per_robot = bool(here) and all(c.per_robot for c in here)
         ax.set_ylabel("training return per robot" if per_robot else "mean episode return")
         ax.grid(alpha=0.3)
         if ax.get_legend_handles_labels()[0]:
             ax.legend(fontsize=8)
+    if title and len(tasks) == 1 and tasks[0] not in re.findall(r"\w+", title):
+        title = f"{title} ({tasks[0]})"
     if title:
         fig.suptitle(title)
-    return save_figure(fig, stem, panels=len(tasks))
+    return fig
 
 
 # -- variants grid ------------------------------------------------------------------------------
